@@ -1,0 +1,7 @@
+# Linear stable field x_dot = -x_hat plus an MLP residual.
+method: linear_residual
+residual_output: both
+lam: 1.0
+residual_zero_init: true    # training starts from the nominal policy
+log_std_init: -0.5
+msvf: {}

@@ -1,0 +1,7 @@
+# Learnable MSVF nominal plus an MLP residual (the thesis' method).
+method: msvf_residual
+residual_output: both
+lam: 1.0
+residual_zero_init: true    # training starts from the nominal policy
+log_std_init: -0.5
+msvf: {}

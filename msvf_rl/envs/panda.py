@@ -1,0 +1,305 @@
+"""Franka Emika Panda as a composer entity, plus its operational-space controller.
+
+The model is derived at first use from the installed ``example-robot-data`` package (nothing of
+the robot is vendored): MuJoCo's URDF importer reads ``panda.urdf`` (collision STL meshes, the
+URDF inertials and joint ranges) and PyMJCF edits the result:
+
+- the DAE visuals are converted to OBJ with trimesh once and cached outside the repository
+  (``$MSVF_RL_CACHE`` or ``~/.cache/msvf_rl``), one mesh per material colour so the rendering
+  keeps Franka's white/grey look; if the conversion fails the collision meshes are drawn;
+- one torque motor per arm joint, limited to Franka's 87 Nm (joints 1-4) / 12 Nm (joints 5-7);
+- armature 0.1 and damping 1 on the arm joints (the values of the MuJoCo Menagerie Panda): the
+  URDF's damping of 0.003 and zero rotor inertia make the light wrist joints stiff to integrate
+  under torque control at a 2 ms step;
+- the fingers are fixed at a chosen opening (no finger joints, no mimic equality): the tasks
+  hold their object rigidly, so finger actuation would only add stiff constraint dynamics;
+- ``gravcomp=1`` on every robot body: the thesis removes gravity from the robot, and
+  compensating it per body keeps that true whatever the world's gravity is;
+- robot geoms have contype 2 / conaffinity 1: they collide with the task's fixtures (default
+  contype 1) but not with each other, because the coarse convex hulls of neighbouring links
+  overlap in ordinary postures.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import re
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from dm_control import composer, mjcf
+
+from msvf_rl.control.osc import opspace_matrices
+
+# Thesis appendix A: rest pose = initial pose of the Franka tasks.
+Q_REST = np.array([-0.1692, 0.4817, 0.1881, -1.8218, -0.1215, 2.3025, 0.8042])
+TORQUE_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+ARMATURE = 0.1
+JOINT_DAMPING = 1.0
+# Hand frame -> centre of the fingertip pads (the URDF's panda_hand_tcp) and -> finger bodies.
+TCP_OFFSET = 0.1034
+FINGER_MOUNT_Z = 0.0584
+MAX_FINGER_TRAVEL = 0.04
+ROBOT_CONTYPE = 2
+ROBOT_CONAFFINITY = 1
+
+_DESCRIPTION = "cmeel.prefix/share/example-robot-data/robots/panda_description"
+_LINKS = ("link0", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "hand")
+_VISUAL_CACHE_VERSION = "panda_visual_v1"
+
+
+def description_dir() -> Path:
+    """``panda_description`` of the installed example-robot-data distribution."""
+    dist = importlib.metadata.distribution("example-robot-data")
+    path = Path(dist.locate_file(_DESCRIPTION))
+    if not (path / "urdf" / "panda.urdf").is_file():
+        raise FileNotFoundError(f"example-robot-data is installed but {path} has no urdf/panda.urdf")
+    return path
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("MSVF_RL_CACHE", Path.home() / ".cache" / "msvf_rl"))
+
+
+def _convert_visuals(src: Path, dst: Path) -> None:
+    """DAE -> one OBJ per (link, material colour) and ``manifest.json`` with their rgba."""
+    import trimesh  # only needed once per machine
+
+    manifest = {}
+    for link in _LINKS + ("finger",):
+        scene = trimesh.load(src / f"{link}.dae", force="scene")
+        by_colour: dict[tuple, list] = {}
+        for mesh in scene.dump(concatenate=False):
+            material = getattr(mesh.visual, "material", None)
+            rgba = getattr(material, "baseColorFactor", None)
+            if rgba is None:
+                rgba = getattr(material, "diffuse", None)
+            rgba = tuple(int(c) for c in (rgba if rgba is not None else (230, 230, 230, 255)))
+            by_colour.setdefault(rgba, []).append(mesh)
+        parts = []
+        for k, (rgba, meshes) in enumerate(sorted(by_colour.items())):
+            merged = trimesh.util.concatenate(
+                [trimesh.Trimesh(m.vertices, m.faces, process=False) for m in meshes]
+            )
+            fname = f"{link}_{k}.obj"
+            merged.export(dst / fname)
+            parts.append({"file": fname, "rgba": [c / 255.0 for c in rgba]})
+        manifest[link] = parts
+    (dst / "manifest.json").write_text(json.dumps(manifest, indent=1))
+
+
+def visual_parts() -> tuple[Path, dict] | None:
+    """Cached converted visuals ``(directory, {link: [{file, rgba}]})``, converting on first use.
+
+    Several processes (ParallelEnv workers) may convert at once: each writes a private temporary
+    folder and renames it into place, the first rename wins. Returns None (and warns) if the
+    conversion fails, so the caller can draw the collision meshes instead.
+    """
+    final = cache_dir() / _VISUAL_CACHE_VERSION
+    if not (final / "manifest.json").is_file():
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=".panda_visual_"))
+        try:
+            _convert_visuals(description_dir() / "meshes" / "visual", tmp)
+            try:
+                os.rename(tmp, final)
+            except OSError:
+                pass  # another process won the race; its result is equivalent
+        except Exception as err:  # noqa: BLE001 -- any failure means "no nice visuals"
+            warnings.warn(f"Panda DAE visual conversion failed ({err!r}); drawing collision meshes")
+            return None
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return final, json.loads((final / "manifest.json").read_text())
+
+
+def _urdf_to_mjcf_xml() -> str:
+    """The URDF through MuJoCo's importer. Visual tags are dropped first because MuJoCo cannot
+    decode DAE; ``fusestatic=false`` keeps link0/hand as bodies we can attach to."""
+    root = description_dir()
+    urdf = (root / "urdf" / "panda.urdf").read_text()
+    urdf = re.sub(r"<visual>.*?</visual>", "", urdf, flags=re.S)
+    urdf = urdf.replace("package://example-robot-data/robots/panda_description/meshes/", "")
+    urdf = re.sub(
+        r"<robot([^>]*)>",
+        f'<robot name="panda"><mujoco><compiler meshdir="{root / "meshes"}" '
+        'fusestatic="false" strippath="false"/></mujoco>',
+        urdf,
+        count=1,
+    )
+    return mujoco.MjSpec.from_string(urdf).to_xml()
+
+
+class Panda(composer.Entity):
+    """The Panda arm with fixed fingers. ``finger_gap`` is the distance between the finger pads
+    (0 = closed); objects are attached by the task as child bodies of ``self.hand``."""
+
+    def _build(self, name: str = "panda", finger_gap: float = 0.0, visual: bool = True):
+        if not 0.0 <= finger_gap <= 2 * MAX_FINGER_TRAVEL:
+            raise ValueError(f"finger_gap must be in [0, {2 * MAX_FINGER_TRAVEL}], got {finger_gap}")
+        model = mjcf.from_xml_string(_urdf_to_mjcf_xml())
+        model.model = name
+        for body in model.find_all("body"):
+            body.name = body.name.removeprefix("panda_")
+            body.gravcomp = 1.0
+        # The TCP body is massless and jointless; a site carries the same frame more cheaply.
+        model.find("body", "hand_tcp").remove()
+        model.find("body", "hand").add("site", name="tcp", pos=[0, 0, TCP_OFFSET], size=[0.005])
+        for eq in list(model.equality.all_children()):
+            eq.remove()
+        for side, sign in (("leftfinger", 1.0), ("rightfinger", -1.0)):
+            finger = model.find("body", side)
+            for joint in finger.find_all("joint", immediate_children_only=True):
+                joint.remove()
+            # Finger pads' inner faces sit on the finger frame's y = 0 plane (URDF geometry).
+            finger.pos = [0.0, sign * finger_gap / 2.0, FINGER_MOUNT_Z]
+        self._joints = []
+        self._actuators = []
+        for i, limit in enumerate(TORQUE_LIMITS, start=1):
+            joint = model.find("joint", f"panda_joint{i}")
+            joint.name = f"joint{i}"
+            joint.armature = ARMATURE
+            joint.damping = JOINT_DAMPING
+            joint.actuatorfrcrange = None
+            self._joints.append(joint)
+            self._actuators.append(
+                model.actuator.add(
+                    "motor", name=f"motor{i}", joint=joint, ctrlrange=[-limit, limit],
+                    ctrllimited="true",
+                )
+            )
+        for geom in model.find_all("geom"):
+            geom.contype = ROBOT_CONTYPE
+            geom.conaffinity = ROBOT_CONAFFINITY
+            geom.group = 3
+        self._add_visuals(model, visual)
+        self._model = model
+
+    @staticmethod
+    def _add_visuals(model: mjcf.RootElement, visual: bool) -> None:
+        parts = visual_parts() if visual else None
+        if parts is None:
+            for geom in model.find_all("geom"):
+                geom.group = 0  # the collision meshes double as visuals
+                geom.rgba = [0.9, 0.9, 0.92, 1.0]
+            return
+        folder, manifest = parts
+        bodies = {link: link for link in _LINKS}
+        bodies.update(leftfinger="finger", rightfinger="finger")
+        for body_name, link in bodies.items():
+            body = model.find("body", body_name)
+            for k, part in enumerate(manifest[link]):
+                mesh_name = f"vis_{link}_{k}"
+                if model.find("mesh", mesh_name) is None:
+                    model.asset.add("mesh", name=mesh_name, file=str(folder / part["file"]))
+                # The URDF turns the right finger's visual by pi about z.
+                quat = [0, 0, 0, 1] if body_name == "rightfinger" else [1, 0, 0, 0]
+                body.add(
+                    "geom", name=f"vis_{body_name}_{k}", type="mesh", mesh=mesh_name,
+                    quat=quat, rgba=part["rgba"], contype=0, conaffinity=0, group=2,
+                    density=0,
+                )
+
+    @property
+    def mjcf_model(self) -> mjcf.RootElement:
+        return self._model
+
+    @property
+    def joints(self) -> list:
+        return self._joints
+
+    @property
+    def actuators(self) -> list:
+        return self._actuators
+
+    @property
+    def hand(self):
+        return self._model.find("body", "hand")
+
+    @property
+    def tcp_site(self):
+        return self._model.find("site", "tcp")
+
+
+class OperationalSpaceController:
+    """OSC with null-space posture control for a 7-dof arm, on a raw ``MjModel``/``MjData``.
+
+        tau = J^T Lambda (kp * a - kd * xdot) + N^T M (kp_null (q_rest - q) - kd_null qdot)
+
+    with J the 6x7 world-frame Jacobian (linear; angular) of ``site_id`` -- the held object's
+    frame -- so that ``a`` is a world-frame twist-like error (v, omega) and ``xdot = J qdot``
+    the object's world twist. The gains are mass-normalised (Lambda turns them into forces), so
+    the critical damping is ``kd = 2 sqrt(kp)``.
+
+    Speed-up (documented in the task): ``update_dynamics`` computes J, M, Lambda and N once per
+    control step; ``torques`` runs every physics substep and only re-evaluates the terms that
+    depend on q and qdot, with the control step's matrices. Over a 20 ms control step the
+    configuration moves by < 1 cm at the speeds the action limits allow, so the matrices change
+    by well under a percent.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        site_id: int,
+        dof_ids: np.ndarray,
+        qpos_ids: np.ndarray,
+        q_rest: np.ndarray = Q_REST,
+        kp_null: float = 10.0,
+        kd_null: float | None = None,
+        damping: float = 1e-4,
+    ):
+        self.site_id = int(site_id)
+        self.dof_ids = np.asarray(dof_ids, dtype=np.int64)
+        self.qpos_ids = np.asarray(qpos_ids, dtype=np.int64)
+        self.q_rest = np.asarray(q_rest, dtype=np.float64).copy()
+        self.kp_null = float(kp_null)
+        self.kd_null = 2.0 * np.sqrt(kp_null) if kd_null is None else float(kd_null)
+        self.damping = damping
+        self._jacp = np.zeros((3, model.nv))
+        self._jacr = np.zeros((3, model.nv))
+        self._M_full = np.zeros((model.nv, model.nv))
+        self.J = np.zeros((6, len(self.dof_ids)))
+        self.M = np.eye(len(self.dof_ids))
+        self.Lambda = np.eye(6)
+        self.N = np.eye(len(self.dof_ids))
+        self._JtLambda = np.zeros((len(self.dof_ids), 6))
+        self._NtM = np.zeros((len(self.dof_ids),) * 2)
+
+    def jacobian(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self.site_id)
+        J = np.empty((6, len(self.dof_ids)))
+        J[:3] = self._jacp[:, self.dof_ids]
+        J[3:] = self._jacr[:, self.dof_ids]
+        return J
+
+    def update_dynamics(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """J, M, Lambda, N at the current state (needs kinematics and mj_crb, i.e. a prior
+        mj_forward/mj_step)."""
+        self.J = self.jacobian(model, data)
+        mujoco.mj_fullM(model, data, self._M_full)  # MuJoCo 4: takes d (MjData.qM is gone)
+        self.M = self._M_full[np.ix_(self.dof_ids, self.dof_ids)]
+        self.Lambda, _, self.N = opspace_matrices(self.M, self.J, self.damping)
+        self._JtLambda = self.J.T @ self.Lambda
+        self._NtM = self.N.T @ self.M
+
+    def torques(
+        self, data: mujoco.MjData, a: np.ndarray, kp: np.ndarray, kd: np.ndarray
+    ) -> np.ndarray:
+        """Joint torques for the task command ``a`` (6,) with per-dimension gains (6,)."""
+        q = data.qpos[self.qpos_ids]
+        qdot = data.qvel[self.dof_ids]
+        xdot = self.J @ qdot
+        tau_task = self._JtLambda @ (kp * a - kd * xdot)
+        tau_null = self._NtM @ (self.kp_null * (self.q_rest - q) - self.kd_null * qdot)
+        return tau_task + tau_null
+
+    def site_twist(self, data: mujoco.MjData) -> np.ndarray:
+        """World-frame (v, omega) of the controlled site, with the control step's Jacobian."""
+        return self.J @ data.qvel[self.dof_ids]

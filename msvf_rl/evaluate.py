@@ -1,0 +1,114 @@
+"""Evaluate the snapshots of a run with the thesis protocol (section 5.1.3).
+
+``python -m msvf_rl.evaluate run=<run_dir> episodes=1000 deterministic=false [epoch=N]``
+writes ``<run_dir>/eval/epoch_<N>[_det][_<tag>].json``. Env overrides for stress tests:
+``clearance=0.002``, ``+env.start_region.x=[-0.99,-0.8]`` (with ``tag=behind``).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import OmegaConf
+
+from msvf_rl.training.cli import CONF_DIR, check_overrides, fail
+from msvf_rl.training.config import ConfigError, EvaluateConfig, TrainConfig, register_configs, validate_config
+from msvf_rl.training.run_files import CheckpointError, atomic_write_text, load_checkpoint, load_run_config
+
+PROG = "msvf_rl.evaluate"
+register_configs()
+
+
+def snapshots(run_dir: Path) -> dict[int, Path]:
+    out = {}
+    for p in (run_dir / "policy").glob("epoch_*.pt"):
+        m = re.fullmatch(r"epoch_(\d+)\.pt", p.name)
+        if m:
+            out[int(m.group(1))] = p
+    return dict(sorted(out.items()))
+
+
+def result_path(run_dir: Path, epoch: int, deterministic: bool, tag: str = "") -> Path:
+    name = f"epoch_{epoch}" + ("_det" if deterministic else "") + (f"_{tag}" if tag else "")
+    return run_dir / "eval" / f"{name}.json"
+
+
+def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
+    from msvf_rl.training.evaluation import run_episodes
+    from msvf_rl.training.ppo import build_env, build_models, env_info
+
+    run_dir = Path(run_dir)
+    cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), load_run_config(run_dir))
+    if ecfg.clearance is not None:
+        cfg.clearance = ecfg.clearance
+    overrides = OmegaConf.to_container(ecfg.env, resolve=True)
+    for key in overrides:
+        if key not in ("start_region", "max_steps"):
+            raise ConfigError(f"env.{key} is not an evaluation override; valid: env.start_region, env.max_steps")
+    if "start_region" in overrides:
+        cfg.env.start_region = overrides["start_region"]
+    if "max_steps" in overrides:
+        cfg.env.max_steps = overrides["max_steps"]
+    validate_config(cfg)
+    snaps = snapshots(run_dir)
+    if not snaps:
+        raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
+    if ecfg.epoch is not None:
+        if ecfg.epoch not in snaps:
+            raise CheckpointError(f"epoch={ecfg.epoch} has no snapshot in {run_dir}; available: {list(snaps)}")
+        snaps = {ecfg.epoch: snaps[ecfg.epoch]}
+    # Load every snapshot first: a corrupt file fails before any result is written.
+    states = {e: load_checkpoint(p, required=("format", "actor")) for e, p in snaps.items()}
+
+    env = build_env(cfg, num_envs=min(ecfg.num_envs, ecfg.episodes), seed=ecfg.seed)
+    info = env_info(env)
+    actor, _, _ = build_models(cfg, info)
+    results = []
+    try:
+        for epoch, state in states.items():
+            actor.load_state_dict(state["actor"])
+            env.set_seed(ecfg.seed)  # every snapshot sees the same start states
+            torch.manual_seed(ecfg.seed)
+            stats = run_episodes(env, actor, ecfg.episodes, ecfg.deterministic, info["max_steps"])
+            res = {
+                "epoch": epoch,
+                **stats.to_dict(),
+                "run": str(run_dir),
+                "env": cfg.env.name,
+                "method": cfg.policy.method,
+                "seed": cfg.seed,
+                "clearance": cfg.clearance,
+                "start_region": OmegaConf.to_container(cfg.env.start_region),
+                "eval_seed": ecfg.seed,
+                "tag": ecfg.tag,
+                "command": "python -m msvf_rl.evaluate " + " ".join(sys.argv[1:]),
+            }
+            atomic_write_text(result_path(run_dir, epoch, ecfg.deterministic, ecfg.tag), json.dumps(res, indent=2))
+            print(f"{PROG}: epoch {epoch}: success {res['success_rate']:.3f}, mean steps {res['mean_steps']:.2f} "
+                  f"({res['episodes']} episodes{', deterministic' if ecfg.deterministic else ''})")
+            results.append(res)
+    finally:
+        env.close()
+    return results
+
+
+@hydra.main(config_path=CONF_DIR, config_name="evaluate", version_base="1.3")
+def main(ecfg) -> None:
+    if not ecfg.run:
+        fail(PROG, "run=<run_dir> is required (a directory written by python -m msvf_rl.train)")
+    if ecfg.episodes <= 0:
+        fail(PROG, f"episodes={ecfg.episodes} is not valid; it must be > 0")
+    try:
+        evaluate_run(Path(ecfg.run), ecfg)
+    except (ConfigError, CheckpointError) as exc:
+        fail(PROG, str(exc))
+
+
+if __name__ == "__main__":
+    check_overrides(PROG, sys.argv[1:], EvaluateConfig)
+    main()

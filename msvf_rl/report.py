@@ -1,0 +1,40 @@
+"""Tables and learning curves over seed sweeps.
+
+``python -m msvf_rl.report multirun/ outputs/ --out docs/report [--epoch 300]`` writes
+``<out>/tables.md`` (thesis tables 5.1/5.2 form, mean ± 95 % CI over seeds, thesis values in
+brackets) and ``<out>/learning_curves_<block>.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from msvf_rl.training.report import cost_markdown, find_runs, plot_learning_curves, tables_markdown
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="msvf_rl.report", description=__doc__.split("\n\n")[0])
+    p.add_argument("dirs", nargs="+", type=Path, help="run or sweep directories to search for runs")
+    p.add_argument("--out", type=Path, default=Path("docs/report"))
+    p.add_argument("--epoch", type=int, default=None, help="epoch of the tables (default: last common)")
+    p.add_argument("--no-thesis", action="store_true", help="leave out the thesis' reference values")
+    args = p.parse_args(argv)
+    missing = [str(d) for d in args.dirs if not d.exists()]
+    if missing:
+        p.error(f"directory not found: {', '.join(missing)}")
+    runs = find_runs(args.dirs)
+    if not runs:
+        p.error(f"no runs (directories with config.yaml) under {', '.join(map(str, args.dirs))}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    md = "# Results\n\n" + tables_markdown(runs, args.epoch, not args.no_thesis) + "\n## Cost\n\n" + cost_markdown(runs) + "\n"
+    (args.out / "tables.md").write_text(md)
+    pngs = plot_learning_curves(runs, args.out)
+    print(md)
+    print(f"msvf_rl.report: wrote {args.out / 'tables.md'} and {len(pngs)} learning-curve PNGs", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

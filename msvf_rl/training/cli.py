@@ -1,0 +1,55 @@
+"""Shared command-line plumbing of the Hydra entry points: one clear error line, no traceback,
+for bad overrides and bad configurations."""
+
+from __future__ import annotations
+
+import difflib
+import sys
+from dataclasses import fields, is_dataclass
+from pathlib import Path
+from typing import get_type_hints
+
+CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+
+
+def fail(prog: str, message: str, code: int = 2):
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def _schema_keys(schema, prefix: str = "") -> dict[str, object]:
+    """Dotted keys of a dataclass schema (nested dataclasses expanded; dict fields open)."""
+    out = {}
+    hints = get_type_hints(schema)
+    for f in fields(schema):
+        key = prefix + f.name
+        tp = hints[f.name]
+        out[key] = tp
+        if is_dataclass(tp):
+            out.update(_schema_keys(tp, key + "."))
+    return out
+
+
+def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] = ()) -> None:
+    """Reject a misspelt override key before Hydra runs, listing the valid keys.
+
+    Hydra itself rejects unknown keys of a structured config, but its message does not say
+    what the valid keys are. Group choices (``env=``, ``policy=``) and values are left to
+    Hydra and ``validate_config``, which list their valid options.
+    """
+    keys = _schema_keys(schema)
+    for arg in argv:
+        if arg.startswith("-") or "=" not in arg:
+            continue
+        key = arg.split("=", 1)[0]
+        if key[:1] in "+~" or key.startswith("hydra.") or key == "hydra":
+            continue
+        if key in groups or key in keys:
+            continue
+        # keys inside an open dict field (e.g. policy.msvf.steps, env.start_region.x)
+        if any(key.startswith(k + ".") for k, tp in keys.items() if getattr(tp, "__origin__", None) is dict):
+            continue
+        valid = sorted(set(groups) | {k for k in keys if "." not in k})
+        hint = difflib.get_close_matches(key, list(keys) + list(groups), n=1)
+        maybe = f" (did you mean {hint[0]!r}?)" if hint else ""
+        fail(prog, f"unknown option {key!r}{maybe}; valid options: {', '.join(valid)} (and their sub-keys, e.g. ppo.lr_actor)")

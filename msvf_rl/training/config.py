@@ -1,0 +1,182 @@
+"""Typed configuration schema for training, evaluation and recording.
+
+The dataclasses are registered in Hydra's ConfigStore as the schema of ``conf/config.yaml``,
+so a typo'd key or a wrong type (``vic=maybe``, ``epochs=ten``) is rejected by Hydra before
+anything runs. Semantic checks (an unknown env name, ``epochs=-1``) live in
+``validate_config`` and raise ``ConfigError`` with one line naming the value and what is
+allowed.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field, fields
+from typing import Any, Dict, List, Optional
+
+from hydra.core.config_store import ConfigStore
+
+ENVS = ("box2d", "box3d", "franka_box", "franka_ubongo")
+METHODS = ("mlp", "msvf", "linear_residual", "msvf_residual")
+RESIDUAL_OUTPUTS = ("both", "gains")
+DEVICES = ("cpu", "cuda", "auto")
+
+
+class ConfigError(ValueError):
+    """A configuration value that is well-typed but not allowed."""
+
+
+@dataclass
+class EnvConfig:
+    name: str = "box2d"
+    # Override of the task's start region, e.g. {x: [-0.99, -0.8]} (stress tests).
+    start_region: Dict[str, List[float]] = field(default_factory=dict)
+    max_steps: Optional[int] = None
+    # Worker processes for the batched env (1 = all envs in this process).
+    workers: int = 1
+
+
+@dataclass
+class PolicyConfig:
+    method: str = "msvf_residual"
+    # "both": residual outputs velocity (+ gains with vic); "gains": gains only (thesis fig. 5.9).
+    residual_output: str = "both"
+    lam: float = 1.0
+    residual_zero_init: bool = True
+    log_std_init: float = -0.5
+    # Extra keyword arguments for MSVFNominal (hidden, steps, solver, ...).
+    msvf: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class PPOConfig:
+    horizon: int = 100
+    gamma: float = 0.995
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coef: float = 0.01
+    critic_coef: float = 1.0
+    lr_actor: float = 3e-4
+    lr_critic: float = 1e-3
+    weight_decay: float = 1e-6
+    mini_epochs: int = 4
+    minibatch_size: int = 1000
+    normalize_advantage: bool = True
+    normalize_value: bool = True
+    # Duplicate batches with q -> -q (thesis 5.1.2); only where the pose holds a quaternion.
+    quaternion_duplication: bool = True
+    fix_center_coef: float = 1.0
+    max_grad_norm: float = 1.0
+
+
+@dataclass
+class TrainConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    seed: int = 0
+    device: str = "cpu"
+    vic: bool = False
+    force_obs: bool = False
+    learn_rotation: bool = True
+    clearance: Optional[float] = None
+    num_envs: int = 100
+    epochs: int = 300
+    eval_every: int = 50
+    # Episodes of the quick stochastic evaluation at each snapshot (the thesis protocol's
+    # 1000 episodes is `python -m msvf_rl.evaluate`).
+    eval_episodes: int = 100
+    resume: Optional[str] = None
+    threads: int = 0  # torch intra-op threads; 0 = leave torch's default
+    tensorboard: bool = True
+    wandb: bool = False
+    progress: bool = True
+
+
+@dataclass
+class EvaluateConfig:
+    run: Optional[str] = None
+    episodes: int = 1000
+    deterministic: bool = False
+    epoch: Optional[int] = None
+    num_envs: int = 100
+    seed: int = 12345
+    clearance: Optional[float] = None
+    env: Dict[str, Any] = field(default_factory=dict)  # start_region / max_steps overrides
+    tag: str = ""  # suffix of the result file, for stress tests with env overrides
+
+
+@dataclass
+class RecordConfig:
+    run: Optional[str] = None
+    episodes: int = 3
+    epoch: Optional[int] = None
+    deterministic: bool = True
+    seed: int = 0
+    out: Optional[str] = None
+    video: bool = True
+
+
+def register_configs() -> None:
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    cs.store(name="evaluate_schema", node=EvaluateConfig)
+    cs.store(name="record_schema", node=RecordConfig)
+
+
+def _choice(name: str, value: Any, allowed) -> None:
+    if value not in allowed:
+        hint = difflib.get_close_matches(str(value), [str(a) for a in allowed], n=1)
+        maybe = f" (did you mean {hint[0]!r}?)" if hint else ""
+        raise ConfigError(f"{name}={value!r} is not valid{maybe}; choose one of: {', '.join(allowed)}")
+
+
+def _positive(name: str, value, allow_zero: bool = False) -> None:
+    ok = value >= 0 if allow_zero else value > 0
+    if not ok:
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ConfigError(f"{name}={value!r} is not valid; it must be {bound}")
+
+
+def validate_config(cfg) -> None:
+    """Semantic checks of a composed TrainConfig; raises ConfigError on the first problem."""
+    _choice("env", cfg.env.name, ENVS)
+    _choice("policy", cfg.policy.method, METHODS)
+    _choice("policy.residual_output", cfg.policy.residual_output, RESIDUAL_OUTPUTS)
+    _choice("device", cfg.device, DEVICES)
+    _positive("epochs", cfg.epochs)
+    _positive("eval_every", cfg.eval_every)
+    _positive("eval_episodes", cfg.eval_episodes, allow_zero=True)
+    _positive("num_envs", cfg.num_envs)
+    _positive("env.workers", cfg.env.workers)
+    _positive("ppo.horizon", cfg.ppo.horizon)
+    _positive("ppo.mini_epochs", cfg.ppo.mini_epochs)
+    _positive("ppo.minibatch_size", cfg.ppo.minibatch_size)
+    _positive("ppo.lr_actor", cfg.ppo.lr_actor)
+    _positive("ppo.lr_critic", cfg.ppo.lr_critic)
+    if cfg.num_envs % cfg.env.workers:
+        raise ConfigError(
+            f"num_envs={cfg.num_envs} must be a multiple of env.workers={cfg.env.workers}"
+        )
+    if not 0.0 < cfg.ppo.gamma <= 1.0:
+        raise ConfigError(f"ppo.gamma={cfg.ppo.gamma!r} is not valid; it must be in (0, 1]")
+    if not 0.0 <= cfg.ppo.gae_lambda <= 1.0:
+        raise ConfigError(f"ppo.gae_lambda={cfg.ppo.gae_lambda!r} is not valid; it must be in [0, 1]")
+    if cfg.clearance is not None and not 0.0 < cfg.clearance < 0.05:
+        raise ConfigError(f"clearance={cfg.clearance!r} is not valid; it must be in (0, 0.05) metres")
+    if cfg.vic and cfg.policy.method == "msvf":
+        raise ConfigError(
+            "vic=true needs a policy with a learned MLP to output the gains; "
+            f"policy={cfg.policy.method!r} has none: use mlp, linear_residual or msvf_residual"
+        )
+    if cfg.policy.residual_output == "gains":
+        if cfg.policy.method not in ("linear_residual", "msvf_residual"):
+            raise ConfigError(
+                "policy.residual_output=gains needs a nominal policy; "
+                f"policy={cfg.policy.method!r}: use linear_residual or msvf_residual"
+            )
+        if not cfg.vic:
+            raise ConfigError("policy.residual_output=gains needs vic=true (the residual outputs only gains)")
+
+
+def top_level_keys(schema=TrainConfig) -> list[str]:
+    return [f.name for f in fields(schema)]

@@ -1,0 +1,202 @@
+"""Seed sweeps -> thesis-style tables (5.1 steps to insert, 5.2 success rate) and learning curves.
+
+A run is grouped by (block, env, method); ``block`` is the thesis table block the run belongs
+to: baseline, fixed_rotation (learn_rotation=false), vic, force_obs, gains_only, with the
+clearance appended when it is not the default (e.g. ``vic_c0.002``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections import defaultdict
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from msvf_rl.training.config import ENVS, METHODS
+from msvf_rl.training.run_files import read_metrics
+
+# Two-sided 95 % Student-t quantiles t_{0.975, dof}; the CI of a mean over n seeds is
+# t_{n-1} * std / sqrt(n) (beyond 30 dof the normal quantile is within 2 %).
+_T975 = [float("nan"), 12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+         2.052, 2.048, 2.045, 2.042]
+
+
+def mean_ci95(values: list[float]) -> tuple[float, float]:
+    n = len(values)
+    if n == 0:
+        return float("nan"), float("nan")
+    m = sum(values) / n
+    if n == 1:
+        return m, float("nan")
+    sd = math.sqrt(sum((v - m) ** 2 for v in values) / (n - 1))
+    t = _T975[n - 1] if n - 1 < len(_T975) else 1.96
+    return m, t * sd / math.sqrt(n)
+
+
+@dataclass
+class Run:
+    path: Path
+    env: str
+    method: str
+    block: str
+    seed: int
+    evals: dict[int, dict] = field(default_factory=dict)  # epoch -> result (stochastic, untagged)
+    curve: dict[int, dict] = field(default_factory=dict)  # epoch -> result used for curves
+    wall_s: float | None = None
+    frames: int | None = None
+
+
+def block_of(cfg) -> str:
+    if cfg.policy.get("residual_output", "both") == "gains":
+        name = "gains_only"
+    elif cfg.vic:
+        name = "vic"
+    elif cfg.force_obs:
+        name = "force_obs"
+    elif not cfg.learn_rotation:
+        name = "fixed_rotation"
+    else:
+        name = "baseline"
+    if cfg.get("clearance") not in (None, 0.005):
+        name += f"_c{cfg.clearance}"
+    return name
+
+
+def _load_json_dir(run_dir: Path, pattern: str) -> dict[int, dict]:
+    out = {}
+    for p in (run_dir / "eval").glob("*.json"):
+        m = re.fullmatch(pattern, p.name)
+        if m:
+            out[int(m.group(1))] = json.loads(p.read_text())
+    return out
+
+
+def find_runs(dirs: list[Path]) -> list[Run]:
+    runs = []
+    for d in dirs:
+        for cfg_path in sorted(Path(d).rglob("config.yaml")):
+            run_dir = cfg_path.parent
+            if run_dir.name == ".hydra":
+                continue
+            cfg = OmegaConf.load(cfg_path)
+            if "policy" not in cfg or "env" not in cfg:
+                continue
+            run = Run(run_dir, cfg.env.name, cfg.policy.method, block_of(cfg), int(cfg.seed))
+            run.evals = _load_json_dir(run_dir, r"epoch_(\d+)\.json")
+            train_evals = _load_json_dir(run_dir, r"train_epoch_(\d+)\.json")
+            run.curve = run.evals or train_evals
+            metrics = read_metrics(run_dir)
+            if metrics:
+                run.wall_s, run.frames = metrics[-1].get("wall_s"), int(metrics[-1].get("frames", 0))
+                if not run.curve:
+                    run.curve = {int(r["epoch"]): {"success_rate": r["success"], "mean_steps": r["steps"]}
+                                 for r in metrics if not math.isnan(r.get("success", float("nan")))}
+            runs.append(run)
+    return runs
+
+
+def thesis_tables() -> dict:
+    return json.loads(resources.files("msvf_rl.training").joinpath("thesis_tables.json").read_text())
+
+
+def _cell(values: list[float], fmt: str) -> str:
+    if not values:
+        return "-"
+    m, ci = mean_ci95(values)
+    ci_s = "n/a" if math.isnan(ci) else format(ci, fmt)
+    return f"{format(m, fmt)} ± {ci_s} (n={len(values)})"
+
+
+def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool = True) -> str:
+    """Markdown tables in the form of thesis tables 5.1 and 5.2, one pair per block."""
+    groups: dict[tuple[str, str, str], list[Run]] = defaultdict(list)
+    for r in runs:
+        groups[(r.block, r.env, r.method)].append(r)
+    thesis = thesis_tables() if with_thesis else None
+    lines = []
+    for block in sorted({r.block for r in runs}):
+        envs = [e for e in ENVS if any(k[0] == block and k[1] == e for k in groups)]
+        methods = [m for m in METHODS if any(k[0] == block and k[2] == m for k in groups)]
+        for metric, key, fmt, title in (
+            ("steps", "mean_steps", ".2f", "Steps to insert (thesis table 5.1 form)"),
+            ("success", "success_rate", ".2f", "Success rate (thesis table 5.2 form)"),
+        ):
+            lines.append(f"### {block}: {title}\n")
+            lines.append("| method | " + " | ".join(envs) + " |")
+            lines.append("|---" * (len(envs) + 1) + "|")
+            for m in methods:
+                cells = []
+                for e in envs:
+                    rs = groups.get((block, e, m), [])
+                    ep = epoch
+                    if ep is None:  # the last epoch every seed has evaluated
+                        common = set.intersection(*[set(r.evals or r.curve) for r in rs]) if rs else set()
+                        ep = max(common) if common else None
+                    vals = [(r.evals or r.curve)[ep][key] for r in rs if ep is not None and ep in (r.evals or r.curve)]
+                    cell = _cell(vals, fmt) + (f" @{ep}" if ep is not None and vals else "")
+                    if thesis is not None:
+                        ref = thesis[metric].get(block, {}).get(m)
+                        if ref is not None and ref[ENVS.index(e)] is not None:
+                            tm, tci = ref[ENVS.index(e)]
+                            cell += f" [thesis {tm:{fmt}} ± {tci:{fmt}}]"
+                    cells.append(cell)
+                lines.append(f"| {m} | " + " | ".join(cells) + " |")
+            lines.append("")
+    return "\n".join(lines)
+
+
+def cost_markdown(runs: list[Run]) -> str:
+    lines = ["| run | env | method | block | seed | env steps | wall time (min) |", "|---|---|---|---|---|---|---|"]
+    for r in sorted(runs, key=lambda r: (r.block, r.env, r.method, r.seed)):
+        wall = "-" if r.wall_s is None else f"{r.wall_s / 60:.1f}"
+        lines.append(f"| {r.path} | {r.env} | {r.method} | {r.block} | {r.seed} | {r.frames or '-'} | {wall} |")
+    return "\n".join(lines)
+
+
+def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
+    """One PNG per block: a panel per env, methods overlaid, mean with a 95 % band (figs 5.4-5.7)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for block in sorted({r.block for r in runs}):
+        brs = [r for r in runs if r.block == block and r.curve]
+        envs = [e for e in ENVS if any(r.env == e for r in brs)]
+        if not envs:
+            continue
+        fig, axes = plt.subplots(2, len(envs), figsize=(4.2 * len(envs), 6.4), squeeze=False)
+        for j, e in enumerate(envs):
+            for m in METHODS:
+                rs = [r for r in brs if r.env == e and r.method == m]
+                if not rs:
+                    continue
+                epochs = sorted(set.intersection(*[set(r.curve) for r in rs]))
+                for i, key in enumerate(("success_rate", "mean_steps")):
+                    stats = [mean_ci95([r.curve[ep][key] for r in rs]) for ep in epochs]
+                    mu = [s[0] for s in stats]
+                    ci = [0.0 if math.isnan(s[1]) else s[1] for s in stats]
+                    ax = axes[i][j]
+                    (line,) = ax.plot(epochs, mu, marker="o", ms=3, label=f"{m} (n={len(rs)})")
+                    ax.fill_between(epochs, [a - b for a, b in zip(mu, ci)], [a + b for a, b in zip(mu, ci)],
+                                    color=line.get_color(), alpha=0.2)
+            axes[0][j].set_title(e)
+            axes[0][j].set_ylabel("success rate")
+            axes[1][j].set_ylabel("steps to insert")
+            axes[1][j].set_xlabel("epoch")
+            axes[0][j].legend(fontsize=7)
+        fig.suptitle(f"{block}: mean and 95 % confidence interval over seeds")
+        fig.tight_layout()
+        path = out_dir / f"learning_curves_{block}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written

@@ -1,0 +1,157 @@
+"""Files of a run directory: metadata, atomic checkpoints, CSV metrics.
+
+Layout of ``<run_dir>``::
+
+    config.yaml        resolved TrainConfig
+    versions.json      python and package versions
+    git.json           commit and dirty flag of the msvf_rl source tree
+    metrics.csv        one row per epoch
+    checkpoint.pt      full training state after the last finished epoch (atomic)
+    policy/epoch_N.pt  policy snapshots every eval_every epochs
+    eval/epoch_N[_det][_tag].json   evaluation results
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+import subprocess
+import tempfile
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import OmegaConf
+
+PACKAGES = ("torch", "torchrl", "tensordict", "mujoco", "dm-control", "hydra-core", "numpy", "msvf_rl")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, truncated or not a msvf_rl training state."""
+
+
+def atomic_write_bytes(path: Path, write) -> None:
+    """Write through a temporary file in the same directory and rename it into place, so a
+    kill at any moment leaves either the old file or the new one, never a torn one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    atomic_write_bytes(path, lambda f: torch.save(obj, f))
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, lambda f: f.write(text.encode()))
+
+
+def load_checkpoint(path: Path, required=("format",)) -> dict:
+    """Load a checkpoint written by ``atomic_torch_save`` with a clear error when it is
+    missing or corrupt."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises several types for truncated/garbage files
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} is corrupt or not a torch file ({type(exc).__name__}: {exc})"
+        ) from None
+    if not isinstance(state, dict) or any(k not in state for k in required):
+        raise CheckpointError(f"checkpoint {str(path)!r} is not a msvf_rl checkpoint (missing {required})")
+    return state
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def git_state() -> dict[str, Any]:
+    src = Path(__file__).resolve().parents[2]
+    def run(*args):
+        return subprocess.run(["git", *args], cwd=src, capture_output=True, text=True, timeout=10)
+    try:
+        head = run("rev-parse", "HEAD")
+        if head.returncode != 0:
+            return {"commit": None, "dirty": None, "note": "not a git checkout"}
+        dirty = run("status", "--porcelain", "--untracked-files=no").stdout.strip() != ""
+        return {"commit": head.stdout.strip(), "dirty": dirty}
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return {"commit": None, "dirty": None, "note": str(exc)}
+
+
+def write_run_metadata(run_dir: Path, cfg) -> None:
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    atomic_write_text(run_dir / "versions.json", json.dumps(package_versions(), indent=2))
+    atomic_write_text(run_dir / "git.json", json.dumps(git_state(), indent=2))
+
+
+def load_run_config(run_dir: Path):
+    path = Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        raise CheckpointError(f"{str(run_dir)!r} is not a run directory (no config.yaml)")
+    return OmegaConf.load(path)
+
+
+class CSVLog:
+    """Per-epoch metrics. On resume, rows of epochs that the checkpoint does not contain
+    (written after it, then lost with the kill) are dropped so the file matches the state."""
+
+    def __init__(self, path: Path, resume_epoch: int | None = None):
+        self.path = Path(path)
+        self.fields: list[str] | None = None
+        if resume_epoch is not None and self.path.is_file():
+            with open(self.path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["epoch"]) <= resume_epoch]
+            if rows:
+                self.fields = list(rows[0].keys())
+            text = ""
+            if rows:
+                import io
+
+                buf = io.StringIO()
+                w = csv.DictWriter(buf, fieldnames=self.fields)
+                w.writeheader()
+                w.writerows(rows)
+                text = buf.getvalue()
+            atomic_write_text(self.path, text)
+
+    def write(self, row: dict[str, Any]) -> None:
+        new = self.fields is None
+        if new:
+            self.fields = list(row.keys())
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
+            if new and f.tell() == 0:
+                w.writeheader()
+            w.writerow(row)
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, float]]:
+    path = Path(run_dir) / "metrics.csv"
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in r.items() if v not in ("", None)} for r in csv.DictReader(f)]
