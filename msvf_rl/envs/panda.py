@@ -51,7 +51,8 @@ ROBOT_CONAFFINITY = 1
 
 _DESCRIPTION = "cmeel.prefix/share/example-robot-data/robots/panda_description"
 _LINKS = ("link0", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "hand")
-_VISUAL_CACHE_VERSION = "panda_visual_v1"
+_VISUAL_CACHE_VERSION = "panda_visual_v2"
+_VISUAL_CELL = 0.004
 
 
 def description_dir() -> Path:
@@ -65,6 +66,22 @@ def description_dir() -> Path:
 
 def cache_dir() -> Path:
     return Path(os.environ.get("MSVF_RL_CACHE", Path.home() / ".cache" / "msvf_rl"))
+
+
+def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cell: float):
+    """Vertex-clustering decimation: merge all vertices in a ``cell``-sized grid cube into their
+    mean and drop the faces that collapse. The DAE visuals have 134k faces, which made each
+    scene compile take 0.45 s (one compile per batched env); at 4 mm cells the arm keeps its
+    shape with about a third of the faces."""
+    _, inv = np.unique(np.floor(vertices / cell).astype(np.int64), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    count = np.bincount(inv)
+    merged = np.stack(
+        [np.bincount(inv, weights=vertices[:, k]) for k in range(3)], axis=1
+    ) / count[:, None]
+    f = inv[faces]
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    return merged, f[keep]
 
 
 def _convert_visuals(src: Path, dst: Path) -> None:
@@ -87,6 +104,9 @@ def _convert_visuals(src: Path, dst: Path) -> None:
             merged = trimesh.util.concatenate(
                 [trimesh.Trimesh(m.vertices, m.faces, process=False) for m in meshes]
             )
+            vertices, faces = _cluster_vertices(merged.vertices, merged.faces, _VISUAL_CELL)
+            if len(vertices) >= 20:  # tiny parts (screws, labels) would vanish: keep them
+                merged = trimesh.Trimesh(vertices, faces, process=False)
             fname = f"{link}_{k}.obj"
             merged.export(dst / fname)
             parts.append({"file": fname, "rgba": [c / 255.0 for c in rgba]})
