@@ -16,7 +16,7 @@ import hydra
 import torch
 from omegaconf import OmegaConf
 
-from msvf_rl.training.cli import CONF_DIR, check_overrides, fail
+from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail
 from msvf_rl.training.config import ConfigError, EvaluateConfig, TrainConfig, register_configs, validate_config
 from msvf_rl.training.run_files import CheckpointError, atomic_write_text, load_checkpoint, load_run_config
 
@@ -111,4 +111,5 @@ def main(ecfg) -> None:
 
 if __name__ == "__main__":
     check_overrides(PROG, sys.argv[1:], EvaluateConfig)
+    check_composition(PROG, sys.argv[1:], "evaluate")
     main()

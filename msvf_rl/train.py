@@ -15,7 +15,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
-from msvf_rl.training.cli import CONF_DIR, check_overrides, fail
+from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail
 from msvf_rl.training.config import ConfigError, TrainConfig, register_configs, validate_config
 from msvf_rl.training.run_files import CheckpointError, load_run_config
 
@@ -59,4 +59,5 @@ def main(cfg) -> float | None:
 
 if __name__ == "__main__":
     check_overrides(PROG, sys.argv[1:], TrainConfig, groups=("env", "policy", "ppo", "experiment"))
+    check_composition(PROG, sys.argv[1:], "config")
     main()

@@ -8,7 +8,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from msvf_rl.geometry import (MANIFOLDS, POSE_DIM, TANGENT_DIM, goal_frame_log,
-                              goal_tangent_to_world, hat, matrix_to_quat, quat_to_matrix, so2_exp,
+                              goal_tangent_to_world, hat, matrix_to_quat, quat_multiply,
+                              quat_to_matrix, quat_to_rotvec, so2_exp,
                               so2_log, so3_exp, so3_left_jacobian, so3_left_jacobian_inv,
                               so3_log, world_to_goal_tangent, wrap_angle)
 
@@ -69,8 +70,17 @@ def test_against_scipy(name, dtype):
     assert (q[..., 0] >= 0).all()
     assert quat_err(q, q_ref) <= tol
     q_in = torch.as_tensor(q_ref[:, [3, 0, 1, 2]], dtype=dtype)
+    assert rotvec_err(quat_to_rotvec(q_in), rv) <= tol
+    assert rotvec_err(quat_to_rotvec(-2 * q_in), rv) <= tol
     assert (quat_to_matrix(q_in).double() - R_ref).abs().max() <= tol
     assert (quat_to_matrix(-3 * q_in).double() - R_ref).abs().max() <= tol  # sign and scale
+
+
+def test_quat_multiply():
+    a, b = Rotation.random(100, random_state=5), Rotation.random(100, random_state=6)
+    wxyz = lambda r: torch.as_tensor(r.as_quat()[:, [3, 0, 1, 2]])  # noqa: E731
+    assert quat_err(quat_multiply(wxyz(a), wxyz(b)), (a * b).as_quat()) < 1e-12
+    assert quat_multiply(wxyz(a)[:1], wxyz(b).reshape(4, 25, 4)).shape == (4, 25, 4)
 
 
 def test_so3_log_axis_near_pi():
@@ -106,16 +116,19 @@ def test_gradcheck(angles):
     assert torch.autograd.gradcheck(so3_exp, (w,))
     R = so3_exp(w.detach()).requires_grad_()
     assert torch.autograd.gradcheck(so3_log, (R,))
+    q = matrix_to_quat(R.detach()).requires_grad_()
+    assert torch.autograd.gradcheck(quat_to_rotvec, (q,))
     assert torch.autograd.gradcheck(so3_left_jacobian, (w,))
     assert torch.autograd.gradcheck(so3_left_jacobian_inv, (w,))
 
 
 def test_gradients_near_pi_finite():
-    R = so3_exp(grad_points([math.pi - d for d in OFFSETS[::-1][1:]] + [math.pi - 1e-3])
-                ).requires_grad_()
-    r = so3_log(R)
-    (g,) = torch.autograd.grad((r * torch.randn_like(r)).sum(), R)
-    assert torch.isfinite(g).all()
+    R = so3_exp(grad_points([math.pi - d for d in (1e-6, 1e-5, 1e-4, 1e-3)])).requires_grad_()
+    q = matrix_to_quat(R.detach()).requires_grad_()
+    for x, log in ((R, so3_log), (q, quat_to_rotvec)):
+        r = log(x)
+        (g,) = torch.autograd.grad((r * torch.randn_like(r)).sum(), x)
+        assert torch.isfinite(g).all()
 
 
 def test_so3_exp_gradient_at_zero():
@@ -149,8 +162,9 @@ def test_wrap_and_so2():
     assert torch.allclose(out, torch.tensor(list(cases.values()), dtype=F64), atol=1e-12)
     assert out[0] == pi and out[1] == pi
     assert ((out > -pi) & (out <= pi)).all()
-    out32 = wrap_angle(torch.linspace(-20, 20, 10001))
-    assert ((out32 > -pi) & (out32 <= pi)).all()
+    pi32 = torch.tensor(pi)  # float32(pi) > pi
+    out32 = wrap_angle(torch.cat([torch.linspace(-20, 20, 10001), pi32[None], -pi32[None]]))
+    assert ((out32 > -pi32) & (out32 <= pi32)).all() and (out32[-2:] == pi32).all()
 
     theta = torch.linspace(-pi, pi, 101, dtype=F64)[1:]
     R2 = so2_exp(theta)

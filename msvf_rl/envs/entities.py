@@ -45,12 +45,10 @@ class InsertionArena(composer.Arena):
     it is only there so the scene renders like the thesis figure).
     """
 
-    def _build(self, name="insertion_arena", floor_height=-0.2,
-               timestep=PHYSICS_TIMESTEP):
+    def _build(self, name="insertion_arena", floor_height=-0.2):
         super()._build(name=name)
         opt = self._mjcf_root.option
         opt.gravity = [0.0, 0.0, 0.0]
-        opt.timestep = timestep
         opt.cone = "elliptic"
         opt.impratio = 10
         opt.noslip_iterations = 0

@@ -35,7 +35,7 @@ import mujoco
 import numpy as np
 from dm_control import composer, mjcf
 
-from msvf_rl.control.osc import opspace_matrices
+from msvf_rl.control.osc import nullspace_torques, opspace_matrices, task_space_force
 
 # Thesis appendix A: rest pose = initial pose of the Franka tasks.
 Q_REST = np.array([-0.1692, 0.4817, 0.1881, -1.8218, -0.1215, 2.3025, 0.8042])
@@ -289,8 +289,6 @@ class OperationalSpaceController:
         self.M = np.eye(len(self.dof_ids))
         self.Lambda = np.eye(6)
         self.N = np.eye(len(self.dof_ids))
-        self._JtLambda = np.zeros((len(self.dof_ids), 6))
-        self._NtM = np.zeros((len(self.dof_ids),) * 2)
 
     def jacobian(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self.site_id)
@@ -306,20 +304,21 @@ class OperationalSpaceController:
         mujoco.mj_fullM(model, data, self._M_full)  # MuJoCo 4: takes d (MjData.qM is gone)
         self.M = self._M_full[np.ix_(self.dof_ids, self.dof_ids)]
         self.Lambda, _, self.N = opspace_matrices(self.M, self.J, self.damping)
-        self._JtLambda = self.J.T @ self.Lambda
-        self._NtM = self.N.T @ self.M
+
+    def twist(self, data: mujoco.MjData) -> np.ndarray:
+        """World-frame (v, omega) of the controlled site, with the control step's Jacobian."""
+        return self.J @ data.qvel[self.dof_ids]
+
+    def joint_torques(self, data: mujoco.MjData, wrench: np.ndarray) -> np.ndarray:
+        """``J^T F`` for the world-frame task wrench ``F`` plus the null-space posture term."""
+        tau_null = nullspace_torques(
+            self.M, self.N, data.qpos[self.qpos_ids], data.qvel[self.dof_ids], self.q_rest,
+            self.kp_null, self.kd_null,
+        )
+        return self.J.T @ wrench + tau_null
 
     def torques(
         self, data: mujoco.MjData, a: np.ndarray, kp: np.ndarray, kd: np.ndarray
     ) -> np.ndarray:
         """Joint torques for the task command ``a`` (6,) with per-dimension gains (6,)."""
-        q = data.qpos[self.qpos_ids]
-        qdot = data.qvel[self.dof_ids]
-        xdot = self.J @ qdot
-        tau_task = self._JtLambda @ (kp * a - kd * xdot)
-        tau_null = self._NtM @ (self.kp_null * (self.q_rest - q) - self.kd_null * qdot)
-        return tau_task + tau_null
-
-    def site_twist(self, data: mujoco.MjData) -> np.ndarray:
-        """World-frame (v, omega) of the controlled site, with the control step's Jacobian."""
-        return self.J @ data.qvel[self.dof_ids]
+        return self.joint_torques(data, task_space_force(self.Lambda, kp, kd, a, self.twist(data)))

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import torch
 
-from .rotations import (check_finite, check_shape, quat_to_matrix, so3_left_jacobian,
-                        so3_left_jacobian_inv, so3_log, wrap_angle)
+from .rotations import (check_finite, check_quat, check_shape, quat_multiply, quat_to_matrix,
+                        quat_to_rotvec, so3_left_jacobian, so3_left_jacobian_inv, wrap_angle)
 
 MANIFOLDS = ("R2", "R2xSO2", "R3", "R3xSO3")
 TANGENT_DIM = {"R2": 2, "R2xSO2": 3, "R3": 3, "R3xSO3": 6}
@@ -38,18 +38,25 @@ def goal_frame_log(pose: torch.Tensor, manifold: str, goal_pose: torch.Tensor | 
     """Pose -> goal-frame tangent vector x_hat (the stable field is x_hat_dot = -x_hat).
 
     Position: p - p_goal; SO(2): wrap(theta - theta_goal); SO(3): so3_log(R_goal^T R).
+    On "R2" and "R3" without a goal, the pose itself is returned (no copy).
     """
     _check(manifold, validate, pose=pose, goal_pose=goal_pose)
-    x = pose if goal_pose is None else pose - goal_pose  # exact for every position part
+    x = pose if goal_pose is None else pose - goal_pose  # only its position part is kept
     if manifold in ("R2", "R3"):
         return x
     if manifold == "R2xSO2":
         return torch.cat([x[..., :2], wrap_angle(x[..., 2:], validate=False)], dim=-1)
-    R = quat_to_matrix(pose[..., 3:], validate=validate)
-    R_goal = _goal_rotation(goal_pose, validate)
-    if R_goal is not None:
-        R = R_goal.transpose(-1, -2) @ R
-    return torch.cat(torch.broadcast_tensors(x[..., :3], so3_log(R, validate=False)), dim=-1)
+    # In quaternions: conj(q_goal) * q is R_goal^T R, and skipping matrices is ~3x cheaper.
+    q = pose[..., 3:]
+    if validate:
+        check_quat(q, "pose quaternion")
+    if goal_pose is not None:
+        q_goal = goal_pose[..., 3:]
+        if validate:
+            check_quat(q_goal, "goal_pose quaternion")
+        q = quat_multiply(q_goal * q_goal.new_tensor([1, -1, -1, -1]), q)
+    r = quat_to_rotvec(q, validate=False)
+    return torch.cat(torch.broadcast_tensors(x[..., :3], r), dim=-1)
 
 
 def goal_tangent_to_world(x_hat: torch.Tensor, x_hat_dot: torch.Tensor, manifold: str,

@@ -2,10 +2,11 @@
 
 Quaternions are MuJoCo order (w, x, y, z); roma, used for the quaternion and Rodrigues maps
 (checked against scipy in tests/test_geometry.py), is scalar-last, hence the reordering.
-`so3_log` goes through the quaternion (Markley's method): unlike trace-based formulas, it
-keeps the axis accurate and the gradient finite as the angle approaches pi.
+`so3_log` goes through the quaternion (Markley's method) and `quat_to_rotvec`: unlike
+trace-based formulas this keeps the axis accurate and the gradient finite as the angle
+approaches pi, and near 0 roma's inv_sinc switches to its Taylor series.
 
-Every public function takes `validate=True`. Validation costs one reduction and one
+The public maps take `validate=True`. Validation costs one reduction and one
 host sync per call; hot paths that feed already-checked data can pass `validate=False`.
 """
 
@@ -43,7 +44,7 @@ def check_finite(x: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name} contains NaN or inf (first at index {_first_bad(ok)})")
 
 
-def _check_quat(q: torch.Tensor, name: str = "quaternion") -> torch.Tensor:
+def check_quat(q: torch.Tensor, name: str = "quaternion") -> torch.Tensor:
     """Returns the norms; NaN and inf propagate into them, so one reduction covers all cases."""
     check_shape(q, (4,), name)
     n = torch.linalg.vector_norm(q, dim=-1)
@@ -76,7 +77,7 @@ def _check_rotation_matrix(R: torch.Tensor, n: int, name: str) -> None:
 
 def quat_to_matrix(q: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
     """(..., 4) quaternion (w, x, y, z), normalised here -> (..., 3, 3) rotation matrix."""
-    n = _check_quat(q) if validate else torch.linalg.vector_norm(q, dim=-1)
+    n = check_quat(q) if validate else torch.linalg.vector_norm(q, dim=-1)
     return roma.unitquat_to_rotmat(roma.quat_wxyz_to_xyzw(q / n[..., None]))
 
 
@@ -88,8 +89,25 @@ def matrix_to_quat(R: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
     return torch.where(q[..., :1] < 0, -q, q)
 
 
+def quat_multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of (..., 4) quaternions (w, x, y, z), broadcasting:
+    quat_to_matrix(p * q) = quat_to_matrix(p) @ quat_to_matrix(q)."""
+    xyzw = roma.quat_wxyz_to_xyzw
+    return roma.quat_xyzw_to_wxyz(roma.quat_product(xyzw(p), xyzw(q)))
+
+
+def quat_to_rotvec(q: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
+    """(..., 4) quaternion (w, x, y, z), normalised here -> (..., 3) rotation vector, angle in
+    [0, pi]; q and -q give the same result. Equals so3_log(quat_to_matrix(q)), ~3x cheaper."""
+    n = check_quat(q) if validate else torch.linalg.vector_norm(q, dim=-1)
+    return roma.unitquat_to_rotvec(roma.quat_wxyz_to_xyzw(q / n[..., None]))
+
+
 def so3_exp(w: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
-    """(..., 3) rotation vector -> (..., 3, 3) rotation matrix (Rodrigues; Taylor near 0)."""
+    """(..., 3) rotation vector -> (..., 3, 3) rotation matrix.
+
+    Rodrigues; roma switches to I + hat(w) below |w| = 1e-6 (error <= |w|^2 / 2).
+    """
     if validate:
         check_shape(w, (3,), "rotation vector")
         check_finite(w, "rotation vector")

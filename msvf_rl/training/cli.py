@@ -53,3 +53,26 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
         hint = difflib.get_close_matches(key, list(keys) + list(groups), n=1)
         maybe = f" (did you mean {hint[0]!r}?)" if hint else ""
         fail(prog, f"unknown option {key!r}{maybe}; valid options: {', '.join(valid)} (and their sub-keys, e.g. ppo.lr_actor)")
+
+
+def check_composition(prog: str, argv: list[str], config_name: str) -> None:
+    """Compose the config once before Hydra's own run, so a bad value (``vic=maybe``) or a
+    missing group option (``env=box9``) ends with one error line instead of Hydra's report.
+    Sweeps (-m) are checked per job by the job itself."""
+    if any(a.startswith("-") for a in argv):
+        return
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    overrides = [a for a in argv if not a.lstrip("+~").startswith("hydra")]
+    try:
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3", job_name=prog):
+            compose(config_name=config_name, overrides=overrides)
+    except (HydraException, OmegaConfBaseException, ValueError) as exc:
+        text = str(exc).split("Config search path")[0]
+        if exc.__cause__ is not None:
+            text += "\n" + str(exc.__cause__)
+        skip = ("full_key", "object_type", "reference_type", "Set the environment variable")
+        lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(skip)]
+        fail(prog, " ".join(lines).replace(": ", ": ", 1))

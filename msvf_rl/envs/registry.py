@@ -1,0 +1,92 @@
+"""Task name -> composer task factory, and ``make_env`` (docs/ARCHITECTURE.md, envs).
+
+A factory is ``factory(**options) -> InsertionTask`` taking at least the keyword options
+``clearance``, ``start_region``, ``max_steps``, ``vic``, ``learn_rotation`` (plus any task
+kwargs). Entries may be given as ``"module:function"`` strings so that a task module is only
+imported when its task is built (the Franka tasks are registered this way).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Callable
+
+from dm_control import composer
+
+_FACTORIES: dict[str, Callable | str] = {
+    "box2d": "msvf_rl.envs.box_tasks:make_box2d",
+    "box3d": "msvf_rl.envs.box_tasks:make_box3d",
+    "franka_box": "msvf_rl.envs.franka_tasks:make_franka_box",
+    "franka_ubongo": "msvf_rl.envs.franka_tasks:make_franka_ubongo",
+}
+
+
+def register_task(name: str, factory: Callable | str, *, overwrite: bool = False) -> None:
+    """Add a task factory (a callable, or a lazy ``"module:function"`` string)."""
+    if name in _FACTORIES and not overwrite:
+        raise ValueError(f"task {name!r} is already registered")
+    _FACTORIES[name] = factory
+
+
+def available_tasks() -> list[str]:
+    return sorted(_FACTORIES)
+
+
+def _resolve(task: str) -> Callable:
+    if task not in _FACTORIES:
+        raise ValueError(f"unknown task {task!r}; available: {available_tasks()}")
+    f = _FACTORIES[task]
+    if isinstance(f, str):
+        module, _, name = f.partition(":")
+        try:
+            f = getattr(importlib.import_module(module), name)
+        except (ImportError, AttributeError) as e:
+            raise ValueError(f"task {task!r}: cannot load its factory {_FACTORIES[task]!r}: "
+                             f"{e}") from e
+        _FACTORIES[task] = f
+    return f
+
+
+def make_task(task: str, **options):
+    """Build the composer task (``InsertionTask``) registered under ``task``."""
+    return _resolve(task)(**options)
+
+
+def make_composer_env(task: str, seed=None, **options) -> composer.Environment:
+    """A ``composer.Environment`` of one task instance.
+
+    ``time_limit`` is the step limit in seconds (composer has no step count); half a step
+    less than ``max_steps * control_timestep`` so float accumulation of ``physics.time()``
+    cannot add a step. The MJCF is compiled once (the model never changes between
+    episodes), and physics errors end the episode instead of raising.
+    """
+    t = make_task(task, **options)
+    return composer.Environment(
+        t, time_limit=(t.max_steps - 0.5) * t.control_timestep, random_state=seed,
+        recompile_mjcf_every_episode=False, strip_singleton_obs_buffer_dim=True,
+        raise_exception_on_physics_error=False)
+
+
+def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
+             learn_rotation=True, clearance=0.005, start_region=None, max_steps=None,
+             transforms=True, **task_kwargs):
+    """``TransformedEnv(InsertionEnv, Compose(GoalFrameLogMap, ForceNormalisation))``.
+
+    Module-level and built from plain arguments, so ``functools.partial(make_env, ...)`` is
+    a picklable ``ParallelEnv`` factory. ``transforms=False`` returns the bare InsertionEnv.
+    """
+    from torchrl.envs import Compose, TransformedEnv
+
+    from msvf_rl.envs.torchrl_env import InsertionEnv
+    from msvf_rl.envs.transforms import ForceNormalisation, GoalFrameLogMap
+
+    env = InsertionEnv(task, num_envs=num_envs, seed=seed, device=device, vic=vic,
+                       learn_rotation=learn_rotation, clearance=clearance,
+                       start_region=start_region, max_steps=max_steps, **task_kwargs)
+    if not transforms:
+        return env
+    return TransformedEnv(env, Compose(
+        GoalFrameLogMap(env.manifold, in_key="pose", out_key="x_hat"),
+        ForceNormalisation(in_key="force", out_key="force_normalised",
+                           max_force=env.max_force),
+    ))

@@ -1,0 +1,325 @@
+"""Shared composer-task logic of every insertion task (box and Franka).
+
+A task subclass supplies the object/robot specifics (``_bind``, ``object_pose``,
+``_task_inertia``, ``_task_velocity``, ``_apply_task_force``, ``_sample_start``, the
+``object_geoms``); this base owns:
+
+- the action layout ``[command (C), gains (G)]`` (docs/ARCHITECTURE.md), norm clipping of the
+  linear and angular command parts, variable impedance, and the linear rotation controller
+  used when ``learn_rotation=False``;
+- OSC ``F = Lambda (kp a - kd xdot)`` recomputed in ``before_substep`` from the current
+  velocity, with mass-normalised gains ``kp`` and ``kd = 2 sqrt(kp)`` (``msvf_rl.control``);
+- the net contact wrench on the object, accumulated in ``after_substep`` through
+  ``mj_contactForce`` and averaged over the control step;
+- success, the dense reward, termination (discount 0 on success) and start-state
+  re-drawing when the start overlaps the scene;
+- ``control_step``: the fast path that steps a composer environment through the task's hooks
+  only (see its docstring), with instability detection.
+
+Reward (dense, in [-1, 0]):  r = -( |p| / p_max + |rot| / pi ) / 2, with p the object
+position (goal at the origin), p_max the largest distance inside the workspace
+(sqrt(dim) * WORKSPACE) and |rot| the rotation angle to the goal orientation in [0, pi]
+(2D: |wrap(theta)|; 3D: the norm of the rotation vector).
+"""
+
+from __future__ import annotations
+
+import abc
+
+import mujoco
+import numpy as np
+from dm_control import composer
+from dm_control.composer.observation import observable
+from dm_control.rl import control as rl_control
+from dm_env import specs
+
+from msvf_rl.control import clip_by_norm, stiffness_from_action, task_space_force
+
+SUCCESS_POSITION = 0.025
+SUCCESS_ROTATION = np.deg2rad(5.0)
+
+_INSTABILITY_WARNINGS = np.array([
+    int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+    int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADCTRL)])
+
+_POS_DIM = {"R2xSO2": 2, "R3xSO3": 3}
+_ROT_DIM = {"R2xSO2": 1, "R3xSO3": 3}
+
+
+def wrap_angle(theta):
+    """Angle in [-pi, pi)."""
+    return (np.asarray(theta) + np.pi) % (2 * np.pi) - np.pi
+
+
+def rotation_error(pose: np.ndarray, manifold: str) -> np.ndarray:
+    """Rotation part of the goal-frame tangent (identity goal): 2D [wrap(theta)], 3D the
+    rotation vector of the object quaternion (short way, angle in [0, pi])."""
+    if manifold == "R2xSO2":
+        return np.array([wrap_angle(pose[2])])
+    rv = np.empty(3)
+    mujoco.mju_quat2Vel(rv, np.ascontiguousarray(pose[3:7], dtype=np.float64), 1.0)
+    return rv
+
+
+def euler_xyz_to_quat(angles) -> np.ndarray:
+    """Intrinsic x-y-z Euler angles -> unit quaternion (w, x, y, z), via MuJoCo."""
+    q = np.empty(4)
+    mujoco.mju_euler2Quat(q, np.asarray(angles, dtype=np.float64), "XYZ")
+    return q
+
+
+class InsertionTask(composer.Task, abc.ABC):
+    """Base class of the insertion tasks; see the module docstring.
+
+    Subclasses build their scene (``root_entity``) before calling this ``__init__``: it sets
+    the physics and control timesteps on the root entity's MJCF.
+
+    Args:
+      manifold: full pose manifold of the object, "R2xSO2" or "R3xSO3".
+      kp_force: nominal stiffness per task dimension in force units (the box tasks) --
+        converted to mass-normalised gains with the diagonal of the task inertia; or pass
+        ``kp_normalised`` directly (the Franka tasks: Kp 150 on accelerations).
+      limits: (linear, angular) maxima of the command norms.
+      start_region: {name: (low, high)} uniform start ranges, names defined by the subclass.
+      max_force: per-component maximum of the wrench used by ``ForceNormalisation``.
+    """
+
+    def __init__(self, *, manifold, limits, max_steps, start_region, max_force,
+                 kp_force=None, kp_normalised=None, vic=False, learn_rotation=True,
+                 control_timestep, physics_timestep, max_start_attempts=1000):
+        if manifold not in _POS_DIM:
+            raise ValueError(f"manifold must be one of {sorted(_POS_DIM)}, got {manifold!r}")
+        if (kp_force is None) == (kp_normalised is None):
+            raise ValueError("give exactly one of kp_force and kp_normalised")
+        self.manifold_full = manifold
+        self.n_lin = _POS_DIM[manifold]
+        self.n_rot = _ROT_DIM[manifold]
+        self.task_dim = self.n_lin + self.n_rot
+        self.vic = bool(vic)
+        self.learn_rotation = bool(learn_rotation)
+        self.command_dim = self.task_dim if self.learn_rotation else self.n_lin
+        self.gain_dim = self.task_dim if self.vic else 0
+        self.action_dim = self.command_dim + self.gain_dim
+        self.lin_limit, self.ang_limit = (float(v) for v in limits)
+        self.max_steps = int(max_steps)
+        self.start_region = {k: (float(lo), float(hi)) for k, (lo, hi) in start_region.items()}
+        self.max_force = np.asarray(max_force, dtype=np.float64)
+        self._kp_force = None if kp_force is None else np.asarray(kp_force, dtype=np.float64)
+        self._kp_nominal = (None if kp_normalised is None
+                            else np.asarray(kp_normalised, dtype=np.float64))
+        self.max_start_attempts = int(max_start_attempts)
+        self.p_max = np.sqrt(self.n_lin) * 1.0  # workspace [-1, 1]^n
+        self.set_timesteps(control_timestep=control_timestep,
+                           physics_timestep=physics_timestep)
+        self._n_sub = self.physics_steps_per_control_step
+
+        D = self.task_dim
+        self._cmd = np.zeros(D)
+        self._kp = np.zeros(D)
+        self._kd = np.zeros(D)
+        self._Lambda = np.eye(D)
+        self._wrench_sum = np.zeros(D)
+        self._cforce = np.zeros(6)
+        self.force = np.zeros_like(self._wrench_sum)
+        self.pose = None
+        self.success = False
+        self.reward = -1.0
+        self.steps = 0
+        self.max_penetration = 0.0  # deepest contact of the object in the last control step
+        self._object_geom_ids = None
+        self._object_body_id = 0  # set by the subclass in _bind: torque reference body
+
+    # ------------------------------------------------------------------ subclass interface
+    @abc.abstractmethod
+    def _bind(self, physics):
+        """Cache ids and array views for ``physics`` (called from ``after_compile``)."""
+
+    @abc.abstractmethod
+    def object_pose(self, physics) -> np.ndarray:
+        """Object pose in the layout of the env's ``pose`` key (a new array)."""
+
+    @abc.abstractmethod
+    def _task_inertia(self, physics) -> np.ndarray:
+        """Task-space inertia Lambda (D, D); called once per control step."""
+
+    @abc.abstractmethod
+    def _task_velocity(self, physics) -> np.ndarray:
+        """World-frame task velocity (v, omega) of the object, (D,)."""
+
+    @abc.abstractmethod
+    def _apply_task_force(self, physics, wrench: np.ndarray) -> None:
+        """Apply the world-frame task wrench (D,) as generalised forces (J^T F, + null space)."""
+
+    @abc.abstractmethod
+    def _sample_start(self, physics, random_state) -> None:
+        """Write one start state (from ``self.start_region``) into ``physics`` (qpos, qvel)."""
+
+    @property
+    @abc.abstractmethod
+    def object_geoms(self):
+        """MJCF geoms of the object whose contacts make up the ``force`` observation."""
+
+    # ------------------------------------------------------------------ composer hooks
+    def after_compile(self, physics, random_state):
+        self._object_geom_ids = np.array(physics.bind(self.object_geoms).element_id)
+        self._bind(physics)
+
+    @property
+    def task_observables(self):
+        return {
+            "pose": observable.Generic(lambda physics: self.object_pose(physics)),
+            "force": observable.Generic(lambda physics: self.force.copy()),
+        }
+
+    def action_spec(self, physics):
+        return specs.Array((self.action_dim,), np.float64, name="action")
+
+    def initialize_episode(self, physics, random_state):
+        for _ in range(self.max_start_attempts):
+            self._sample_start(physics, random_state)
+            physics.forward()
+            if not self._start_overlaps(physics):
+                break
+        else:
+            raise composer.EpisodeInitializationError(
+                f"no start without overlap in {self.max_start_attempts} draws from "
+                f"start_region={self.start_region}")
+        self.steps = 0
+        self.force[:] = 0.0
+        self.max_penetration = 0.0
+        self._update_outcome(physics)
+
+    def _start_overlaps(self, physics) -> bool:
+        d = physics.data.ptr
+        n = d.ncon
+        if n == 0:
+            return False
+        geom = d.contact.geom[:n]
+        mine = np.isin(geom, self._object_geom_ids).any(axis=1)
+        return bool((d.contact.dist[:n][mine] < 0).any())
+
+    def before_step(self, physics, action, random_state):
+        a = np.asarray(action, dtype=np.float64)
+        nl, C, D = self.n_lin, self.command_dim, self.task_dim
+        self._cmd[:nl] = clip_by_norm(a[:nl], self.lin_limit)
+        if self.learn_rotation:
+            rot_cmd = a[nl:D]
+        else:
+            rot_cmd = -rotation_error(self.pose, self.manifold_full)
+        self._cmd[nl:] = clip_by_norm(rot_cmd, self.ang_limit)
+        self._Lambda = self._task_inertia(physics)
+        if self._kp_nominal is None:
+            self._kp_nominal = self._kp_force / np.diag(self._Lambda)
+        if self.vic:
+            self._kp[:] = stiffness_from_action(a[C:C + D], self._kp_nominal)
+        else:
+            self._kp[:] = self._kp_nominal
+        # kd = 2 sqrt(kp) on mass-normalised gains is 2 sqrt(m Kp) in force units.
+        np.sqrt(self._kp, out=self._kd)
+        self._kd *= 2.0
+        self._wrench_sum[:] = 0.0
+        self.max_penetration = 0.0
+
+    def before_substep(self, physics, action, random_state):
+        wrench = task_space_force(self._Lambda, self._kp, self._kd, self._cmd,
+                                  self._task_velocity(physics))
+        self._apply_task_force(physics, wrench)
+
+    def after_substep(self, physics, random_state):
+        d = physics.data.ptr
+        n = d.ncon
+        if n:
+            self._accumulate_contacts(physics.model.ptr, d, n)
+
+    def _accumulate_contacts(self, m, d, n):
+        contacts = d.contact
+        geom = contacts.geom[:n]
+        on_obj = np.isin(geom, self._object_geom_ids)
+        rows = np.flatnonzero(on_obj.any(axis=1))
+        if rows.size == 0:
+            return
+        self.max_penetration = max(self.max_penetration, -float(contacts.dist[rows].min()))
+        frame = contacts.frame
+        pos = contacts.pos
+        origin = self._wrench_origin(d)
+        f_total = np.zeros(3)
+        t_total = np.zeros(3)
+        cf = self._cforce
+        for i in rows:
+            if contacts.efc_address[i] < 0:
+                continue
+            mujoco.mj_contactForce(m, d, int(i), cf)
+            # Contact frame rows are (normal, tangent1, tangent2); the normal points from
+            # geom1 to geom2, and cf is the force geom1 exerts on geom2.
+            f = frame[i].reshape(3, 3).T @ cf[:3]
+            if on_obj[i, 0]:
+                f = -f
+            f_total += f
+            t_total += np.cross(pos[i] - origin, f)
+        ws = self._wrench_sum
+        if self.n_lin == 3:
+            ws[:3] += f_total
+            ws[3:] += t_total
+        else:
+            ws[:2] += f_total[:2]
+            ws[2] += t_total[2]
+
+    def _wrench_origin(self, d) -> np.ndarray:
+        """Point about which contact torques are summed: the object frame origin."""
+        return d.xpos[self._object_body_id]
+
+    def after_step(self, physics, random_state):
+        np.divide(self._wrench_sum, self._n_sub, out=self.force)
+        self.steps += 1
+        self._update_outcome(physics)
+
+    def _update_outcome(self, physics):
+        self.pose = self.object_pose(physics)
+        p = self.pose[:self.n_lin]
+        rot = rotation_error(self.pose, self.manifold_full)
+        dist, angle = float(np.linalg.norm(p)), float(np.linalg.norm(rot))
+        self.success = dist < SUCCESS_POSITION and bool(np.all(np.abs(rot) < SUCCESS_ROTATION))
+        self.reward = -0.5 * (dist / self.p_max + angle / np.pi)
+
+    def get_reward(self, physics):
+        return self.reward
+
+    def should_terminate_episode(self, physics):
+        return self.success
+
+    def get_discount(self, physics):
+        return 0.0 if self.success else 1.0
+
+
+def control_step(env: composer.Environment, action: np.ndarray) -> bool:
+    """One control step of ``env`` through its task's hooks; returns True on instability.
+
+    The fast path used by ``InsertionEnv``: it calls the task's ``before_step``,
+    ``before_substep``/``mujoco.mj_step``/``after_substep`` x n and ``after_step`` exactly as
+    ``composer.Environment.step`` does, but skips what we do not use there: the observation
+    updater (observations are read from the task), the dm_env TimeStep, entity hooks (the
+    insertion entities have none) and dm_control's per-substep ``check_invalid_state``.
+    Instead, instability is checked once per control step: MuJoCo's bad-qpos/qvel/qacc/ctrl
+    warning counters (MuJoCo resets the data when it raises them) and a finiteness check of
+    the state; a ``PhysicsError`` or ``FloatingPointError`` from a hook counts too. The
+    caller ends the episode as truncated and resets the environment.
+    """
+    task = env.task
+    physics = env.physics
+    rs = env.random_state
+    m, d = physics.model.ptr, physics.data.ptr
+    warnings = d.warning.number
+    before = int(warnings[_INSTABILITY_WARNINGS].sum())
+    try:
+        task.before_step(physics, action, rs)
+        for _ in range(task._n_sub):
+            task.before_substep(physics, action, rs)
+            mujoco.mj_step(m, d)
+            task.after_substep(physics, rs)
+        task.after_step(physics, rs)
+    except (rl_control.PhysicsError, FloatingPointError):
+        return True
+    if int(warnings[_INSTABILITY_WARNINGS].sum()) > before:
+        return True
+    return not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
+                and np.isfinite(task.force).all())

@@ -1,0 +1,342 @@
+"""Nominal policies: the linear stable field and the manifold stable vector field (MSVF).
+
+Both take ``x_hat``, the goal-frame tangent vector of the pose (layout ``(position...,
+rotation...)``, see docs/ARCHITECTURE.md), and return the world-frame velocity command
+``goal_tangent_to_world(x_hat, field(x_hat))``. ``field`` is the velocity in goal-frame tangent
+coordinates, before the adjoint.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from msvf_rl.geometry import TANGENT_DIM, goal_tangent_to_world
+from msvf_rl.modules.residual import check_features
+
+__all__ = ["LinearNominal", "MSVFNominal", "ROTATION_SLICE"]
+
+# Where the rotation coordinates sit in x_hat (None: no rotation part).
+ROTATION_SLICE: dict[str, slice | None] = {
+    "R2": None,
+    "R2xSO2": slice(2, 3),
+    "R3": None,
+    "R3xSO3": slice(3, 6),
+}
+
+# Explicit Runge-Kutta schemes in which stage i is evaluated at y + h * c_i * k_{i-1}
+# (true for Euler and classic RK4): (c, b).
+_SOLVERS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "euler": ((0.0,), (1.0,)),
+    "rk4": ((0.0, 0.5, 0.5, 1.0), (1 / 6, 1 / 3, 1 / 3, 1 / 6)),
+}
+# Per-step Lipschitz budget h * Lip(f) must stay below this for each solver step to be
+# invertible: Euler step y + h f(y) needs h L < 1; the RK4 increment is (e^{hL} - 1)-Lipschitz,
+# so it needs h L < ln 2.
+_KAPPA_LIMIT = {"euler": 1.0, "rk4": math.log(2.0)}
+
+_SPEEDS = ("exp_tanh", "softplus")
+_CENTERS = ("construction", "penalty")
+
+
+def _check_manifold(manifold: str) -> int:
+    if manifold not in TANGENT_DIM:
+        raise ValueError(f"unknown manifold {manifold!r}; valid: {sorted(TANGENT_DIM)}")
+    return TANGENT_DIM[manifold]
+
+
+class LinearNominal(nn.Module):
+    """The hand-crafted stable field ``x_hat_dot = -x_hat`` (no parameters)."""
+
+    def __init__(self, manifold: str, goal_pose: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.manifold = manifold
+        self.dim = _check_manifold(manifold)
+        self.goal_pose = goal_pose
+
+    def field(self, x_hat: torch.Tensor) -> torch.Tensor:
+        check_features(x_hat, self.dim, f"LinearNominal({self.manifold}) x_hat")
+        return -x_hat
+
+    def forward(self, x_hat: torch.Tensor) -> torch.Tensor:
+        return goal_tangent_to_world(x_hat, self.field(x_hat), self.manifold, self.goal_pose)
+
+
+def _safe_sinc(theta: torch.Tensor) -> torch.Tensor:
+    """sin(theta)/theta with a Taylor branch, so first and second derivatives stay exact at 0
+    (torch.sinc's backward cancels catastrophically for tiny arguments)."""
+    small = theta < 1e-2
+    t = torch.where(small, torch.ones_like(theta), theta)
+    t2 = theta * theta
+    return torch.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, torch.sin(t) / t)
+
+
+class MSVFNominal(nn.Module):
+    r"""Manifold stable vector field ``x_dot = J_F(x)^{-1} g(F(x))`` (then the adjoint).
+
+    Diffeomorphism ``F``: flow from ``y(0) = x_hat`` to ``y(1)`` of the neural ODE
+
+        dy/dt = f(y, t) = d(y) * H~(y, t),      fixed step h = 1/steps (Euler or RK4)
+
+    - ``d(y) = cos^2(theta/2) = (1 + cos theta)/2`` with theta the rotation angle of the rotation
+      part of ``y`` (``d = 1`` on R^n): 1 at the goal, 0 at theta = pi, where ``F`` is therefore
+      the identity. ``|d| <= 1`` and ``|grad d| = |sin theta|/2 <= 1/2``.
+    - ``center="construction"`` (default): ``H~(y, t) = H(y, t) - H(0, t)``, so ``y = 0`` is a
+      fixed point of every step and ``F(0) = 0`` holds throughout training (up to float
+      rounding). ``center="penalty"`` (thesis): ``H~ = H``; ``F(0) = 0`` only through
+      :meth:`fix_center_loss`.
+    - ``lipschitz=True`` (default): ``H = c * tanh(MLP(y, t))`` where every MLP weight is used as
+      ``W / max(1, sigma_max(W))`` (exact spectral norm, ``torch.linalg.matrix_norm(W, 2)``) and
+      LeakyReLU is 1-Lipschitz, so ``H`` is c-Lipschitz and ``|H| <= c``. Then
+      ``|H~| <= 2c`` and ``Lip(f) <= sup|d| Lip(H~) + Lip(d) sup|H~| <= c (1 + 2 * 1/2) = 2c``
+      (``c`` on R^n). The scale is chosen from the step size as ``c = kappa / (h * 2)``
+      (``kappa / h`` on R^n), i.e. **h * Lip(f) <= kappa < 1**: every Euler step
+      ``y -> y + h f(y)`` is a bi-Lipschitz homeomorphism with singular values of its Jacobian
+      in ``[1 - kappa, 1 + kappa]`` (so ``det J_F > 0``), and the discrete ``F`` is a
+      diffeomorphism by construction, for any parameters. For RK4 the increment is
+      ``(e^{h L} - 1)``-Lipschitz, so ``kappa < ln 2`` is required (the default 0.5 fits both).
+      Because ``f`` vanishes on the boundary ``theta = pi`` and a step moves a point less than
+      its distance to the boundary, the ball ``theta <= pi`` is invariant.
+      ``lipschitz=False`` (thesis): plain MLP, no bound, invertibility not guaranteed.
+
+    Latent field ``g(y) = -s(y) * y / sqrt(|y|^2 + rho^2)``. ``rho`` smooths the thesis'
+    ``-y/|y|`` at ``y = 0``: with the default ``rho = 1`` the field is ``~ -s y`` near the goal
+    (close to the linear field at init) and has speed ``~ s`` far away; ``rho -> 0`` recovers the
+    unit-direction field (``rho = 0`` is allowed, then ``g(0) = 0``). Speed
+    ``speed="exp_tanh"`` (default): ``s = exp(tanh(S(y)))`` in ``[1/e, e]``, bounded away from 0
+    so regression cannot collapse it; ``speed="softplus"`` (thesis) is unbounded below.
+    Along a trajectory of the field, ``d|F(x)|/dt = -s |y| / sqrt(|y|^2 + rho^2) < 0``.
+
+    Jacobian ``J_F`` is propagated in forward mode alongside the solver steps
+    (``J <- J + h J_f(y) J`` for Euler) from the MLP's layer Jacobians, as batched matmuls; it is
+    differentiable with ordinary autograd. Pullback: ``J_F z = g`` by ``torch.linalg.solve``. Guard:
+    rows whose ``det J_F <= 0`` or whose condition-number bound
+    ``2 (|J|_F^2 / n)^{n/2} / |det J|`` (Guggenheimer-Edelman-Johnson, an upper bound on the
+    2-norm condition number, costs one LU) exceeds ``cond_max`` are solved by damped least
+    squares ``(J^T J + lam^2 I) z = J^T g`` with ``lam = damping * |J|_F / sqrt(n)``;
+    ``fallback_count`` counts those rows (0 in practice with ``lipschitz=True``).
+    """
+
+    def __init__(
+        self,
+        manifold: str = "R3xSO3",
+        hidden: Sequence[int] = (32, 32),
+        steps: int = 10,
+        solver: str = "euler",
+        *,
+        rho: float = 1.0,
+        speed: str = "exp_tanh",
+        center: str = "construction",
+        lipschitz: bool = True,
+        kappa: float = 0.5,
+        speed_hidden: Sequence[int] | None = None,
+        negative_slope: float = 0.01,
+        goal_pose: torch.Tensor | None = None,
+        fix_center_w: float = 1.5,
+        fix_center_v: float = 0.1,
+        fix_center_alpha: float = 1e-5,
+        cond_max: float = 1e6,
+        damping: float = 1e-3,
+    ) -> None:
+        super().__init__()
+        self.manifold = manifold
+        self.dim = n = _check_manifold(manifold)
+        if solver not in _SOLVERS:
+            raise ValueError(f"unknown solver {solver!r}; valid: {sorted(_SOLVERS)}")
+        if speed not in _SPEEDS:
+            raise ValueError(f"unknown speed {speed!r}; valid: {list(_SPEEDS)}")
+        if center not in _CENTERS:
+            raise ValueError(f"unknown center {center!r}; valid: {list(_CENTERS)}")
+        if len(hidden) < 1:
+            raise ValueError("hidden needs at least one layer width")
+        if int(steps) < 1:
+            raise ValueError(f"steps must be >= 1, got {steps}")
+        if lipschitz and not 0.0 < kappa < _KAPPA_LIMIT[solver]:
+            raise ValueError(
+                f"kappa must be in (0, {_KAPPA_LIMIT[solver]:.4f}) for solver {solver!r}, got {kappa}"
+            )
+        if rho < 0:
+            raise ValueError(f"rho must be >= 0, got {rho}")
+        self.steps, self.solver, self.rho = int(steps), solver, float(rho)
+        self.speed, self.center, self.lipschitz, self.kappa = speed, center, lipschitz, kappa
+        self.negative_slope = float(negative_slope)
+        self.goal_pose = goal_pose
+        self.fix_center_w, self.fix_center_v = fix_center_w, fix_center_v
+        self.fix_center_alpha = fix_center_alpha
+        self.log_cond_max, self.damping = math.log(cond_max), damping
+        self.rotation = ROTATION_SLICE[manifold]
+        lip_factor = 1.0 if self.rotation is None else 2.0
+        self.h_scale = kappa * self.steps / lip_factor if lipschitz else None
+        self.fallback_count = 0
+
+        widths = [n + 1, *hidden, n]  # H reads (y, t)
+        self.h_layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        s_layers: list[nn.Module] = []
+        width = n
+        for w in speed_hidden if speed_hidden is not None else hidden:
+            s_layers += [nn.Linear(width, w), nn.LeakyReLU(self.negative_slope)]
+            width = w
+        s_layers.append(nn.Linear(width, 1))
+        self.speed_net = nn.Sequential(*s_layers)
+
+    # --- diffeomorphism -------------------------------------------------------------------
+
+    def _weights(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        out = []
+        for layer in self.h_layers:
+            w = layer.weight
+            if self.lipschitz:
+                w = w / torch.linalg.matrix_norm(w, 2).clamp_min(1.0)
+            out.append((w, layer.bias))
+        return out
+
+    def _H(self, y, t, weights, jacobian: bool):
+        """H(y, t) and, if asked, dH/dy (B, n, n). ``t`` broadcasts against (B, 1)."""
+        n = self.dim
+        *body, (wl, bl) = weights
+        a = None
+        jac = None
+        for i, (w, b) in enumerate(body):
+            if i == 0:
+                z = y @ w[:, :n].T + t * w[:, n] + b
+                jac = w[:, :n] if jacobian else None  # (h, n), broadcast over the batch
+            else:
+                z = a @ w.T + b
+                jac = w @ jac if jacobian else None
+            a = torch.nn.functional.leaky_relu(z, self.negative_slope)
+            if jacobian:
+                ns = self.negative_slope
+                jac = ((z > 0).to(z.dtype) * (1.0 - ns) + ns).unsqueeze(-1) * jac
+        u = a @ wl.T + bl
+        if jacobian:
+            jac = wl @ jac
+        if self.h_scale is None:
+            return u, jac
+        th = torch.tanh(u)
+        if jacobian:
+            jac = (self.h_scale * (1.0 - th * th)).unsqueeze(-1) * jac
+        return self.h_scale * th, jac
+
+    def _boundary(self, y, jacobian: bool):
+        """d(y) (B, 1) and grad d (B, n) (zeros on the position part), or (None, None) on R^n."""
+        if self.rotation is None:
+            return None, None
+        r = y[:, self.rotation]
+        theta = (r * r).sum(-1, keepdim=True).clamp_min(1e-30).sqrt()
+        d = 0.5 * (1.0 + torch.cos(theta))
+        if not jacobian:
+            return d, None
+        # the rotation part is always last in the tangent layout
+        grad = torch.cat([torch.zeros_like(y[:, : self.rotation.start]), -0.5 * _safe_sinc(theta) * r], -1)
+        return d, grad
+
+    def _f(self, y, t, h0, weights, jacobian: bool):
+        """Vector field f = d(y) * H~(y, t) and its Jacobian J_f (B, n, n)."""
+        hv, jh = self._H(y, t, weights, jacobian)
+        if h0 is not None:
+            hv = hv - h0
+        d, grad_d = self._boundary(y, jacobian)
+        if d is None:
+            return hv, jh
+        f = d * hv
+        jf = d.unsqueeze(-1) * jh + hv.unsqueeze(-1) * grad_d.unsqueeze(-2) if jacobian else None
+        return f, jf
+
+    def flow(self, x: torch.Tensor, jacobian: bool = False):
+        """F(x) for x of shape (B, n), optionally with J_F (B, n, n). No input validation (usable
+        under torch.func transforms); prefer :meth:`diffeo`."""
+        c, b = _SOLVERS[self.solver]
+        h = 1.0 / self.steps
+        weights = self._weights()
+        times = (
+            torch.arange(self.steps, dtype=x.dtype, device=x.device).unsqueeze(-1)
+            + torch.tensor(c, dtype=x.dtype, device=x.device)
+        ).reshape(-1, 1) * h
+        h0 = None
+        if self.center == "construction":
+            # H(0, t) for every stage time at once; y = 0 is then a fixed point of each step.
+            h0 = self._H(torch.zeros(times.shape[0], self.dim, dtype=x.dtype, device=x.device),
+                         times, weights, jacobian=False)[0]
+        y = x
+        jac = None
+        if jacobian:
+            jac = torch.eye(self.dim, dtype=x.dtype, device=x.device).expand(x.shape[0], -1, -1)
+        stage = 0
+        for _ in range(self.steps):
+            dy, djac, k, kj = 0.0, 0.0, None, None
+            for ci, bi in zip(c, b):
+                ys = y if k is None else y + (h * ci) * k
+                js = jac if kj is None else jac + (h * ci) * kj
+                k, jf = self._f(ys, times[stage], None if h0 is None else h0[stage], weights, jacobian)
+                kj = jf @ js if jacobian else None
+                dy = dy + bi * k
+                if jacobian:
+                    djac = djac + bi * kj
+                stage += 1
+            y = y + h * dy
+            if jacobian:
+                jac = jac + h * djac
+        return (y, jac) if jacobian else y
+
+    def _batch(self, x_hat: torch.Tensor, what: str) -> torch.Tensor:
+        check_features(x_hat, self.dim, f"MSVFNominal({self.manifold}) {what}")
+        return x_hat.reshape(-1, self.dim)
+
+    def diffeo(self, x_hat: torch.Tensor, jacobian: bool = False):
+        """F(x_hat) of shape (..., n), and J_F (..., n, n) if ``jacobian``."""
+        lead = x_hat.shape[:-1]
+        out = self.flow(self._batch(x_hat, "x_hat"), jacobian)
+        if jacobian:
+            y, jac = out
+            return y.reshape(*lead, self.dim), jac.reshape(*lead, self.dim, self.dim)
+        return out.reshape(*lead, self.dim)
+
+    # --- latent field and pullback --------------------------------------------------------
+
+    def latent_field(self, y: torch.Tensor) -> torch.Tensor:
+        raw = self.speed_net(y)
+        s = torch.exp(torch.tanh(raw)) if self.speed == "exp_tanh" else nn.functional.softplus(raw)
+        norm = ((y * y).sum(-1, keepdim=True) + self.rho**2).sqrt().clamp_min(1e-12)
+        return -s * y / norm
+
+    def _pullback(self, jac: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        n = self.dim
+        with torch.no_grad():
+            sign, logabsdet = torch.linalg.slogdet(jac)
+            fro2 = (jac * jac).sum((-2, -1))
+            log_cond = math.log(2.0) + 0.5 * n * torch.log(fro2 / n) - logabsdet
+            bad = (sign <= 0) | ~(log_cond <= self.log_cond_max)
+        if not bool(bad.any()):
+            return torch.linalg.solve(jac, g)
+        eye = torch.eye(n, dtype=jac.dtype, device=jac.device)
+        # Bad rows get the identity here so the exact solve (and its backward) stays finite.
+        z = torch.linalg.solve(torch.where(bad[:, None, None], eye, jac), g)
+        jb, gb = jac[bad], g[bad]
+        lam2 = (self.damping**2) * (jb * jb).sum((-2, -1)) / n
+        jt = jb.transpose(-1, -2)
+        zb = torch.linalg.solve(jt @ jb + lam2[:, None, None] * eye, (jt @ gb.unsqueeze(-1)).squeeze(-1))
+        self.fallback_count += int(bad.sum())
+        return z.index_put((bad.nonzero().squeeze(-1),), zb)
+
+    def field(self, x_hat: torch.Tensor) -> torch.Tensor:
+        """Velocity in goal-frame tangent coordinates (before the adjoint), shape (..., n)."""
+        x = self._batch(x_hat, "x_hat")
+        y, jac = self.flow(x, jacobian=True)
+        return self._pullback(jac, self.latent_field(y)).reshape(x_hat.shape)
+
+    def forward(self, x_hat: torch.Tensor) -> torch.Tensor:
+        return goal_tangent_to_world(x_hat, self.field(x_hat), self.manifold, self.goal_pose)
+
+    def fix_center_loss(self) -> torch.Tensor:
+        """``w |F(x_H)|^2 + v log(|F(x_H)|^2 + alpha)`` at the goal ``x_H = 0`` (thesis 4.2.2).
+
+        With ``center="construction"`` F(0) = 0, so this is the constant ``v log(alpha)`` with
+        zero gradient; adding it to the loss is harmless.
+        """
+        p = self.h_layers[0].weight
+        y0 = self.flow(torch.zeros(1, self.dim, dtype=p.dtype, device=p.device))
+        n2 = (y0 * y0).sum()
+        return self.fix_center_w * n2 + self.fix_center_v * torch.log(n2 + self.fix_center_alpha)
