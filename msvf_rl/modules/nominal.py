@@ -193,57 +193,50 @@ class MSVFNominal(nn.Module):
             out.append((w, layer.bias))
         return out
 
-    def _H(self, y, t, weights, jacobian: bool):
-        """H(y, t) and, if asked, dH/dy (B, n, n). ``t`` broadcasts against (B, 1)."""
+    def _H(self, y, t, weights, tangent=None):
+        """H(y, t) and, given ``tangent`` T (B, m, n) whose rows are directions in y-space,
+        the directional derivatives ``(J_H T^T)^T`` (B, m, n). ``t`` broadcasts against (B, 1).
+
+        Tangents are kept row-wise so every layer is one folded matmul (B*m, k) @ (k, k')
+        instead of a batched matmul per sample.
+        """
         n = self.dim
         *body, (wl, bl) = weights
-        a = None
-        jac = None
+        a, da = y, tangent
         for i, (w, b) in enumerate(body):
+            wy = w[:, :n] if i == 0 else w
+            z = a @ wy.T + b
             if i == 0:
-                z = y @ w[:, :n].T + t * w[:, n] + b
-                jac = w[:, :n] if jacobian else None  # (h, n), broadcast over the batch
-            else:
-                z = a @ w.T + b
-                jac = w @ jac if jacobian else None
+                z = z + t * w[:, n]
+            if da is not None:
+                slope = (z > 0).to(z.dtype).mul_(1.0 - self.negative_slope).add_(self.negative_slope)
+                da = (da @ wy.T) * slope.unsqueeze(-2)
             a = torch.nn.functional.leaky_relu(z, self.negative_slope)
-            if jacobian:
-                ns = self.negative_slope
-                jac = ((z > 0).to(z.dtype) * (1.0 - ns) + ns).unsqueeze(-1) * jac
         u = a @ wl.T + bl
-        if jacobian:
-            jac = wl @ jac
+        du = da @ wl.T if da is not None else None
         if self.h_scale is None:
-            return u, jac
+            return u, du
         th = torch.tanh(u)
-        if jacobian:
-            jac = (self.h_scale * (1.0 - th * th)).unsqueeze(-1) * jac
-        return self.h_scale * th, jac
+        if du is not None:
+            du = du * (self.h_scale * (1.0 - th * th)).unsqueeze(-2)
+        return self.h_scale * th, du
 
-    def _boundary(self, y, jacobian: bool):
-        """d(y) (B, 1) and grad d (B, n) (zeros on the position part), or (None, None) on R^n."""
+    def _f(self, y, t, h0, weights, tangent=None):
+        """f = d(y) * H~(y, t) and its directional derivatives along the rows of ``tangent``."""
+        hv, dh = self._H(y, t, weights, tangent)
+        if h0 is not None:
+            hv = hv - h0
         if self.rotation is None:
-            return None, None
+            return hv, dh
         r = y[:, self.rotation]
         theta = (r * r).sum(-1, keepdim=True).clamp_min(1e-30).sqrt()
         d = 0.5 * (1.0 + torch.cos(theta))
-        if not jacobian:
-            return d, None
-        # the rotation part is always last in the tangent layout
-        grad = torch.cat([torch.zeros_like(y[:, : self.rotation.start]), -0.5 * _safe_sinc(theta) * r], -1)
-        return d, grad
-
-    def _f(self, y, t, h0, weights, jacobian: bool):
-        """Vector field f = d(y) * H~(y, t) and its Jacobian J_f (B, n, n)."""
-        hv, jh = self._H(y, t, weights, jacobian)
-        if h0 is not None:
-            hv = hv - h0
-        d, grad_d = self._boundary(y, jacobian)
-        if d is None:
-            return hv, jh
         f = d * hv
-        jf = d.unsqueeze(-1) * jh + hv.unsqueeze(-1) * grad_d.unsqueeze(-2) if jacobian else None
-        return f, jf
+        if tangent is None:
+            return f, None
+        grad_r = -0.5 * _safe_sinc(theta) * r  # grad of d w.r.t. the rotation part
+        dd = (tangent[:, :, self.rotation] * grad_r.unsqueeze(-2)).sum(-1, keepdim=True)
+        return f, d.unsqueeze(-1) * dh + dd * hv.unsqueeze(-2)
 
     def flow(self, x: torch.Tensor, jacobian: bool = False):
         """F(x) for x of shape (B, n), optionally with J_F (B, n, n). No input validation (usable
@@ -258,28 +251,28 @@ class MSVFNominal(nn.Module):
         h0 = None
         if self.center == "construction":
             # H(0, t) for every stage time at once; y = 0 is then a fixed point of each step.
-            h0 = self._H(torch.zeros(times.shape[0], self.dim, dtype=x.dtype, device=x.device),
-                         times, weights, jacobian=False)[0]
+            zeros = torch.zeros(times.shape[0], self.dim, dtype=x.dtype, device=x.device)
+            h0 = self._H(zeros, times, weights)[0]
         y = x
-        jac = None
+        # jt = J_F^T: row j is dF/dx_j, propagated with the state (forward mode).
+        jt = None
         if jacobian:
-            jac = torch.eye(self.dim, dtype=x.dtype, device=x.device).expand(x.shape[0], -1, -1)
+            jt = torch.eye(self.dim, dtype=x.dtype, device=x.device).expand(x.shape[0], -1, -1)
         stage = 0
         for _ in range(self.steps):
-            dy, djac, k, kj = 0.0, 0.0, None, None
+            dy = djt = k = dk = None
             for ci, bi in zip(c, b):
                 ys = y if k is None else y + (h * ci) * k
-                js = jac if kj is None else jac + (h * ci) * kj
-                k, jf = self._f(ys, times[stage], None if h0 is None else h0[stage], weights, jacobian)
-                kj = jf @ js if jacobian else None
-                dy = dy + bi * k
+                ts = jt if dk is None else jt + (h * ci) * dk
+                k, dk = self._f(ys, times[stage], None if h0 is None else h0[stage], weights, ts)
+                dy = bi * k if dy is None else dy + bi * k
                 if jacobian:
-                    djac = djac + bi * kj
+                    djt = bi * dk if djt is None else djt + bi * dk
                 stage += 1
             y = y + h * dy
             if jacobian:
-                jac = jac + h * djac
-        return (y, jac) if jacobian else y
+                jt = jt + h * djt
+        return (y, jt.transpose(-1, -2)) if jacobian else y
 
     def _batch(self, x_hat: torch.Tensor, what: str) -> torch.Tensor:
         check_features(x_hat, self.dim, f"MSVFNominal({self.manifold}) {what}")
