@@ -29,6 +29,9 @@ KP_ORIENTATION = 25.0   # N m / rad
 BOX2D_DEFAULTS = dict(
     start_region={"x": (0.8, 0.99), "y": (-0.99, 0.99), "theta": (-np.pi / 2, np.pi / 2)},
     max_steps=300, limits=(0.2, 0.1),
+    # 20 substeps: at the 1 m/s steady speed of the 0.2 limit a box moves 1 mm per substep,
+    # the bound on the penetration of an undetected contact (measured peak 1.0 mm).
+    physics_timestep=0.001,
     # ForceNormalisation maxima (fx, fy, tau_z): 2 x the steady push at the 2 Kp VIC limit
     # (2 * 100 * 0.2 = 40 N); impacts beyond it saturate.
     max_force=(80.0, 80.0, 10.0),
@@ -38,6 +41,9 @@ BOX3D_DEFAULTS = dict(
                   "rx": (-np.pi / 2, np.pi / 2), "ry": (-np.pi / 2, np.pi / 2),
                   "rz": (-np.pi / 2, np.pi / 2)},
     max_steps=400, limits=(0.7, 0.7),
+    # 40 substeps: impacts at up to 3.5 m/s (limit 0.7) need solref 1 ms to stay below 2 mm
+    # (measured peak 1.5 mm; 30 substeps gave 2.2 mm).
+    physics_timestep=0.0005,
     # (f, tau): about the steady push at the 2 Kp VIC limit (2 * 100 * 0.7 = 140 N).
     max_force=(150.0,) * 3 + (30.0,) * 3,
 )
@@ -53,8 +59,7 @@ class BoxInsertion(InsertionTask):
     def __init__(self, dim, *, clearance=0.005, start_region=None, max_steps=None,
                  vic=False, learn_rotation=True, limits=None,
                  kp=(KP_POSITION, KP_ORIENTATION),
-                 physics_timestep=entities.PHYSICS_TIMESTEP,
-                 control_timestep=entities.CONTROL_TIMESTEP):
+                 physics_timestep=None, control_timestep=entities.CONTROL_TIMESTEP):
         # The scene comes first: InsertionTask.__init__ sets the timesteps on root_entity.
         if dim not in (2, 3):
             raise ValueError(f"dim must be 2 or 3, got {dim!r}")
@@ -67,13 +72,16 @@ class BoxInsertion(InsertionTask):
             if not lo <= hi:
                 raise ValueError(f"start_region[{k!r}] must be (low, high), got {v!r}")
             region[k] = (lo, hi)
+        physics_timestep = physics_timestep or defaults["physics_timestep"]
         self.box = entities.BoxAgent()
         if dim == 2:
             self.fixture = entities.SlotFixture(clearance=clearance)
-            self.arena = entities.InsertionArena(floor_height=-0.2)
+            self.arena = entities.InsertionArena(
+                floor_height=-0.2, physics_timestep=physics_timestep)
         else:
             self.fixture = entities.HoleFixture(clearance=clearance)
-            self.arena = entities.InsertionArena(floor_height=self.fixture.floor_height)
+            self.arena = entities.InsertionArena(
+                floor_height=self.fixture.floor_height, physics_timestep=physics_timestep)
         self.arena.attach(self.fixture)
         frame = self.arena.attach(self.box)
         axes = [("x", [1, 0, 0]), ("y", [0, 1, 0]), ("z", [0, 0, 1])][:dim]
@@ -123,6 +131,8 @@ class BoxInsertion(InsertionTask):
         pose = self._qpos.copy()
         if self.dim == 2:
             pose[2] = wrap_angle(pose[2])
+        elif pose[3] < 0:  # one hemisphere (w >= 0), like the geometry package and Franka
+            pose[3:] = -pose[3:]
         return pose
 
     def _task_inertia(self, physics):

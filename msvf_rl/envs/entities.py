@@ -6,9 +6,13 @@ parameter mixing between two geoms gives the same values for every pair.
 
 Contact and solver settings (chosen by measurement, see tests/test_box_physics.py):
 
-- ``timestep`` 0.002 s with 10 substeps per 0.02 s control step;
-- ``solref`` (0.004, 1): time constant 2 x timestep, the stiffest MuJoCo integrates stably
-  (STACK_NOTES: the default 0.02 gives ~24 mm penetration at 4 m/s impacts);
+- the physics timestep is per task (Box2D 1 ms = 20 substeps, Box3D 0.5 ms = 40 substeps
+  per 0.02 s control step): peak penetration is bounded by the distance travelled in one
+  substep (contacts are detected at the start of a substep) and by the contact's time
+  constant (~0.37 v tau for a critically damped contact);
+- ``solref`` (2 x timestep, 1): the stiffest time constant MuJoCo integrates stably
+  (STACK_NOTES: the default 0.02 gives ~24 mm penetration at 4 m/s impacts), set for all
+  contact pairs through MuJoCo's contact override (option o_solref/o_solimp/o_friction);
 - ``solimp`` (0.99, 0.999, 0.001): high impedance so the contact stays stiff while the
   controller keeps pushing;
 - elliptic friction cones, ``impratio`` 10 (stiff tangential friction: less creep along the
@@ -25,30 +29,35 @@ from dm_control import composer, mjcf
 BOX_SIZE = 0.25
 BOX_MASS = 1.0
 FRICTION = 0.4
-PHYSICS_TIMESTEP = 0.002
+PHYSICS_TIMESTEP = 0.001  # default; each task picks its own (box_tasks.py)
 CONTROL_TIMESTEP = 0.02
 WORKSPACE = 1.0  # bound on every coordinate of the box centre (joint ranges)
 
-CONTACT = dict(
-    friction=[FRICTION, 0.005, 0.0001],
-    solref=[0.004, 1.0],
-    solimp=[0.99, 0.999, 0.001, 0.5, 2.0],
-    condim=3,
-)
-_LIMIT = dict(solreflimit=[0.004, 1.0], solimplimit=[0.99, 0.999, 0.001, 0.5, 2.0])
+CONTACT = dict(friction=[FRICTION, 0.005, 0.0001], condim=3)
+SOLIMP = [0.99, 0.999, 0.001, 0.5, 2.0]
 
 
 class InsertionArena(composer.Arena):
     """Zero-gravity arena with the physics options shared by the insertion tasks.
 
     ``floor_height``: z of the floor plane (in 2D it sits below the box and never touches it;
-    it is only there so the scene renders like the thesis figure).
+    it is only there so the scene renders like the thesis figure). Joint limits (the
+    workspace bounds) keep MuJoCo's default, softer solreflimit: a gentle boundary.
     """
 
-    def _build(self, name="insertion_arena", floor_height=-0.2):
+    def _build(self, name="insertion_arena", floor_height=-0.2,
+               physics_timestep=PHYSICS_TIMESTEP):
         super()._build(name=name)
         opt = self._mjcf_root.option
         opt.gravity = [0.0, 0.0, 0.0]
+        opt.timestep = physics_timestep
+        # One contact parameter set for every pair, tied to the timestep (solref time
+        # constant 2 x timestep, the stiffest that integrates stably).
+        opt.flag.override = "enable"
+        opt.o_solref = [2 * physics_timestep, 1.0]
+        opt.o_solimp = SOLIMP
+        opt.o_friction = [FRICTION, FRICTION, 0.005, 0.0001, 0.0001]
+        opt.o_margin = 0.0
         opt.cone = "elliptic"
         opt.impratio = 10
         opt.noslip_iterations = 0
@@ -104,7 +113,7 @@ class BoxAgent(composer.Entity):
 def add_slide_joints(frame, axes):
     """Slide joints on ``frame`` along the given world axes, limited to the workspace."""
     return [frame.add("joint", type="slide", name=n, axis=ax, limited=True,
-                      range=[-WORKSPACE, WORKSPACE], **_LIMIT)
+                      range=[-WORKSPACE, WORKSPACE])
             for n, ax in axes]
 
 

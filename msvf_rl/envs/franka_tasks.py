@@ -8,7 +8,9 @@ of the object, and the OSC of the task base turns it into ``F = Lambda (kp a - k
 Lambda, J and the null-space projector of the object's Jacobian. Kp 150 per task dimension on
 accelerations, Kd = 2 sqrt(Kp), null-space Kp 10 / Kd 2 sqrt(10) towards ``Q_REST`` (thesis
 appendix A). Lambda, J and N are evaluated once per control step, the velocity and the
-null-space error every substep (``OperationalSpaceController``).
+null-space error every substep (``OperationalSpaceController``). The controller does not
+compensate the joint damping (1 Nm s/rad, ``panda.py``): like unmodelled joint friction it
+deflects the object sideways in proportion to speed (~1 mm at a 0.3 m/s descent).
 
 In the rest pose the hand points down (hand z = world -z, hand x ~ world x, 3.4 deg yaw), so
 the object frame is the hand frame turned by pi about x; its origin is ``object_offset`` along
@@ -38,7 +40,7 @@ from __future__ import annotations
 import numpy as np
 from dm_control import composer, mjcf
 
-from msvf_rl.envs.entities import CONTACT, CONTROL_TIMESTEP, PHYSICS_TIMESTEP, InsertionArena
+from msvf_rl.envs.entities import CONTACT, CONTROL_TIMESTEP, InsertionArena
 from msvf_rl.envs.panda import (
     Q_REST,
     ROBOT_CONAFFINITY,
@@ -56,6 +58,13 @@ KP_NULL = 10.0
 MAX_STEPS = 400
 LIMITS = (0.7, 0.7)
 JOINT_NOISE = 0.05
+# 10 substeps per 20 ms control step. Measured: peak penetration 3.3 mm when the held object
+# hits the fixture at the 3.3 m/s the arm reaches under the 0.7 command limit, < 0.01 mm when
+# pressing quasi-statically (the contact time constant is 2 x timestep, entities.py).
+PHYSICS_TIMESTEP = 0.002
+# ForceNormalisation maxima (f, tau): the steady push the torque limits allow is ~340 N
+# (measured); torques about the object centre are ~0.1 m x force.
+MAX_FORCE = (300.0,) * 3 + (30.0,) * 3
 DENSITY = 1250.0  # PLA, a 3D-printed part (the thesis' friction 0.4 is for printed parts)
 
 PEG_LENGTH = 0.15
@@ -68,8 +77,8 @@ PEG_OFFSET = 0.15
 CUBE = 0.038
 UBONGO_OFFSET = TCP_OFFSET + CUBE / 2  # red top bar's middle cube centred on the TCP
 
-# Hand-frame position of the object's origin at Q_REST with the base at z = 0 (forward
-# kinematics of the URDF, checked by tests/test_franka.py::test_rest_pose...).
+# Hand frame origin (relative to the base) and hand z axis at Q_REST: forward kinematics of
+# the URDF, used to size the stand; tests/test_franka.py::test_rest_pose_* checks the result.
 _HAND_REST = np.array([0.6486, 0.0010, 0.2770])
 _HAND_Z_REST = np.array([0.0100, 0.0040, -1.0])
 # Object frame = hand frame turned by pi about the hand x axis: object z = -hand z = up.
@@ -189,7 +198,8 @@ class FrankaInsertionTask(InsertionTask):
 
     def __init__(self, scene: str = "box", *, clearance: float = 0.005, vic: bool = False,
                  learn_rotation: bool = True, start_region=None, max_steps=None,
-                 visual: bool = True, max_force=(50.0, 50.0, 50.0, 5.0, 5.0, 5.0)):
+                 visual: bool = True, max_force=MAX_FORCE,
+                 physics_timestep: float = PHYSICS_TIMESTEP):
         if scene not in ("box", "ubongo"):
             raise ValueError(f"scene must be 'box' or 'ubongo', got {scene!r}")
         if not 0 < clearance < HOLE_WIDTH:
@@ -202,7 +212,7 @@ class FrankaInsertionTask(InsertionTask):
         else:
             width = CUBE
             offset, floor = UBONGO_OFFSET, -CUBE
-        self._arena = InsertionArena(floor_height=floor)
+        self._arena = InsertionArena(floor_height=floor, physics_timestep=physics_timestep)
         self._arena.mjcf_model.model = f"franka_{scene}"
         self._panda = Panda(finger_gap=width, visual=visual)
         held = _held_body(self._panda, offset)
@@ -223,17 +233,21 @@ class FrankaInsertionTask(InsertionTask):
             size=[0.12, 0.12, (self.base_pos[2] - floor) / 2], rgba=[0.35, 0.35, 0.38, 1],
             **CONTACT)
         self._arena.mjcf_model.worldbody.add(
-            "camera", name="franka", **_look_at([0.55, -1.0, 0.75], [-0.2, 0.0, 0.2]))
+            "camera", name="franka", **_look_at([0.9, -1.45, 1.0], [-0.3, 0.0, 0.35]))
         self._arena.mjcf_model.worldbody.add(
-            "camera", name="close", **_look_at([0.25, -0.45, 0.3], [0.0, 0.0, 0.05]))
+            "camera", name="close", **_look_at([0.35, -0.45, 0.25], [0.0, 0.0, 0.06]))
         region = {"joint_noise": (-JOINT_NOISE, JOINT_NOISE)}
-        region.update(start_region or {})
+        for key, (lo, hi) in (start_region or {}).items():
+            if key not in region or not lo <= hi:
+                raise ValueError(f"start_region: expected {{'joint_noise': (low, high)}}, "
+                                 f"got {key!r}: {(lo, hi)!r}")
+            region[key] = (lo, hi)
         super().__init__(
             manifold="R3xSO3", limits=LIMITS,
             max_steps=MAX_STEPS if max_steps is None else max_steps,
             start_region=region, max_force=max_force, kp_normalised=np.full(6, KP),
             vic=vic, learn_rotation=learn_rotation,
-            control_timestep=CONTROL_TIMESTEP, physics_timestep=PHYSICS_TIMESTEP)
+            control_timestep=CONTROL_TIMESTEP, physics_timestep=physics_timestep)
 
     @property
     def root_entity(self):
@@ -265,7 +279,10 @@ class FrankaInsertionTask(InsertionTask):
 
     def object_pose(self, physics) -> np.ndarray:
         d = physics.data.ptr
-        return np.concatenate([d.site_xpos[self._site_id], d.xquat[self._object_body_id]])
+        pose = np.concatenate([d.site_xpos[self._site_id], d.xquat[self._object_body_id]])
+        if pose[3] < 0:  # same hemisphere as the geometry package's quaternions (w >= 0)
+            pose[3:] = -pose[3:]
+        return pose
 
     def _task_inertia(self, physics) -> np.ndarray:
         self.controller.update_dynamics(physics.model.ptr, physics.data.ptr)

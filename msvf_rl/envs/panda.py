@@ -6,11 +6,13 @@ URDF inertials and joint ranges) and PyMJCF edits the result:
 
 - the DAE visuals are converted to OBJ with trimesh once and cached outside the repository
   (``$MSVF_RL_CACHE`` or ``~/.cache/msvf_rl``), one mesh per material colour so the rendering
-  keeps Franka's white/grey look; if the conversion fails the collision meshes are drawn;
+  keeps Franka's white/grey look, decimated by vertex clustering (``_cluster_vertices``); if
+  the conversion fails the collision meshes are drawn;
 - one torque motor per arm joint, limited to Franka's 87 Nm (joints 1-4) / 12 Nm (joints 5-7);
-- armature 0.1 and damping 1 on the arm joints (the values of the MuJoCo Menagerie Panda): the
-  URDF's damping of 0.003 and zero rotor inertia make the light wrist joints stiff to integrate
-  under torque control at a 2 ms step;
+- armature 0.1 and damping 1 on the arm joints (the values of the MuJoCo Menagerie Panda,
+  standing in for the reflected rotor inertia and joint friction the URDF lacks): with the
+  URDF's damping of 0.003 and no armature, random task commands whip the light wrist joints to
+  85 rad/s (measured; 23 rad/s with these values);
 - the fingers are fixed at a chosen opening (no finger joints, no mimic equality): the tasks
   hold their object rigidly, so finger actuation would only add stiff constraint dynamics;
 - ``gravcomp=1`` on every robot body: the thesis removes gravity from the robot, and
@@ -60,7 +62,7 @@ def description_dir() -> Path:
     dist = importlib.metadata.distribution("example-robot-data")
     path = Path(dist.locate_file(_DESCRIPTION))
     if not (path / "urdf" / "panda.urdf").is_file():
-        raise FileNotFoundError(f"example-robot-data is installed but {path} has no urdf/panda.urdf")
+        raise FileNotFoundError(f"example-robot-data is installed, but {path} has no urdf")
     return path
 
 
@@ -162,7 +164,8 @@ class Panda(composer.Entity):
 
     def _build(self, name: str = "panda", finger_gap: float = 0.0, visual: bool = True):
         if not 0.0 <= finger_gap <= 2 * MAX_FINGER_TRAVEL:
-            raise ValueError(f"finger_gap must be in [0, {2 * MAX_FINGER_TRAVEL}], got {finger_gap}")
+            raise ValueError(
+                f"finger_gap must be in [0, {2 * MAX_FINGER_TRAVEL}], got {finger_gap!r}")
         model = mjcf.from_xml_string(_urdf_to_mjcf_xml())
         model.model = name
         for body in model.find_all("body"):

@@ -16,8 +16,8 @@ from dm_control import composer
 _FACTORIES: dict[str, Callable | str] = {
     "box2d": "msvf_rl.envs.box_tasks:make_box2d",
     "box3d": "msvf_rl.envs.box_tasks:make_box3d",
-    "franka_box": "msvf_rl.envs.franka_tasks:make_franka_box",
-    "franka_ubongo": "msvf_rl.envs.franka_tasks:make_franka_ubongo",
+    "franka_box": "msvf_rl.envs.franka_tasks:franka_box",
+    "franka_ubongo": "msvf_rl.envs.franka_tasks:franka_ubongo",
 }
 
 

@@ -9,8 +9,10 @@ A task subclass supplies the object/robot specifics (``_bind``, ``object_pose``,
   used when ``learn_rotation=False``;
 - OSC ``F = Lambda (kp a - kd xdot)`` recomputed in ``before_substep`` from the current
   velocity, with mass-normalised gains ``kp`` and ``kd = 2 sqrt(kp)`` (``msvf_rl.control``);
-- the net contact wrench on the object, accumulated in ``after_substep`` through
-  ``mj_contactForce`` and averaged over the control step;
+- the net contact wrench on the object body (world frame, torque about the body origin),
+  accumulated in ``after_substep`` and averaged over the control step; substeps without
+  contacts cost nothing. The object must not be driven through ``xfrc_applied`` (it would
+  show up in ``cfrc_ext``, which this reads): apply generalised forces or actuators;
 - success, the dense reward, termination (discount 0 on success) and start-state
   re-drawing when the start overlaps the scene;
 - ``control_step``: the fast path that steps a composer environment through the task's hooks
@@ -42,6 +44,7 @@ _INSTABILITY_WARNINGS = np.array([
     int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
     int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADCTRL)])
 
+_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])  # cross product by index
 _POS_DIM = {"R2xSO2": 2, "R3xSO3": 3}
 _ROT_DIM = {"R2xSO2": 1, "R3xSO3": 3}
 
@@ -118,16 +121,18 @@ class InsertionTask(composer.Task, abc.ABC):
         self._kp = np.zeros(D)
         self._kd = np.zeros(D)
         self._Lambda = np.eye(D)
-        self._wrench_sum = np.zeros(D)
-        self._cforce = np.zeros(6)
-        self.force = np.zeros_like(self._wrench_sum)
+        self._ext_sum = np.zeros(6)  # cfrc_ext layout: (torque, force)
+        self.force = np.zeros(D)
         self.pose = None
         self.success = False
         self.reward = -1.0
         self.steps = 0
-        self.max_penetration = 0.0  # deepest contact of the object in the last control step
+        # Diagnostic (tests, benchmarks): deepest contact in the last control step, tracked
+        # only when enabled (it costs a contact-array read per substep).
+        self.track_penetration = False
+        self.max_penetration = 0.0
         self._object_geom_ids = None
-        self._object_body_id = 0  # set by the subclass in _bind: torque reference body
+        self._object_body_id = 0  # set by the subclass in _bind: the object's body
 
     # ------------------------------------------------------------------ subclass interface
     @abc.abstractmethod
@@ -157,12 +162,21 @@ class InsertionTask(composer.Task, abc.ABC):
     @property
     @abc.abstractmethod
     def object_geoms(self):
-        """MJCF geoms of the object whose contacts make up the ``force`` observation."""
+        """MJCF geoms of the object: starts where they penetrate anything are re-drawn.
+
+        The ``force`` observation is the contact wrench on ``self._object_body_id``."""
 
     # ------------------------------------------------------------------ composer hooks
     def after_compile(self, physics, random_state):
+        # Raw MjModel/MjData: dm_control's property chain costs ~1 us per access per substep.
+        self._m, self._d = physics.model.ptr, physics.data.ptr
         self._object_geom_ids = np.array(physics.bind(self.object_geoms).element_id)
         self._bind(physics)
+        b = self._object_body_id
+        # cfrc_ext torques are about the com of the body's kinematic tree; that is the body
+        # origin only for a single-body tree with its com at the origin (the box).
+        self._shift_torque = bool(self._m.body_rootid[b] != b
+                                  or np.any(self._m.body_ipos[b] != 0))
 
     @property
     def task_observables(self):
@@ -217,7 +231,7 @@ class InsertionTask(composer.Task, abc.ABC):
         # kd = 2 sqrt(kp) on mass-normalised gains is 2 sqrt(m Kp) in force units.
         np.sqrt(self._kp, out=self._kd)
         self._kd *= 2.0
-        self._wrench_sum[:] = 0.0
+        self._ext_sum[:] = 0.0
         self.max_penetration = 0.0
 
     def before_substep(self, physics, action, random_state):
@@ -226,50 +240,35 @@ class InsertionTask(composer.Task, abc.ABC):
         self._apply_task_force(physics, wrench)
 
     def after_substep(self, physics, random_state):
-        d = physics.data.ptr
+        d = self._d
         n = d.ncon
-        if n:
-            self._accumulate_contacts(physics.model.ptr, d, n)
-
-    def _accumulate_contacts(self, m, d, n):
-        contacts = d.contact
-        geom = contacts.geom[:n]
-        on_obj = np.isin(geom, self._object_geom_ids)
-        rows = np.flatnonzero(on_obj.any(axis=1))
-        if rows.size == 0:
+        if n == 0:  # free flight: nothing to add, and no C call
             return
-        self.max_penetration = max(self.max_penetration, -float(contacts.dist[rows].min()))
-        frame = contacts.frame
-        pos = contacts.pos
-        origin = self._wrench_origin(d)
-        f_total = np.zeros(3)
-        t_total = np.zeros(3)
-        cf = self._cforce
-        for i in rows:
-            if contacts.efc_address[i] < 0:
-                continue
-            mujoco.mj_contactForce(m, d, int(i), cf)
-            # Contact frame rows are (normal, tangent1, tangent2); the normal points from
-            # geom1 to geom2, and cf is the force geom1 exerts on geom2.
-            f = frame[i].reshape(3, 3).T @ cf[:3]
-            if on_obj[i, 0]:
-                f = -f
-            f_total += f
-            t_total += np.cross(pos[i] - origin, f)
-        ws = self._wrench_sum
-        if self.n_lin == 3:
-            ws[:3] += f_total
-            ws[3:] += t_total
-        else:
-            ws[:2] += f_total[:2]
-            ws[2] += t_total[2]
-
-    def _wrench_origin(self, d) -> np.ndarray:
-        """Point about which contact torques are summed: the object frame origin."""
-        return d.xpos[self._object_body_id]
+        if self.track_penetration:
+            self.max_penetration = max(self.max_penetration,
+                                       -float(d.contact.dist[:n].min()))
+        # mj_rnePostConstraint fills cfrc_ext: the sum over the body's contacts of what
+        # mj_contactForce returns, rotated to the world frame (tests/test_box_physics.py
+        # checks it against that sum), in one C call instead of a Python loop per contact.
+        mujoco.mj_rnePostConstraint(self._m, d)
+        b = self._object_body_id
+        ext = d.cfrc_ext[b]  # (torque, force) about the subtree com of the body's root
+        if self._shift_torque:
+            # Torque about the object origin: tau_o = tau_c + (c - o) x f.
+            f = ext[3:]
+            r = d.subtree_com[self._m.body_rootid[b]] - d.xpos[b]
+            self._ext_sum[:3] += r[_YZX] * f[_ZXY] - r[_ZXY] * f[_YZX]
+        self._ext_sum += ext
 
     def after_step(self, physics, random_state):
-        np.divide(self._wrench_sum, self._n_sub, out=self.force)
+        ext = self._ext_sum
+        if self.n_lin == 3:
+            self.force[:3] = ext[3:]
+            self.force[3:] = ext[:3]
+        else:
+            self.force[:2] = ext[3:5]
+            self.force[2] = ext[2]
+        self.force /= self._n_sub
         self.steps += 1
         self._update_outcome(physics)
 

@@ -65,15 +65,6 @@ class LinearNominal(nn.Module):
         return goal_tangent_to_world(x_hat, self.field(x_hat), self.manifold, self.goal_pose)
 
 
-def _safe_sinc(theta: torch.Tensor) -> torch.Tensor:
-    """sin(theta)/theta with a Taylor branch, so first and second derivatives stay exact at 0
-    (torch.sinc's backward cancels catastrophically for tiny arguments)."""
-    small = theta < 1e-2
-    t = torch.where(small, torch.ones_like(theta), theta)
-    t2 = theta * theta
-    return torch.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, torch.sin(t) / t)
-
-
 class MSVFNominal(nn.Module):
     r"""Manifold stable vector field ``x_dot = J_F(x)^{-1} g(F(x))`` (then the adjoint).
 
@@ -229,12 +220,13 @@ class MSVFNominal(nn.Module):
         if self.rotation is None:
             return hv, dh
         r = y[:, self.rotation]
-        theta = (r * r).sum(-1, keepdim=True).clamp_min(1e-30).sqrt()
+        # The clamp only matters for |r| < 1e-6, where sin(theta)/theta = 1 to float precision.
+        theta = (r * r).sum(-1, keepdim=True).clamp_min(1e-12).sqrt()
         d = 0.5 * (1.0 + torch.cos(theta))
         f = d * hv
         if tangent is None:
             return f, None
-        grad_r = -0.5 * _safe_sinc(theta) * r  # grad of d w.r.t. the rotation part
+        grad_r = (-0.5 * torch.sin(theta) / theta) * r  # grad of d w.r.t. the rotation part
         dd = (tangent[:, :, self.rotation] * grad_r.unsqueeze(-2)).sum(-1, keepdim=True)
         return f, d.unsqueeze(-1) * dh + dd * hv.unsqueeze(-2)
 
@@ -262,16 +254,16 @@ class MSVFNominal(nn.Module):
         for _ in range(self.steps):
             dy = djt = k = dk = None
             for ci, bi in zip(c, b):
-                ys = y if k is None else y + (h * ci) * k
-                ts = jt if dk is None else jt + (h * ci) * dk
+                ys = y if k is None else torch.add(y, k, alpha=h * ci)
+                ts = jt if dk is None else torch.add(jt, dk, alpha=h * ci)
                 k, dk = self._f(ys, times[stage], None if h0 is None else h0[stage], weights, ts)
-                dy = bi * k if dy is None else dy + bi * k
+                dy = (k if bi == 1.0 else bi * k) if dy is None else torch.add(dy, k, alpha=bi)
                 if jacobian:
-                    djt = bi * dk if djt is None else djt + bi * dk
+                    djt = (dk if bi == 1.0 else bi * dk) if djt is None else torch.add(djt, dk, alpha=bi)
                 stage += 1
-            y = y + h * dy
+            y = torch.add(y, dy, alpha=h)
             if jacobian:
-                jt = jt + h * djt
+                jt = torch.add(jt, djt, alpha=h)
         return (y, jt.transpose(-1, -2)) if jacobian else y
 
     def _batch(self, x_hat: torch.Tensor, what: str) -> torch.Tensor:
@@ -314,11 +306,13 @@ class MSVFNominal(nn.Module):
         self.fallback_count += int(bad.sum())
         return z.index_put((bad.nonzero().squeeze(-1),), zb)
 
-    def field(self, x_hat: torch.Tensor) -> torch.Tensor:
-        """Velocity in goal-frame tangent coordinates (before the adjoint), shape (..., n)."""
+    def field(self, x_hat: torch.Tensor, return_latent: bool = False):
+        """Velocity in goal-frame tangent coordinates (before the adjoint), shape (..., n);
+        with ``return_latent`` also ``F(x_hat)``, which the evaluation already computed."""
         x = self._batch(x_hat, "x_hat")
         y, jac = self.flow(x, jacobian=True)
-        return self._pullback(jac, self.latent_field(y)).reshape(x_hat.shape)
+        z = self._pullback(jac, self.latent_field(y)).reshape(x_hat.shape)
+        return (z, y.reshape(x_hat.shape)) if return_latent else z
 
     def forward(self, x_hat: torch.Tensor) -> torch.Tensor:
         return goal_tangent_to_world(x_hat, self.field(x_hat), self.manifold, self.goal_pose)

@@ -1,0 +1,173 @@
+"""``InsertionEnv``: N composer insertion environments as one batched TorchRL env.
+
+One class for every registered task (``msvf_rl.envs.registry``). The N composer envs live in
+this process and are stepped one after the other through ``task_base.control_step`` (the
+task's hooks without composer's per-step observation/TimeStep machinery); results are
+written into preallocated numpy buffers and handed to TorchRL as fresh float32 tensors.
+Use ``torchrl.envs.ParallelEnv`` with ``functools.partial(make_env, ...)`` for processes.
+
+Episode ends: success -> ``terminated``; step limit or a physics blow-up -> ``truncated``
+(``unstable`` marks the latter). A blown-up env reports its last good pose and reward with
+zero force (MuJoCo has already reset its data) and counts in ``instability_count``; it is
+reset by the next ``reset`` like any finished env.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from msvf_rl.envs.registry import make_composer_env
+from msvf_rl.envs.task_base import control_step
+
+_POSITION_MANIFOLD = {"R2xSO2": "R2", "R3xSO3": "R3"}
+
+
+class InsertionEnv(EnvBase):
+    """Batched insertion env, batch_size [num_envs]; keys and shapes in docs/ARCHITECTURE.md.
+
+    Attributes: ``manifold`` (the policy's tangent manifold: the full one, or "R2"/"R3" with
+    ``learn_rotation=False``), ``full_manifold``, ``command_dim``, ``gain_dim``,
+    ``max_steps``, ``max_force`` (for ``ForceNormalisation``), ``instability_count``.
+    Seeding: ``set_seed(s)`` gives env i the i-th child of ``numpy.random.SeedSequence(s)``,
+    so different seeds never share per-env streams.
+    """
+
+    batch_locked = True
+
+    def __init__(self, task: str, num_envs: int, seed: int | None = 0, device="cpu",
+                 **options):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs!r}")
+        N = int(num_envs)
+        super().__init__(device=device, batch_size=torch.Size([N]))
+        self.task_name = task
+        self.options = dict(options)
+        self._envs = [make_composer_env(task, **options) for _ in range(N)]
+        t0 = self._envs[0].task
+        self.full_manifold = t0.manifold_full
+        self.manifold = (self.full_manifold if t0.learn_rotation
+                         else _POSITION_MANIFOLD[self.full_manifold])
+        self.command_dim, self.gain_dim = t0.command_dim, t0.gain_dim
+        self.action_dim = t0.action_dim
+        self.max_steps = t0.max_steps
+        self.max_force = t0.max_force.copy()
+        self.instability_count = 0
+
+        P = 3 if self.full_manifold == "R2xSO2" else 7
+        F = t0.task_dim
+        self._pose = np.zeros((N, P))
+        self._force = np.zeros((N, F))
+        self._reward = np.zeros((N, 1))
+        self._success = np.zeros((N, 1), dtype=bool)
+        self._unstable = np.zeros((N, 1), dtype=bool)
+        self._terminated = np.zeros((N, 1), dtype=bool)
+        self._truncated = np.zeros((N, 1), dtype=bool)
+        self._steps = np.zeros(N, dtype=np.int64)
+
+        f32, dev = torch.float32, self.device
+        flag = lambda: Categorical(2, shape=(N, 1), dtype=torch.bool, device=dev)  # noqa: E731
+        self.observation_spec = Composite(
+            pose=Unbounded(shape=(N, P), dtype=f32, device=dev),
+            force=Unbounded(shape=(N, F), dtype=f32, device=dev),
+            success=flag(), unstable=flag(), shape=(N,), device=dev)
+        self.action_spec = Unbounded(shape=(N, self.action_dim), dtype=f32, device=dev)
+        self.reward_spec = Unbounded(shape=(N, 1), dtype=f32, device=dev)
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(),
+                                   shape=(N,), device=dev)
+        self._set_seed(seed)
+
+    @property
+    def num_envs(self) -> int:
+        return len(self._envs)
+
+    @property
+    def composer_envs(self):
+        """The composer environments (for rendering, inspection and tests)."""
+        return self._envs
+
+    # ------------------------------------------------------------------ TorchRL API
+    def _set_seed(self, seed: int | None) -> None:
+        children = np.random.SeedSequence(seed).spawn(len(self._envs))
+        for env, ss in zip(self._envs, children):
+            env.random_state.seed(ss.generate_state(4))
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None:
+            mask = tensordict.get("_reset", default=None)
+        if mask is None:
+            idx = range(len(self._envs))
+        else:
+            idx = np.flatnonzero(mask.reshape(len(self._envs), -1).any(-1).cpu().numpy())
+        for i in idx:
+            env = self._envs[i]
+            env.reset()
+            task = env.task
+            self._pose[i] = task.pose
+            self._force[i] = 0.0
+            self._reward[i] = task.reward
+            self._steps[i] = 0
+            self._success[i] = self._unstable[i] = False
+            self._terminated[i] = self._truncated[i] = False
+        return self._output(with_reward=False)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = self._check_action(tensordict.get("action"))
+        for i, env in enumerate(self._envs):
+            unstable = control_step(env, actions[i])
+            task = env.task
+            self._steps[i] += 1
+            if unstable:
+                self.instability_count += 1
+                self._force[i] = 0.0
+                self._success[i] = False
+            else:
+                self._pose[i] = task.pose
+                self._force[i] = task.force
+                self._reward[i] = task.reward
+                self._success[i] = task.success
+            self._unstable[i] = unstable
+        np.copyto(self._terminated, self._success)
+        np.logical_or(self._unstable, (self._steps >= self.max_steps)[:, None],
+                      out=self._truncated)
+        self._truncated &= ~self._terminated
+        return self._output(with_reward=True)
+
+    # ------------------------------------------------------------------ helpers
+    def _check_action(self, action: torch.Tensor) -> np.ndarray:
+        expected = (len(self._envs), self.action_dim)
+        if action is None or tuple(action.shape) != expected:
+            got = None if action is None else tuple(action.shape)
+            raise ValueError(f"action must have shape {expected} ({self.task_name}: "
+                             f"command_dim={self.command_dim}, gain_dim={self.gain_dim}), "
+                             f"got {got}")
+        a = action.detach().to("cpu", torch.float64).numpy()
+        finite = np.isfinite(a).all(axis=1)
+        if not finite.all():
+            raise ValueError(f"non-finite (NaN/inf) action for env index(es) "
+                             f"{np.flatnonzero(~finite).tolist()}")
+        return a
+
+    def _output(self, with_reward: bool) -> TensorDict:
+        t = lambda x: torch.from_numpy(x.astype(np.float32))  # noqa: E731  (a copy)
+        b = lambda x: torch.from_numpy(x.copy())  # noqa: E731
+        done = self._terminated | self._truncated
+        out = {
+            "pose": t(self._pose), "force": t(self._force),
+            "success": b(self._success), "unstable": b(self._unstable),
+            "done": torch.from_numpy(done), "terminated": b(self._terminated),
+            "truncated": b(self._truncated),
+        }
+        if with_reward:
+            out["reward"] = t(self._reward)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def close(self, *, raise_if_closed: bool = True):
+        for env in self._envs:
+            env.close()
+        self._envs = []
+        super().close(raise_if_closed=raise_if_closed)

@@ -1,0 +1,10 @@
+"""Vector fields of a Box2D policy with evaluation trajectories (thesis fig. 4.3).
+
+``python -m msvf_rl.plot_fields run=<run_dir> [epoch=N] [episodes=3] [seed=0] [out=<file>.png]``;
+see ``msvf_rl.record`` for the options.
+"""
+
+from msvf_rl.record import entry_point, plot_fields_run
+
+if __name__ == "__main__":
+    entry_point("msvf_rl.plot_fields", plot_fields_run)

@@ -1,0 +1,10 @@
+"""Learned gains of a vic=true policy over one episode (thesis fig. 5.8).
+
+``python -m msvf_rl.plot_gains run=<run_dir> [epoch=N] [seed=0] [out=<file>.png]``;
+see ``msvf_rl.record`` for the options.
+"""
+
+from msvf_rl.record import entry_point, plot_gains_run
+
+if __name__ == "__main__":
+    entry_point("msvf_rl.plot_gains", plot_gains_run)

@@ -1,0 +1,355 @@
+"""MSVFNominal / LinearNominal: Jacobian, boundary, centre, stability, expressiveness, errors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from msvf_rl.geometry import TANGENT_DIM
+from msvf_rl.modules import LinearNominal, MSVFNominal
+
+MANIFOLDS = ["R2", "R2xSO2", "R3", "R3xSO3"]
+ROT_MANIFOLDS = ["R2xSO2", "R3xSO3"]
+
+
+def sample_tangent(manifold: str, count: int, pos_scale: float = 1.0, max_angle: float = math.pi,
+                   generator: torch.Generator | None = None, dtype=torch.float32) -> torch.Tensor:
+    """Positions uniform in [-pos_scale, pos_scale]^n, rotation angle uniform in [0, max_angle)
+    (random axis for SO(3), random sign for SO(2)); the first 10 rows sit at max_angle."""
+    n = TANGENT_DIM[manifold]
+    n_pos = {"R2": 2, "R2xSO2": 2, "R3": 3, "R3xSO3": 3}[manifold]
+    kw = dict(generator=generator, dtype=dtype)
+    pos = (torch.rand(count, n_pos, **kw) * 2 - 1) * pos_scale
+    if n == n_pos:
+        return pos
+    axis = torch.randn(count, n - n_pos, **kw)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    angle = torch.rand(count, 1, **kw) * max_angle
+    angle[:10] = max_angle
+    return torch.cat([pos, axis * angle], dim=-1)
+
+
+def set_rotation_angle(x: torch.Tensor, manifold: str, angle: float) -> torch.Tensor:
+    rot = slice({"R2xSO2": 2, "R3xSO3": 3}[manifold], None)
+    x = x.clone()
+    r = x[:, rot]
+    x[:, rot] = r / r.norm(dim=-1, keepdim=True) * angle
+    return x
+
+
+# --- Jacobian, boundary, centre -------------------------------------------------------------
+
+@pytest.mark.parametrize("solver", ["euler", "rk4"])
+@pytest.mark.parametrize("manifold", MANIFOLDS)
+def test_jacobian_matches_finite_differences(manifold, solver):
+    torch.manual_seed(1)
+    m = MSVFNominal(manifold, solver=solver).double()
+    x = sample_tangent(manifold, 16, pos_scale=2.0, max_angle=math.pi - 0.05, dtype=torch.float64)
+    _, jac = m.diffeo(x, jacobian=True)
+    eps = 1e-6
+    n = m.dim
+    cols = []
+    for j in range(n):
+        e = torch.zeros(n, dtype=torch.float64)
+        e[j] = eps
+        cols.append((m.diffeo(x + e) - m.diffeo(x - e)) / (2 * eps))
+    jac_fd = torch.stack(cols, dim=-1)
+    rel = ((jac - jac_fd).norm(dim=(-2, -1)) / jac_fd.norm(dim=(-2, -1))).max().item()
+    assert rel <= 1e-4, rel
+
+
+@pytest.mark.parametrize("manifold", ROT_MANIFOLDS)
+def test_identity_at_boundary_and_finite_at_antipode(manifold):
+    torch.manual_seed(2)
+    m = MSVFNominal(manifold)
+    x = set_rotation_angle(sample_tangent(manifold, 64, pos_scale=3.0), manifold, math.pi)
+    y, jac = m.diffeo(x, jacobian=True)
+    torch.testing.assert_close(y, x, atol=1e-6, rtol=0)
+    assert torch.isfinite(jac).all()
+    # exactly antipodal, axis-aligned, at the goal position, and just inside the boundary
+    antipode = torch.zeros(3, m.dim)
+    antipode[:, -1] = math.pi
+    antipode[1, -1] = -math.pi
+    antipode[2, -1] = math.pi - 1e-6
+    x_all = torch.cat([x, antipode]).requires_grad_(True)
+    out = m(x_all)
+    assert torch.isfinite(out).all()
+    out.sum().backward()
+    assert torch.isfinite(x_all.grad).all()
+    assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+    assert m.fallback_count == 0
+
+
+def test_center_fixed_by_construction_throughout_training():
+    torch.manual_seed(3)
+    m = MSVFNominal("R3xSO3")
+    opt = torch.optim.Adam(m.parameters(), lr=1e-2)
+    zero = torch.zeros(1, 6)
+    for _ in range(50):
+        # push F(0) away from 0 as hard as possible: by construction it cannot move
+        loss = (m.diffeo(zero) - 1.0).square().sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert m.diffeo(zero).abs().max().item() <= 1e-6
+    expected = 0.1 * math.log(1e-5)
+    assert m.fix_center_loss().item() == pytest.approx(expected, abs=1e-6)
+    # the field vanishes at the goal
+    assert m.field(zero).abs().max().item() <= 1e-6
+
+
+def test_penalty_option_fix_center_loss_reaches_center():
+    torch.manual_seed(4)
+    m = MSVFNominal("R2xSO2", center="penalty")
+    zero = torch.zeros(1, 3)
+    start = m.diffeo(zero).norm().item()
+    assert start > 1e-3  # not fixed by construction
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    # annealed: a constant Adam step keeps jittering F(0) at ~lr around the centre
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 300)
+    for _ in range(300):
+        x = sample_tangent("R2xSO2", 64)
+        loss = (m.field(x) + x).square().mean() + m.fix_center_loss()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    end = m.diffeo(zero).norm().item()
+    assert end <= 1e-3, (start, end)
+
+
+def test_invertibility_guaranteed_for_any_weights():
+    """With lipschitz=True every Euler step's Jacobian has singular values in
+    [1 - kappa, 1 + kappa], so J_F's lie in [(1-kappa)^N, (1+kappa)^N] whatever the weights."""
+    torch.manual_seed(5)
+    m = MSVFNominal("R3xSO3").double()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.mul_(50.0)  # adversarially large weights and biases
+    x = sample_tangent("R3xSO3", 256, pos_scale=5.0, dtype=torch.float64)
+    _, jac = m.diffeo(x, jacobian=True)
+    sv = torch.linalg.svdvals(jac)
+    lo, hi = (1 - m.kappa) ** m.steps, (1 + m.kappa) ** m.steps
+    assert sv.min().item() >= lo * (1 - 1e-9) and sv.max().item() <= hi * (1 + 1e-9)
+    assert (torch.linalg.det(jac) > 0).all()
+
+
+def test_pullback_guard_falls_back_on_singular_jacobian():
+    m = MSVFNominal("R2")
+    jac = torch.stack([torch.eye(2), torch.tensor([[1.0, 1.0], [1.0, 1.0]]), torch.diag(torch.tensor([1.0, -1.0]))])
+    jac.requires_grad_(True)
+    g = torch.ones(3, 2)
+    z = m._pullback(jac, g)
+    assert m.fallback_count == 2
+    torch.testing.assert_close(z[0], g[0])
+    assert torch.isfinite(z).all()
+    z.sum().backward()
+    assert torch.isfinite(jac.grad).all()
+
+
+def test_speed_bounded_where_softplus_collapses():
+    """Regressing the field onto 0 drives the thesis softplus speed towards 0; the default
+    exp(tanh(.)) speed cannot leave [1/e, e]."""
+    speeds = {}
+    for speed in ("exp_tanh", "softplus"):
+        torch.manual_seed(6)
+        m = MSVFNominal("R2", speed=speed)
+        opt = torch.optim.Adam(m.parameters(), lr=1e-2)
+        for _ in range(200):
+            x = sample_tangent("R2", 64)
+            loss = m.field(x).square().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            x = sample_tangent("R2", 512, pos_scale=3.0)
+            y = m.diffeo(x)
+            g = m.latent_field(y)
+            s = g.norm(dim=-1) * ((y * y).sum(-1) + m.rho**2).sqrt() / y.norm(dim=-1)
+        speeds[speed] = s.min().item()
+    assert speeds["exp_tanh"] >= math.exp(-1) * (1 - 1e-5)
+    assert speeds["softplus"] < 0.05, speeds
+
+
+# --- stability ---------------------------------------------------------------------------------
+
+def convergence_time_bound(m: MSVFNominal, y0_max: float, tol: float) -> float:
+    """Time by which every trajectory of the exact field is within ``tol`` of the goal.
+
+    Along a trajectory y = F(x) obeys y_dot = g(y), so d|y|/dt = -s |y| / sqrt(|y|^2 + rho^2)
+    <= -s_min |y| / sqrt(|y|^2 + rho^2), s_min = 1/e. Integrating, |y| reaches eps by
+    T = (Phi(|y0|) - Phi(eps)) / s_min, Phi(u) = sqrt(u^2 + rho^2) - rho ln((rho + sqrt(u^2 + rho^2)) / u).
+    |x| <= Lip(F^-1) |y| with Lip(F^-1) <= (1 - kappa)^-steps (Euler, F(0) = 0), so
+    eps = tol * (1 - kappa)^steps guarantees |x| <= tol.
+    """
+    rho, s_min = m.rho, math.exp(-1)
+    eps = tol * (1 - m.kappa) ** m.steps
+
+    def phi(u):
+        r = math.sqrt(u * u + rho * rho)
+        return r - rho * math.log((rho + r) / u)
+
+    return (phi(y0_max) - phi(eps)) / s_min
+
+
+@torch.no_grad()
+def integrate_until_goal(m: MSVFNominal, x: torch.Tensor, tol: float = 1e-3, eta: float = 0.25,
+                         dt_max: float = 1.0, max_iter: int = 2000):
+    """Explicit Euler on x_dot = field(x) with a per-trajectory step dt = min(dt_max, eta |x| / |v|)
+    (each step moves a trajectory by at most 25 % of its distance to the goal; the field itself is
+    never clamped). Returns the time each trajectory first gets within ``tol`` (NaN if never)
+    and the largest relative increase of |F(x)| between consecutive steps."""
+    reach = torch.full((x.shape[0],), float("nan"))
+    idx = torch.arange(x.shape[0])
+    t = torch.zeros(x.shape[0])
+    v, y = m.field(x, return_latent=True)
+    fy = y.norm(dim=-1)
+    worst_increase = -float("inf")
+    for _ in range(max_iter):
+        dt = torch.clamp(eta * x.norm(dim=-1) / v.norm(dim=-1).clamp_min(1e-12), max=dt_max)
+        x = x + dt[:, None] * v
+        t = t + dt
+        v, y = m.field(x, return_latent=True)
+        fy_new = y.norm(dim=-1)
+        worst_increase = max(worst_increase, ((fy_new - fy) / fy).max().item())
+        fy = fy_new
+        done = x.norm(dim=-1) < tol
+        reach[idx[done]] = t[done]
+        keep = ~done
+        idx, x, v, t, fy = idx[keep], x[keep], v[keep], t[keep], fy[keep]
+        if idx.numel() == 0:
+            break
+    return reach, worst_increase
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("manifold", ROT_MANIFOLDS)
+def test_stability_random_inits_and_after_regression(manifold):
+    """5 random inits, each checked at init and after 500 Adam steps (lr 1e-2) regressing the
+    field (+ fix-center loss) onto a random non-stable target field on the training region
+    (positions in [-1, 1]^n, any rotation): 1,000 starts on 10x the training region in position
+    and rotation angles up to pi - 0.01 all reach the goal within the time bound, with |F(x)|
+    non-increasing along every trajectory."""
+    tol = 1e-3
+    gen = torch.Generator().manual_seed(7)
+    starts = sample_tangent(manifold, 1000, pos_scale=10.0, max_angle=math.pi - 0.01, generator=gen)
+    n = TANGENT_DIM[manifold]
+    for seed in range(5):
+        torch.manual_seed(100 + seed)
+        m = MSVFNominal(manifold)
+        target_net = torch.nn.Sequential(torch.nn.Linear(n, 32), torch.nn.Tanh(), torch.nn.Linear(32, n))
+        for phase in ("init", "trained"):
+            if phase == "trained":
+                opt = torch.optim.Adam(m.parameters(), lr=1e-2)
+                for _ in range(500):
+                    x = sample_tangent(manifold, 64)
+                    with torch.no_grad():
+                        target = 2.0 * target_net(x)
+                    loss = (m.field(x) - target).square().mean() + m.fix_center_loss()
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+            with torch.no_grad():
+                y0_max = m.diffeo(starts).norm(dim=-1).max().item()
+            bound = convergence_time_bound(m, y0_max, tol)
+            reach, worst_increase = integrate_until_goal(m, starts, tol)
+            label = f"{manifold} seed {seed} {phase}"
+            assert not reach.isnan().any(), f"{label}: {int(reach.isnan().sum())} trajectories did not converge"
+            assert reach.max().item() <= bound, f"{label}: reach {reach.max().item():.1f} > bound {bound:.1f}"
+            assert worst_increase <= 1e-5, f"{label}: |F| increased by {worst_increase:.2e} (relative)"
+            assert m.fallback_count == 0
+            print(f"{label}: max reach time {reach.max().item():.1f} <= bound {bound:.1f}, "
+                  f"max |F(x0)| {y0_max:.1f}, worst |F| step change {worst_increase:.1e}")
+
+
+# --- expressiveness ------------------------------------------------------------------------
+
+def test_expressiveness_spiral():
+    """A 45-degree stable spiral x_dot = -A x, A = [[1, -1], [1, 1]] / sqrt(2): the linear
+    nominal's cosine similarity is cos(45 deg) = 0.707 everywhere; the fitted MSVF >= 0.95."""
+    torch.manual_seed(8)
+    a = torch.tensor([[1.0, -1.0], [1.0, 1.0]]) / math.sqrt(2.0)
+
+    def target(x):
+        return -(x @ a.T)
+
+    m = MSVFNominal("R2")
+    steps = 300
+    opt = torch.optim.Adam(m.parameters(), lr=1e-2)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    for _ in range(steps):
+        x = torch.rand(256, 2) * 2 - 1
+        v, tg = m.field(x), target(x)
+        loss = (v - tg).square().sum(-1).mean() - torch.nn.functional.cosine_similarity(v, tg, dim=-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    g = torch.linspace(-1, 1, 100)  # even count: the grid avoids x = 0 exactly
+    grid = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    with torch.no_grad():
+        cos_msvf = torch.nn.functional.cosine_similarity(m.field(grid), target(grid), dim=-1).mean().item()
+        cos_lin = torch.nn.functional.cosine_similarity(
+            LinearNominal("R2").field(grid), target(grid), dim=-1).mean().item()
+    print(f"spiral cosine similarity: MSVF {cos_msvf:.4f}, linear {cos_lin:.4f}")
+    assert cos_msvf >= 0.95
+    assert cos_lin <= 0.75
+    starts = torch.rand(1000, 2) * 20 - 10
+    reach, worst_increase = integrate_until_goal(m, starts)
+    assert not reach.isnan().any() and worst_increase <= 1e-5
+
+
+# --- linear nominal, options, errors -------------------------------------------------------
+
+@pytest.mark.parametrize("manifold", MANIFOLDS)
+def test_linear_nominal_is_minus_x(manifold):
+    lin = LinearNominal(manifold)
+    x = sample_tangent(manifold, 32, pos_scale=2.0, max_angle=math.pi - 1e-3)
+    torch.testing.assert_close(lin.field(x), -x)
+    # identity goal: J_l(r) r = r, so the world command is -x_hat as well
+    torch.testing.assert_close(lin(x), -x, atol=1e-5, rtol=1e-5)
+    assert not list(lin.parameters())
+
+
+@pytest.mark.parametrize("kwargs", [
+    dict(speed="softplus", center="penalty", lipschitz=False),
+    dict(solver="rk4"),
+    dict(rho=0.0),
+    dict(hidden=(16,), steps=3),
+])
+def test_options_build_and_run(kwargs):
+    m = MSVFNominal("R3xSO3", **kwargs)
+    x = sample_tangent("R3xSO3", 8)
+    out = m(x)
+    assert out.shape == (8, 6) and torch.isfinite(out).all()
+    out.square().sum().backward()
+
+
+def test_leading_batch_dims_and_dtype():
+    m = MSVFNominal("R2xSO2").double()
+    x = torch.randn(4, 5, 3, dtype=torch.float64)
+    assert m(x).shape == (4, 5, 3) and m(x).dtype == torch.float64
+    y, jac = m.diffeo(x, jacobian=True)
+    assert y.shape == (4, 5, 3) and jac.shape == (4, 5, 3, 3)
+
+
+def test_bad_input_raises():
+    m = MSVFNominal("R3xSO3")
+    with pytest.raises(ValueError, match="expected 6 .* got shape \\(4, 7\\)"):
+        m(torch.zeros(4, 7))
+    x = torch.zeros(5, 6)
+    x[1, 2] = float("nan")
+    x[3, 0] = float("nan")
+    with pytest.raises(ValueError, match="2 of 5 input rows contain NaN"):
+        m(x)
+    with pytest.raises(ValueError, match="expected 3"):
+        LinearNominal("R2xSO2")(torch.zeros(2, 6))
+    with pytest.raises(ValueError, match="valid"):
+        MSVFNominal("SE3")
+    with pytest.raises(ValueError, match="valid"):
+        MSVFNominal("R2", solver="dopri5")
+    with pytest.raises(ValueError, match="kappa"):
+        MSVFNominal("R2", solver="rk4", kappa=0.8)

@@ -1,0 +1,166 @@
+"""InsertionEnv (TorchRL): specs, seeding, resets, episode ends, instability, transforms."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import ParallelEnv
+from torchrl.envs.utils import check_env_specs
+
+from msvf_rl.envs import QuaternionSignDuplication, make_env
+from msvf_rl.geometry import goal_frame_log
+
+
+@pytest.mark.parametrize("task", ["box2d", "box3d"])
+@pytest.mark.parametrize("kw", [{}, {"vic": True}, {"learn_rotation": False},
+                                {"vic": True, "learn_rotation": False}])
+def test_check_env_specs_and_layout(task, kw):
+    env = make_env(task, 3, 0, **kw)
+    check_env_specs(env)
+    n_lin, D = (2, 3) if task == "box2d" else (3, 6)
+    learn_rot = kw.get("learn_rotation", True)
+    assert env.command_dim == (D if learn_rot else n_lin)
+    assert env.gain_dim == (D if kw.get("vic") else 0)
+    assert env.action_spec.shape == (3, env.command_dim + env.gain_dim)
+    assert env.manifold == ({"box2d": "R2xSO2", "box3d": "R3xSO3"}[task] if learn_rot
+                            else {"box2d": "R2", "box3d": "R3"}[task])
+    assert env.max_steps == (300 if task == "box2d" else 400)
+    td = env.reset()
+    assert td["pose"].shape == (3, 3 if task == "box2d" else 7)
+    assert td["x_hat"].shape == (3, {"R2": 2, "R2xSO2": 3, "R3": 3, "R3xSO3": 6}[env.manifold])
+    assert td["force"].shape == (3, D) and td["pose"].dtype == torch.float32
+    env.close()
+
+
+def _rollout(seed, steps=25, task="box2d"):
+    env = make_env(task, 3, seed)
+    gen = torch.Generator().manual_seed(123)
+    td = env.reset()
+    out = [td["pose"].clone()]
+    for _ in range(steps):
+        td["action"] = torch.randn(env.action_spec.shape, generator=gen) * 0.3 - td["x_hat"]
+        td = env.step_and_maybe_reset(td)[1]
+        out.append(torch.cat([td["pose"], td["force"]], -1))
+    env.close()
+    return out
+
+
+def test_same_seed_bit_identical_different_seed_differs():
+    a, b, c = _rollout(7), _rollout(7), _rollout(8)
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not torch.equal(a[0], c[0])
+    a3, b3 = _rollout(3, 10, "box3d"), _rollout(3, 10, "box3d")
+    assert all(torch.equal(x, y) for x, y in zip(a3, b3, strict=True))
+
+
+def test_partial_reset_only_masked_envs():
+    env = make_env("box2d", 4, 0)
+    td = env.reset()
+    for _ in range(5):
+        td["action"] = -td["x_hat"]
+        td = env.step(td)["next"]
+    before = td["pose"].clone()
+    mask = torch.tensor([[True], [False], [True], [False]])
+    inp = td.clone().set("_reset", mask)
+    out = env.reset(inp)
+    assert out is not inp
+    keep = ~mask.squeeze(-1)
+    assert torch.equal(out["pose"][keep], before[keep])
+    assert not torch.equal(out["pose"][~keep], before[~keep])
+    # The reset envs are back in the start region (x in [0.8, 0.99]); their step counters too.
+    assert ((out["pose"][~keep, 0] >= 0.8) & (out["pose"][~keep, 0] <= 0.99)).all()
+    np.testing.assert_array_equal(env.base_env._steps, [0, 5, 0, 5])
+
+
+def test_truncation_at_step_limit_and_termination_on_success():
+    env = make_env("box2d", 2, 0, max_steps=4)
+    td = env.reset()
+    for t in range(4):
+        td["action"] = torch.zeros(2, 3)
+        td = env.step(td)["next"]
+        assert td["truncated"].all() == (t == 3) and not td["terminated"].any()
+    assert td["done"].all()
+    # Start inside the slot at the goal: the first step succeeds -> terminated, not truncated.
+    env = make_env("box2d", 2, 0, start_region={"x": (0.002, 0.004), "y": (-0.001, 0.001),
+                                                 "theta": (-0.002, 0.002)})
+    td = env.reset()
+    td["action"] = -td["x_hat"]
+    nxt = env.step(td)["next"]
+    assert nxt["terminated"].all() and nxt["success"].all() and not nxt["truncated"].any()
+    assert (nxt["reward"] <= 0).all() and (nxt["reward"] > -0.01).all()
+    # The composer path agrees: discount 0 on success (TorchRL's "terminated").
+    cenv = env.base_env.composer_envs[0]
+    assert cenv.task.get_discount(cenv.physics) == 0.0
+
+
+@pytest.mark.parametrize("task,bad", [("box2d", 1e12), ("box3d", float("nan"))])
+def test_instability_truncates_that_env_only(task, bad):
+    env = make_env(task, 3, 0)
+    td = env.reset()
+    td["action"] = -td["x_hat"]
+    td = env.step(td)["next"]
+    env.base_env.composer_envs[1].physics.data.qvel[:] = bad
+    td["action"] = -td["x_hat"]
+    nxt = env.step(td)["next"]
+    assert nxt["unstable"].squeeze(-1).tolist() == [False, True, False]
+    assert nxt["truncated"].squeeze(-1).tolist() == [False, True, False]
+    assert not nxt["terminated"].any()
+    assert env.instability_count == 1
+    assert torch.isfinite(nxt["pose"]).all() and torch.isfinite(nxt["reward"]).all()
+    assert torch.isfinite(nxt["x_hat"]).all()
+    # The env recovers after its reset and keeps stepping.
+    td = env.reset(nxt.clone().set("_reset", nxt["done"]))
+    td["action"] = -td["x_hat"]
+    nxt = env.step(td)["next"]
+    assert not nxt["unstable"].any() and env.instability_count == 1
+
+
+def test_bad_actions_raise_value_error():
+    env = make_env("box3d", 3, 0, vic=True)
+    td = env.reset()
+    a = torch.zeros(3, 12)
+    a[2, 0] = float("nan")
+    a[0, 5] = float("inf")
+    with pytest.raises(ValueError, match=r"index\(es\) \[0, 2\]"):
+        env.step(td.clone().set("action", a))
+    with pytest.raises(ValueError, match=r"\(3, 12\).*got \(3, 6\)"):
+        env.base_env._check_action(torch.zeros(3, 6))
+
+
+def test_transforms():
+    env = make_env("box3d", 4, 0)
+    td = env.reset()
+    torch.testing.assert_close(td["x_hat"], goal_frame_log(td["pose"], "R3xSO3"))
+    roll = env.rollout(6, policy=lambda t: t.set("action", -t["x_hat"]))
+    fn = roll["next", "force_normalised"]
+    assert ((fn >= 0) & (fn <= 1)).all()
+    f, fmax = roll["next", "force"], torch.as_tensor(env.max_force, dtype=torch.float32)
+    torch.testing.assert_close(fn, (f.clamp(-fmax, fmax) + fmax) / (2 * fmax))
+    # Sign duplication on an [N, T] batch: doubled, q -> -q in root and next, rest equal.
+    dup = QuaternionSignDuplication()(roll)
+    assert dup.batch_size == (8, 6)
+    torch.testing.assert_close(dup[:4], roll)
+    for key in ("pose", ("next", "pose")):
+        torch.testing.assert_close(dup[4:][key][..., 3:], -roll[key][..., 3:])
+        torch.testing.assert_close(dup[4:][key][..., :3], roll[key][..., :3])
+    torch.testing.assert_close(dup[4:]["x_hat"], roll["x_hat"])
+    # learn_rotation=False: x_hat is the position only.
+    env2 = make_env("box2d", 2, 0, learn_rotation=False)
+    td2 = env2.reset()
+    torch.testing.assert_close(td2["x_hat"], td2["pose"][:, :2])
+
+
+def test_parallel_env_two_workers():
+    penv = ParallelEnv(2, functools.partial(make_env, "box2d", 3, 0), mp_start_method="spawn")
+    try:
+        penv.set_seed(0)
+        roll = penv.rollout(3, policy=lambda t: t.set("action", -t["x_hat"]))
+        assert roll.batch_size == (2, 3, 3)
+        assert torch.isfinite(roll["next", "pose"]).all()
+        # Workers are seeded differently (set_seed passes on a new seed to the next one).
+        assert not torch.equal(roll["pose"][0, :, 0], roll["pose"][1, :, 0])
+    finally:
+        penv.close()
