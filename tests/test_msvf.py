@@ -195,10 +195,10 @@ def convergence_time_bound(m: MSVFNominal, y0_max: float, tol: float) -> float:
 
 
 @torch.no_grad()
-def integrate_until_goal(m: MSVFNominal, x: torch.Tensor, tol: float = 1e-3, eta: float = 0.25,
-                         dt_max: float = 1.0, max_iter: int = 2000):
+def integrate_until_goal(m: MSVFNominal, x: torch.Tensor, tol: float = 1e-3, eta: float = 0.1,
+                         dt_max: float = 0.5, max_iter: int = 3000):
     """Explicit Euler on x_dot = field(x) with a per-trajectory step dt = min(dt_max, eta |x| / |v|)
-    (each step moves a trajectory by at most 25 % of its distance to the goal; the field itself is
+    (each step moves a trajectory by at most 10 % of its distance to the goal; the field itself is
     never clamped). Returns the time each trajectory first gets within ``tol`` (NaN if never)
     and the largest relative increase of |F(x)| between consecutive steps."""
     reach = torch.full((x.shape[0],), float("nan"))

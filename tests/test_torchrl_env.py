@@ -10,8 +10,12 @@ import torch
 from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
+from tensordict.nn import TensorDictModule
+
 from msvf_rl.envs import QuaternionSignDuplication, make_env
 from msvf_rl.geometry import goal_frame_log
+
+_NOMINAL = TensorDictModule(lambda x: -x, in_keys=["x_hat"], out_keys=["action"])
 
 
 @pytest.mark.parametrize("task", ["box2d", "box3d"])
@@ -65,14 +69,14 @@ def test_partial_reset_only_masked_envs():
     before = td["pose"].clone()
     mask = torch.tensor([[True], [False], [True], [False]])
     inp = td.clone().set("_reset", mask)
-    out = env.reset(inp)
-    assert out is not inp
+    out = env.reset(inp).clone()
     keep = ~mask.squeeze(-1)
     assert torch.equal(out["pose"][keep], before[keep])
     assert not torch.equal(out["pose"][~keep], before[~keep])
     # The reset envs are back in the start region (x in [0.8, 0.99]); their step counters too.
     assert ((out["pose"][~keep, 0] >= 0.8) & (out["pose"][~keep, 0] <= 0.99)).all()
     np.testing.assert_array_equal(env.base_env._steps, [0, 5, 0, 5])
+    assert env.base_env._reset(inp) is not inp  # _reset builds a new TensorDict
 
 
 def test_truncation_at_step_limit_and_termination_on_success():
@@ -134,7 +138,7 @@ def test_transforms():
     env = make_env("box3d", 4, 0)
     td = env.reset()
     torch.testing.assert_close(td["x_hat"], goal_frame_log(td["pose"], "R3xSO3"))
-    roll = env.rollout(6, policy=lambda t: t.set("action", -t["x_hat"]))
+    roll = env.rollout(6, policy=_NOMINAL)
     fn = roll["next", "force_normalised"]
     assert ((fn >= 0) & (fn <= 1)).all()
     f, fmax = roll["next", "force"], torch.as_tensor(env.max_force, dtype=torch.float32)
@@ -157,7 +161,7 @@ def test_parallel_env_two_workers():
     penv = ParallelEnv(2, functools.partial(make_env, "box2d", 3, 0), mp_start_method="spawn")
     try:
         penv.set_seed(0)
-        roll = penv.rollout(3, policy=lambda t: t.set("action", -t["x_hat"]))
+        roll = penv.rollout(3, policy=_NOMINAL)
         assert roll.batch_size == (2, 3, 3)
         assert torch.isfinite(roll["next", "pose"]).all()
         # Workers are seeded differently (set_seed passes on a new seed to the next one).

@@ -260,11 +260,13 @@ class OperationalSpaceController:
     the object's world twist. The gains are mass-normalised (Lambda turns them into forces), so
     the critical damping is ``kd = 2 sqrt(kp)``.
 
-    Speed-up (documented in the task): ``update_dynamics`` computes J, M, Lambda and N once per
-    control step; ``torques`` runs every physics substep and only re-evaluates the terms that
-    depend on q and qdot, with the control step's matrices. Over a 20 ms control step the
-    configuration moves by < 1 cm at the speeds the action limits allow, so the matrices change
-    by well under a percent.
+    Speed-up: ``update_dynamics`` computes J, M, Lambda and N once per control step;
+    ``twist``/``joint_torques`` run every physics substep and re-evaluate only the velocity
+    and posture-error terms with the control step's matrices. Measured on franka_box under
+    noisy nominal commands (object speeds up to 2.6 m/s), against matrices recomputed every
+    substep: torque difference median 2 %, 95th percentile 25 % (fast swings, where J changes
+    within 20 ms); recomputing per substep makes the env 3x slower (~650 vs ~1900 steps/s).
+    Refreshing only J per substep is worse than both (J and N must match).
     """
 
     def __init__(

@@ -127,8 +127,8 @@ class InsertionTask(composer.Task, abc.ABC):
         self.success = False
         self.reward = -1.0
         self.steps = 0
-        # Diagnostic (tests, benchmarks): deepest contact in the last control step, tracked
-        # only when enabled (it costs a contact-array read per substep).
+        # Diagnostic (tests, benchmarks): deepest contact of the scene in the last control
+        # step, tracked only when enabled (it costs a contact-array read per substep).
         self.track_penetration = False
         self.max_penetration = 0.0
         self._object_geom_ids = None
@@ -210,7 +210,8 @@ class InsertionTask(composer.Task, abc.ABC):
             return False
         geom = d.contact.geom[:n]
         mine = np.isin(geom, self._object_geom_ids).any(axis=1)
-        return bool((d.contact.dist[:n][mine] < 0).any())
+        # A micrometre of tolerance: a box resting exactly on a face reads dist ~ -1e-16.
+        return bool((d.contact.dist[:n][mine] < -1e-6).any())
 
     def before_step(self, physics, action, random_state):
         a = np.asarray(action, dtype=np.float64)

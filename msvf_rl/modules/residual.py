@@ -15,8 +15,19 @@ from torch import nn
 __all__ = ["check_features", "MLPResidual", "ImpedanceHead"]
 
 
+_is_wrapped = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", lambda x: False)
+
+
+def _under_transform(x: torch.Tensor) -> bool:
+    """True under vmap/grad transforms or torch.compile, which cannot branch on tensor data
+    (TorchRL's GAE vmaps the value network); such calls skip the NaN check, the data having
+    been checked when the actor produced it."""
+    return torch.compiler.is_compiling() or _is_wrapped(x)
+
+
 def check_features(x: torch.Tensor, expected: int, what: str) -> None:
-    """Raise ``ValueError`` if ``x`` has the wrong last dimension or contains NaN rows.
+    """Raise ``ValueError`` if ``x`` has the wrong last dimension or contains NaN rows (the NaN
+    check is skipped under torch.func transforms and torch.compile, see ``_under_transform``).
 
     A NaN observation would otherwise propagate into a NaN action that the physics turns
     into a blow-up far from its cause, so it is rejected at the policy input.
@@ -25,6 +36,8 @@ def check_features(x: torch.Tensor, expected: int, what: str) -> None:
         raise ValueError(
             f"{what}: expected {expected} features in the last dimension, got shape {tuple(x.shape)}"
         )
+    if _under_transform(x):
+        return
     nan_rows = torch.isnan(x).any(dim=-1)
     if bool(nan_rows.any()):
         raise ValueError(

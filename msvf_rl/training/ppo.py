@@ -261,7 +261,8 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
         normalize_advantage=cfg.ppo.normalize_advantage,
         loss_critic_type="l2",
     )
-    gae = GAE(gamma=cfg.ppo.gamma, lmbda=cfg.ppo.gae_lambda, value_network=critic, average_gae=False)
+    # deactivate_vmap: the modules check their input for NaN rows (data-dependent control flow).
+    gae = GAE(gamma=cfg.ppo.gamma, lmbda=cfg.ppo.gae_lambda, value_network=critic, average_gae=False, deactivate_vmap=True)
     log_prob_key = loss_module.tensor_keys.sample_log_prob
     duplicate = (
         QuaternionSignDuplication(pose_key="pose", quat_slice=slice(3, 7))
