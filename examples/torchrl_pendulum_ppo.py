@@ -70,7 +70,8 @@ def main(iterations: int = 20, frames_per_batch: int = 200, method: str = "msvf_
                        nominal_key="x_hat", residual_keys=("x_hat",), spec=env.action_spec)
     critic = make_critic(["x_hat"], 2)
     collector = Collector(env, actor, frames_per_batch=frames_per_batch,
-                          total_frames=frames_per_batch * iterations)
+                          total_frames=frames_per_batch * iterations,
+                          auto_register_policy_transforms=False)  # no recurrent state to track
     advantage = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=True)
     loss_module = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.01)
     optim = torch.optim.Adam(loss_module.parameters(), lr=3e-4)

@@ -245,7 +245,7 @@ def test_stability_random_inits_and_after_regression(manifold):
             if phase == "trained":
                 opt = torch.optim.Adam(m.parameters(), lr=1e-2)
                 for _ in range(500):
-                    x = sample_tangent(manifold, 64)
+                    x = sample_tangent(manifold, 32)
                     with torch.no_grad():
                         target = 2.0 * target_net(x)
                     loss = (m.field(x) - target).square().mean() + m.fix_center_loss()

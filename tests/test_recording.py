@@ -221,7 +221,8 @@ def test_record_command_writes_mcap_and_video(tmp_path):
     assert str(mcap) in out and str(video) in out
     _, msgs = read_mcap(mcap)
     assert len(msgs[TOPIC_TF]) == 5
-    frames = list(imageio.get_reader(video))
+    with imageio.get_reader(video) as reader:
+        frames = [f for f in reader]  # not list(reader): its length hint is inf
     assert len(frames) == 3  # steps 0 and 2 (every 2nd control step) and the final state
     assert frames[0].shape == (240, 320, 3) and frames[0].std() > 0  # not a blank image
 
@@ -231,8 +232,9 @@ def test_sigint_leaves_a_readable_recording(tmp_path):
     out = tmp_path / "interrupted.mcap"
     proc = cli("msvf_rl.record", f"run={run}", "episodes=1000", "video=false", f"out={out}")
     try:
-        line = proc.stdout.readline()  # printed when the recording starts
-        assert "recording" in line, proc.stderr.read()
+        # Hydra logs to stdout too; wait for the line printed when the recording starts.
+        started = any("msvf_rl.record: recording" in line for line in iter(proc.stdout.readline, ""))
+        assert started, f"the recording did not start (exit status {proc.poll()})"
         time.sleep(1.5)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)

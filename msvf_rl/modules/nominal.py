@@ -84,7 +84,7 @@ class MSVFNominal(nn.Module):
       LeakyReLU is 1-Lipschitz, so ``H`` is c-Lipschitz and ``|H| <= c``. Then
       ``|H~| <= 2c`` and ``Lip(f) <= sup|d| Lip(H~) + Lip(d) sup|H~| <= c (1 + 2 * 1/2) = 2c``
       (``c`` on R^n). The scale is chosen from the step size as ``c = kappa / (h * 2)``
-      (``kappa / h`` on R^n), i.e. **h * Lip(f) <= kappa < 1**: every Euler step
+      (``kappa / h`` on R^n; 2.5 and 5 with the defaults), i.e. **h * Lip(f) <= kappa < 1**: every Euler step
       ``y -> y + h f(y)`` is a bi-Lipschitz homeomorphism with singular values of its Jacobian
       in ``[1 - kappa, 1 + kappa]`` (so ``det J_F > 0``), and the discrete ``F`` is a
       diffeomorphism by construction, for any parameters. For RK4 the increment is
@@ -94,16 +94,18 @@ class MSVFNominal(nn.Module):
       ``lipschitz=False`` (thesis): plain MLP, no bound, invertibility not guaranteed.
 
     Latent field ``g(y) = -s(y) * y / sqrt(|y|^2 + rho^2)``. ``rho`` smooths the thesis'
-    ``-y/|y|`` at ``y = 0``: with the default ``rho = 1`` the field is ``~ -s y`` near the goal
-    (close to the linear field at init) and has speed ``~ s`` far away; ``rho -> 0`` recovers the
-    unit-direction field (``rho = 0`` is allowed, then ``g(0) = 0``). Speed
+    ``-y/|y|`` at ``y = 0``: with the default ``rho = 1`` the latent field is ``~ -s y`` (like the
+    linear field, exponential convergence) for ``|y| << 1`` and has speed ``~ s`` (bounded) far
+    away; ``rho -> 0`` recovers the unit-direction field (``rho = 0`` is allowed, ``g(0) = 0``).
+    Near the goal the pulled-back field is ``~ -(s/rho) x`` whatever ``F`` is (a conjugate of
+    ``-s I`` is ``-s I``), so no MSVF can spiral right at the goal. Speed
     ``speed="exp_tanh"`` (default): ``s = exp(tanh(S(y)))`` in ``[1/e, e]``, bounded away from 0
     so regression cannot collapse it; ``speed="softplus"`` (thesis) is unbounded below.
     Along a trajectory of the field, ``d|F(x)|/dt = -s |y| / sqrt(|y|^2 + rho^2) < 0``.
 
     Jacobian ``J_F`` is propagated in forward mode alongside the solver steps
-    (``J <- J + h J_f(y) J`` for Euler) from the MLP's layer Jacobians, as batched matmuls; it is
-    differentiable with ordinary autograd. Pullback: ``J_F z = g`` by ``torch.linalg.solve``. Guard:
+    (``J <- J + h J_f(y) J`` for Euler) through the MLP's layers, as matmuls folded over the batch
+    (not autograd.functional / jacfwd); it is differentiable with ordinary autograd. Pullback: ``J_F z = g`` by ``torch.linalg.solve``. Guard:
     rows whose ``det J_F <= 0`` or whose condition-number bound
     ``2 (|J|_F^2 / n)^{n/2} / |det J|`` (Guggenheimer-Edelman-Johnson, an upper bound on the
     2-norm condition number, costs one LU) exceeds ``cond_max`` are solved by damped least

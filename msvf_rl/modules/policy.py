@@ -18,7 +18,7 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from msvf_rl.geometry import TANGENT_DIM
 from msvf_rl.modules.nominal import LinearNominal, MSVFNominal
-from msvf_rl.modules.residual import ImpedanceHead, MLPResidual, check_features
+from msvf_rl.modules.residual import ImpedanceHead, MLPResidual
 
 __all__ = [
     "METHODS",

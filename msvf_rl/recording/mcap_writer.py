@@ -18,7 +18,7 @@ topic                       schema                      content
                                                         at the start (lifetime 0 = forever)
 ``/scene/object``           foxglove.SceneUpdate        the object's box geoms, per step
 ``/robot/joint_states``     foxglove.JointStates        Franka arm joints: position, velocity,
-                                                        effort = commanded motor torque, per step
+                                                        effort = motor torque (after its limits)
 ``/policy/action``          msvf_rl.Action (JSON)       action sent to the env, split into
                                                         ``command`` and ``gains``; ``loc``, ``scale``
 ``/policy/parts``           msvf_rl.PolicyParts (JSON)  ``nominal``, ``residual`` (action-sized,
@@ -341,7 +341,7 @@ class SceneLogger:
             names, joints, motors = self._joints
             ph = self._env.physics
             j, mot = ph.bind(joints), ph.bind(motors)
-            self.rec.write_proto(TOPIC_JOINTS, joint_states(names, j.qpos, j.qvel, mot.ctrl, t_ns), t_ns)
+            self.rec.write_proto(TOPIC_JOINTS, joint_states(names, j.qpos, j.qvel, mot.force, t_ns), t_ns)
         self.rec.write_json("msvf_rl.ObjectState", {k: obs[k] for k in ("pose", "x_hat", "force", "force_normalised")
                                                     if k in obs}, t_ns)
 

@@ -1,0 +1,170 @@
+"""Actor/critic composition, impedance head, error handling and reuse in a plain TorchRL pipeline."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from msvf_rl.modules import (ImpedanceHead, LinearNominal, MLPResidual, MSVFNominal, find_msvf,
+                             make_actor, make_critic)
+
+# (manifold, command_dim, pose_dim): full rotation and fixed-rotation (learn_rotation=False) modes
+SETUPS = [("R2xSO2", 3, 3), ("R3xSO3", 6, 7), ("R2", 2, 3), ("R3", 3, 7)]
+METHODS = ["mlp", "msvf", "linear_residual", "msvf_residual"]
+
+
+def make_td(manifold_dim: int, pose_dim: int, batch=(8,), force_dim: int | None = None) -> TensorDict:
+    td = TensorDict({"x_hat": torch.rand(*batch, manifold_dim) * 2 - 1,
+                     "pose": torch.randn(*batch, pose_dim)}, batch)
+    if force_dim:
+        td["force_normalised"] = torch.rand(*batch, force_dim)
+    return td
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("manifold,command_dim,pose_dim", SETUPS)
+def test_actor_keys_shapes_and_decomposition(method, manifold, command_dim, pose_dim):
+    gain_dim = 0 if method == "msvf" else command_dim
+    actor = make_actor(method, manifold, command_dim, gain_dim, residual_in_dim=pose_dim)
+    td = actor(make_td(command_dim, pose_dim))
+    action_dim = command_dim + gain_dim
+    for key in ("action", "loc", "scale", "nominal", "residual"):
+        assert td[key].shape == (8, action_dim), key
+    assert td["action_log_prob"].shape == (8,) and torch.isfinite(td["action_log_prob"]).all()
+    torch.testing.assert_close(td["loc"], td["nominal"] + td["residual"], rtol=0, atol=0)
+    torch.testing.assert_close(td["scale"], torch.full((8, action_dim), math.exp(-0.5)))
+    gains = td["loc"][:, command_dim:]
+    assert (gains.abs() <= 1).all()
+    if method in ("linear_residual", "msvf_residual"):
+        # zero-initialised residual: training starts from the nominal policy, mid-range gains
+        torch.testing.assert_close(td["residual"], torch.zeros_like(td["residual"]))
+    if method == "linear_residual":
+        torch.testing.assert_close(td["nominal"][:, :command_dim], -td["x_hat"], atol=1e-5, rtol=1e-5)
+    assert (find_msvf(actor) is not None) == method.startswith("msvf")
+
+
+def test_deterministic_action_is_mean_and_batch_dims():
+    actor = make_actor("msvf_residual", "R3xSO3", 6, 6, residual_in_dim=7)
+    td = make_td(6, 7, batch=(4, 5))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = actor(td.clone())
+    torch.testing.assert_close(out["action"], out["loc"])
+    assert out["action"].shape == (4, 5, 12)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = actor(td.clone())
+    assert not torch.allclose(out["action"], out["loc"])
+
+
+def test_residual_reads_several_keys_and_nominal_reads_x_hat():
+    actor = make_actor("msvf_residual", "R2xSO2", 3, 3, residual_in_dim=6,
+                       residual_keys=("pose", "force_normalised"), residual_zero_init=False)
+    td = make_td(3, 3, force_dim=3)
+    out = actor(td.clone())
+    # the nominal does not see the force, the residual does
+    td2 = td.clone()
+    td2["force_normalised"] = torch.rand(8, 3)
+    out2 = actor(td2)
+    torch.testing.assert_close(out["nominal"], out2["nominal"])
+    assert not torch.allclose(out["residual"], out2["residual"])
+    msvf = find_msvf(actor)
+    torch.testing.assert_close(out["nominal"][:, :3], msvf(td["x_hat"]))
+
+
+def test_gains_only_mode_and_lambda():
+    actor = make_actor("linear_residual", "R2xSO2", 3, 3, residual_in_dim=3,
+                       residual_output="gains", residual_zero_init=False)
+    out = actor(make_td(3, 3))
+    # the velocity command is the nominal's alone; the residual only sets gains
+    torch.testing.assert_close(out["loc"][:, :3], -out["x_hat"])
+    torch.testing.assert_close(out["residual"][:, :3], torch.zeros(8, 3))
+    assert (out["residual"][:, 3:].abs() <= 1).all() and out["residual"][:, 3:].abs().sum() > 0
+
+    td = make_td(3, 3)
+    torch.manual_seed(0)
+    a1 = make_actor("linear_residual", "R2xSO2", 3, 3, residual_in_dim=3, residual_zero_init=False)
+    torch.manual_seed(0)
+    a2 = make_actor("linear_residual", "R2xSO2", 3, 3, residual_in_dim=3, residual_zero_init=False, lam=2.0)
+    r1, r2 = a1(td.clone())["residual"], a2(td.clone())["residual"]
+    torch.testing.assert_close(r2[:, :3], 2 * r1[:, :3])  # lambda scales the command...
+    torch.testing.assert_close(r2[:, 3:], r1[:, 3:])  # ...not the gains
+
+
+def test_impedance_head_and_residual_zero_init():
+    head = ImpedanceHead(3, 3)
+    cmd, gains = head(torch.tensor([[1.0, 2.0, 3.0, -50.0, 0.0, 50.0]]))
+    torch.testing.assert_close(cmd, torch.tensor([[1.0, 2.0, 3.0]]))
+    assert gains[0, 0] == pytest.approx(-1.0) and gains[0, 1] == 0 and gains[0, 2] == pytest.approx(1.0)
+    res = MLPResidual(4, 5)
+    assert (res(torch.randn(3, 4)) == 0).all()
+    assert MLPResidual(4, 5, zero_init=False)(torch.randn(3, 4)).abs().sum() > 0
+
+
+def test_critic():
+    critic = make_critic(["pose", "force_normalised"], 10)
+    td = critic(make_td(6, 7, force_dim=3))
+    assert td["state_value"].shape == (8, 1)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(method="msvf", gain_dim=3), "no learned network to output gains"),
+    (dict(method="mlp", residual_output="gains"), "linear_residual"),
+    (dict(method="msvf", residual_output="gains", gain_dim=0), "linear_residual"),
+    (dict(method="linear_residual", residual_output="gains", gain_dim=0), "gain_dim=0"),
+    (dict(method="ppo"), "valid"),
+    (dict(residual_output="velocity"), "valid"),
+    (dict(command_dim=6), "tangent dim 3"),
+    (dict(manifold="SE3"), "valid"),
+])
+def test_invalid_combinations_raise(kwargs, match):
+    args = dict(method="msvf_residual", manifold="R2xSO2", command_dim=3, gain_dim=3, residual_in_dim=3)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        make_actor(**args)
+
+
+def test_bad_inputs_raise():
+    actor = make_actor("msvf_residual", "R3xSO3", 6, 6, residual_in_dim=7)
+    td = make_td(6, 6)  # pose with 6 instead of 7 features
+    with pytest.raises(ValueError, match="expected 7 .*got shape \\(8, 6\\)"):
+        actor(td)
+    td = make_td(6, 7)
+    td["x_hat"][2, 0] = float("nan")
+    with pytest.raises(ValueError, match="1 of 8 input rows contain NaN"):
+        actor(td)
+    td = make_td(6, 7)
+    td["pose"][[0, 3, 5], 1] = float("nan")
+    with pytest.raises(ValueError, match="3 of 8 input rows contain NaN"):
+        actor(td)
+    with pytest.raises(ValueError, match="expected 2"):
+        LinearNominal("R2")(torch.zeros(3, 3))
+
+
+def test_find_msvf_on_plain_modules():
+    assert find_msvf(MLPResidual(3, 3)) is None
+    m = MSVFNominal("R2")
+    assert find_msvf(torch.nn.Sequential(m)) is m
+
+
+def _load_example():
+    path = Path(__file__).resolve().parents[1] / "examples" / "torchrl_pendulum_ppo.py"
+    spec = importlib.util.spec_from_file_location("torchrl_pendulum_ppo", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("method", ["msvf_residual", "mlp"])
+def test_reuse_in_plain_torchrl_ppo(method):
+    """TorchRL's PendulumEnv + Collector + GAE + ClipPPOLoss with our actor and critic."""
+    example = _load_example()
+    out = example.main(iterations=2, frames_per_batch=100, method=method, verbose=False)
+    assert len(out["history"]) == 2
+    assert all(math.isfinite(h["loss"]) for h in out["history"])
+    assert out["param_change"] > 0
