@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from omegaconf import OmegaConf

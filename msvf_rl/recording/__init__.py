@@ -15,7 +15,7 @@ its functions, and importing ``msvf_rl.recording.video`` stays free of both.
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +40,6 @@ class EpisodeTrace:
     residual: np.ndarray | None
     reward: np.ndarray
     success: bool
-    extra: dict = field(default_factory=dict)
 
     @property
     def steps(self) -> int:

@@ -6,7 +6,8 @@ Foxglove's Plot and Raw Messages panels read directly (``/policy/action.command[
 named fields instead of KeyValuePair strings that would have to be parsed back into numbers.
 
 Topics (log time = simulation time in ns, monotonic over the whole file: episode k starts one
-control step after episode k-1 ended):
+control step after episode k-1 ended; actions, parts and gains carry the time of the state the
+action was computed from, ``/episode`` the time of the state it led to):
 
 ==========================  ==========================  ============================================
 topic                       schema                      content
