@@ -1,3 +1,33 @@
 """msvf-rl: residual reinforcement learning with learnable stable priors (MSVF) on TorchRL."""
 
+import ctypes.util
+import os
+import sys
+import warnings
+
 __version__ = "0.1.0"
+
+
+def configure_headless_gl() -> str | None:
+    """Choose MuJoCo's offscreen OpenGL backend: ``MUJOCO_GL`` / ``PYOPENGL_PLATFORM``.
+
+    MuJoCo reads ``MUJOCO_GL`` when it is first imported (dm_control and ``torchrl.envs``
+    import it), so this runs when ``msvf_rl`` itself is imported. EGL when libEGL is installed
+    (Debian: libegl1, libegl-mesa0, libgl1-mesa-dri; Mesa's llvmpipe renders on the CPU),
+    else OSMesa (libosmesa6). A value the user already set wins. Without it, dm_control falls
+    back to GLFW, which needs a display. Returns the backend, or None when mujoco was already
+    imported without ``MUJOCO_GL`` (too late for this process).
+    """
+    backend = os.environ.get("MUJOCO_GL")
+    if not backend:
+        backend = "egl" if ctypes.util.find_library("EGL") else "osmesa"
+        if "mujoco" in sys.modules:
+            warnings.warn(f"mujoco was imported before msvf_rl; offscreen rendering may fail: "
+                          f"set MUJOCO_GL={backend} in the environment", stacklevel=2)
+            return None
+        os.environ["MUJOCO_GL"] = backend
+    os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+    return backend
+
+
+configure_headless_gl()

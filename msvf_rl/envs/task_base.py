@@ -316,10 +316,17 @@ def control_step(env: composer.Environment, action: np.ndarray) -> bool:
             task.before_substep(physics, action, rs)
             mujoco.mj_step(m, d)
             task.after_substep(physics, rs)
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+            return True
+        # After mj_step the derived quantities (xpos, Jacobians, contacts) describe the state
+        # before the last integration. One mj_forward makes them a function of the current
+        # integration state: the outcome and the next control step read fresh kinematics, and
+        # a state restored with mj_setState + mj_forward (InsertionEnv.set_runtime_state)
+        # continues bit-identically.
+        mujoco.mj_forward(m, d)
         task.after_step(physics, rs)
     except (rl_control.PhysicsError, FloatingPointError):
         return True
     if int(warnings[_INSTABILITY_WARNINGS].sum()) > before:
         return True
-    return not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
-                and np.isfinite(task.force).all())
+    return not np.isfinite(task.force).all()

@@ -14,6 +14,9 @@ reset by the next ``reset`` like any finished env.
 
 from __future__ import annotations
 
+import copy
+
+import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -137,6 +140,49 @@ class InsertionEnv(EnvBase):
         self._truncated &= ~self._terminated
         return self._output(with_reward=True)
 
+    # ------------------------------------------------------------------ checkpointing
+    _BUFFERS = ("_pose", "_force", "_reward", "_success", "_unstable", "_terminated",
+                "_truncated", "_steps")
+
+    def get_runtime_state(self) -> dict:
+        """Everything a training checkpoint needs to continue these episodes exactly: per
+        env the MuJoCo integration state (incl. warm start), the composer random state and
+        the task's numeric attributes (pose, outcome, step count, ...), plus the batch
+        buffers. Derived MuJoCo quantities are recomputed on restore (see control_step)."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        envs = []
+        for env in self._envs:
+            m, d = env.physics.model.ptr, env.physics.data.ptr
+            state = np.empty(mujoco.mj_stateSize(m, spec))
+            mujoco.mj_getState(m, d, state, spec)
+            envs.append({
+                "physics": state,
+                "random": env.random_state.get_state(),
+                "task": _numeric_attributes(env.task),
+                "reset_next_step": env._reset_next_step,
+            })
+        return {"task": self.task_name, "envs": envs,
+                "buffers": {k: getattr(self, k).copy() for k in self._BUFFERS},
+                "instability_count": self.instability_count}
+
+    def set_runtime_state(self, state: dict) -> None:
+        if state.get("task") != self.task_name or len(state.get("envs", ())) != len(self._envs):
+            raise ValueError(f"runtime state of task {state.get('task')!r} with "
+                             f"{len(state.get('envs', ()))} envs does not fit this "
+                             f"{self.task_name!r} env with {len(self._envs)} envs")
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        for env, s in zip(self._envs, state["envs"]):
+            m, d = env.physics.model.ptr, env.physics.data.ptr
+            mujoco.mj_setState(m, d, np.asarray(s["physics"], dtype=np.float64), spec)
+            mujoco.mj_forward(m, d)
+            env.random_state.set_state(s["random"])
+            for k, v in s["task"].items():
+                setattr(env.task, k, copy.deepcopy(v))
+            env._reset_next_step = s["reset_next_step"]
+        for k, v in state["buffers"].items():
+            getattr(self, k)[...] = v
+        self.instability_count = int(state["instability_count"])
+
     # ------------------------------------------------------------------ helpers
     def _check_action(self, action: torch.Tensor) -> np.ndarray:
         expected = (len(self._envs), self.action_dim)
@@ -171,3 +217,12 @@ class InsertionEnv(EnvBase):
             env.close()
         self._envs = []
         super().close(raise_if_closed=raise_if_closed)
+
+
+def _numeric_attributes(task) -> dict:
+    """The task's plain numeric state (arrays it owns and scalars). Left out: references to
+    MuJoCo objects, entities and callables, and arrays that are views (``base`` set), such
+    as a task's windows into ``MjData``: those follow the restored physics by themselves."""
+    return {k: copy.deepcopy(v) for k, v in vars(task).items()
+            if isinstance(v, (np.generic, bool, int, float))
+            or (isinstance(v, np.ndarray) and v.base is None)}

@@ -1,42 +1,21 @@
 """Headless offscreen rendering of episodes to MP4 (imageio-ffmpeg) or GIF.
 
-MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when ``mujoco`` is first imported, so
-``configure_headless_gl()`` must run before anything imports mujoco, dm_control or
-``torchrl.envs`` (which imports mujoco while probing for ``mujoco.mjx``), and after torch
-(STACK_NOTES: a CUDA torch imported after dm_control with EGL segfaulted). Choice: EGL
-when libEGL is installed (Debian: libegl1, libegl-mesa0, libgl1-mesa-dri; Mesa's llvmpipe
-renders on the CPU, a GPU driver is used where there is one), else OSMesa (libosmesa6).
-A value already set by the user wins.
+MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when ``mujoco`` is first imported;
+``msvf_rl.configure_headless_gl`` (run on ``import msvf_rl``) sets it: EGL when libEGL is
+installed, else OSMesa. Note ``torchrl.envs`` imports mujoco too (it probes for
+``mujoco.mjx``), so import msvf_rl before torchrl in scripts that render.
 """
 
 from __future__ import annotations
 
-import ctypes.util
-import os
-import sys
-import warnings
+from msvf_rl import configure_headless_gl  # noqa: F401  (re-exported)
+
 from pathlib import Path
 
 import numpy as np
 
 # Fixed camera of each task (defined in msvf_rl/envs/entities.py and franka_tasks.py).
 TASK_CAMERAS = {"box2d": "top", "box3d": "side", "franka_box": "franka", "franka_ubongo": "franka"}
-
-
-def configure_headless_gl() -> str | None:
-    """Set MUJOCO_GL / PYOPENGL_PLATFORM for offscreen rendering; returns the backend, or None
-    (with a warning) when mujoco was imported first without MUJOCO_GL."""
-    backend = os.environ.get("MUJOCO_GL")
-    if not backend:
-        backend = "egl" if ctypes.util.find_library("EGL") else "osmesa"
-        if "mujoco" in sys.modules:
-            # Too late for this process: mujoco has chosen its GL context already.
-            warnings.warn(f"mujoco was imported before configure_headless_gl(); offscreen rendering may "
-                          f"fail: set MUJOCO_GL={backend} in the environment", stacklevel=2)
-            return None
-        os.environ["MUJOCO_GL"] = backend
-    os.environ.setdefault("PYOPENGL_PLATFORM", backend)
-    return backend
 
 
 class FrameRenderer:

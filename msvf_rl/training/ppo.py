@@ -244,9 +244,6 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     actor, critic = actor.to(device), critic.to(device)
     msvf = find_msvf(actor)
 
-    # 3. collector
-    frames_per_batch = cfg.num_envs * cfg.ppo.horizon
-    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=device)
 
     # 4. loss and advantage
     loss_module = InsertionPPOLoss(
@@ -275,22 +272,28 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     critic_params = list(critic.parameters())
     opt_actor = torch.optim.Adam(actor_params, lr=cfg.ppo.lr_actor, weight_decay=cfg.ppo.weight_decay)
     opt_critic = torch.optim.Adam(critic_params, lr=cfg.ppo.lr_critic, weight_decay=cfg.ppo.weight_decay)
+    # One Adam over both param groups (its state, not the two inputs', is what steps).
     optim = group_optimizers(opt_actor, opt_critic)
 
-    # 6. resume
+    # 6. resume: weights first, so the collector starts from the trained policy
     start_epoch, frames, elapsed = 0, 0, 0.0
     if resume_state is not None:
         actor.load_state_dict(resume_state["actor"])
         critic.load_state_dict(resume_state["critic"])
-        opt_actor.load_state_dict(resume_state["opt_actor"])
-        opt_critic.load_state_dict(resume_state["opt_critic"])
-        env.base_env.set_runtime_state(resume_state["env_runtime"])
-        # The collector reset the envs when it was built; continue from the saved observation.
-        collector._carrier = resume_state["carrier"].to(collector._carrier.device)
-        torch.set_rng_state(resume_state["torch_rng"])
+        optim.load_state_dict(resume_state["optim"])
         start_epoch, frames, elapsed = resume_state["epoch"], resume_state["frames"], resume_state["elapsed"]
 
-    # 7. loggers
+    # 7. collector
+    frames_per_batch = cfg.num_envs * cfg.ppo.horizon
+    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=device)
+    if resume_state is not None:
+        # The collector reset the envs when it was built: put back the episodes in flight and
+        # the observation they were at (the collector keeps it in its private carrier).
+        env.base_env.set_runtime_state(resume_state["env_runtime"])
+        collector._carrier = resume_state["carrier"].to(collector._carrier.device)
+        torch.set_rng_state(resume_state["torch_rng"])
+
+    # 8. loggers
     csv_log = CSVLog(run_dir / "metrics.csv", resume_epoch=start_epoch if resume_state else None)
     if resume_state is None:
         write_run_metadata(run_dir, cfg)
@@ -301,7 +304,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
 
         bar = tqdm(total=cfg.epochs, initial=start_epoch, desc=f"{cfg.env.name}/{cfg.policy.method}", unit="epoch")
 
-    # 8. loop
+    # 9. loop
     row = {}
     collector_iter = iter(collector)
     end_epoch = cfg.epochs if stop_after_epochs is None else min(cfg.epochs, start_epoch + stop_after_epochs)
@@ -380,8 +383,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
                 "elapsed": elapsed,
                 "actor": actor.state_dict(),
                 "critic": critic.state_dict(),
-                "opt_actor": opt_actor.state_dict(),
-                "opt_critic": opt_critic.state_dict(),
+                "optim": optim.state_dict(),
                 "env_runtime": env.base_env.get_runtime_state(),
                 "carrier": collector._carrier.clone(),
                 "torch_rng": torch.get_rng_state(),
