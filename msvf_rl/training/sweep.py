@@ -1,0 +1,80 @@
+"""Resumable grids of training runs for benchmarks and reproduction scripts.
+
+Each run lives in a fixed directory; invoking a grid again skips finished runs, resumes
+interrupted ones (from their last epoch checkpoint) and starts missing ones, so a grid can be
+spread over several sittings. Training and evaluation run as subprocesses of the public
+commands, so every number has the exact command that produced it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from msvf_rl.training.run_files import CheckpointError, load_checkpoint
+
+
+def finished_epochs(run_dir: Path) -> int:
+    try:
+        return int(load_checkpoint(Path(run_dir) / "checkpoint.pt", required=("format", "epoch"))["epoch"])
+    except CheckpointError:
+        return 0
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    with open(log, "a") as f:
+        f.write(f"\n$ {shlex.join(cmd)}\n")
+        f.flush()
+        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"command failed ({proc.returncode}): {shlex.join(cmd)}; see {log}")
+
+
+def train_command(run_dir: Path, overrides: list[str]) -> list[str]:
+    return [sys.executable, "-m", "msvf_rl.train", *overrides, f"hydra.run.dir={run_dir}", "progress=false"]
+
+
+def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:
+    """Train ``run_dir`` to ``epochs`` epochs; returns 'done', 'resumed' or 'started'."""
+    run_dir = Path(run_dir)
+    have = finished_epochs(run_dir)
+    if have >= epochs:
+        return "done"
+    log = run_dir.parent / f"{run_dir.name}.log"
+    if have > 0:
+        _run([sys.executable, "-m", "msvf_rl.train", f"resume={run_dir}", f"epochs={epochs}",
+              f"hydra.run.dir={run_dir}/.resume/{int(time.time())}", "progress=false"], log)
+        return "resumed"
+    _run(train_command(run_dir, [*overrides, f"epochs={epochs}"]), log)
+    return "started"
+
+
+def ensure_evaluated(run_dir: Path, epoch: int, episodes: int, deterministic: bool = False,
+                     extra: list[str] | None = None, tag: str = "") -> dict:
+    """Evaluation result of one snapshot (computed once, then read from its JSON file)."""
+    name = f"epoch_{epoch}" + ("_det" if deterministic else "") + (f"_{tag}" if tag else "")
+    path = Path(run_dir) / "eval" / f"{name}.json"
+    if path.is_file():
+        res = json.loads(path.read_text())
+        if res.get("episodes") == episodes:
+            return res
+    cmd = [sys.executable, "-m", "msvf_rl.evaluate", f"run={run_dir}", f"epoch={epoch}",
+           f"episodes={episodes}", f"deterministic={str(deterministic).lower()}", *(extra or [])]
+    if tag:
+        cmd.append(f"tag={tag}")
+    _run(cmd, Path(run_dir).parent / f"{Path(run_dir).name}.eval.log")
+    return json.loads(path.read_text())
+
+
+def wall_minutes(run_dir: Path) -> float:
+    state = torch.load(Path(run_dir) / "checkpoint.pt", map_location="cpu", weights_only=False)
+    return state["elapsed"] / 60.0
