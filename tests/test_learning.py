@@ -1,0 +1,45 @@
+"""A CI-sized learning check: 20,000 frames of PPO must make the Box2D policy insert far more
+often than the untrained one (which is the linear-like nominal: it sticks on the rim)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from msvf_rl.training import ppo
+from msvf_rl.training.cli import CONF_DIR
+from msvf_rl.training.config import register_configs
+from msvf_rl.training.evaluation import run_episodes
+
+register_configs()
+EPOCHS, ENVS, EVAL_EPISODES, EVAL_SEED = 10, 20, 50, 777
+# Measured with this budget (seed 0, 1 thread): deterministic success 0.02 -> 0.42.
+MARGIN = 0.2
+
+
+@pytest.mark.slow
+def test_ppo_raises_box2d_success_over_the_untrained_policy(tmp_path):
+    overrides = [
+        "env=box2d", "policy=msvf_residual", f"num_envs={ENVS}", "ppo.horizon=100",
+        "ppo.minibatch_size=500", f"epochs={EPOCHS}", f"eval_every={EPOCHS}", "eval_episodes=0",
+        "progress=false", "tensorboard=false", "threads=1", "seed=0",
+    ]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    torch.manual_seed(cfg.seed)
+    env = ppo.build_env(cfg, num_envs=EVAL_EPISODES, seed=EVAL_SEED)
+    info = ppo.env_info(env)
+    untrained, _, _ = ppo.build_models(cfg, info)
+
+    def success(actor) -> float:
+        env.set_seed(EVAL_SEED)  # the same start states for both policies
+        return run_episodes(env, actor, EVAL_EPISODES, deterministic=True, max_steps=info["max_steps"]).success_rate
+
+    before = success(untrained)
+    ppo.train(cfg, tmp_path)
+    trained, _, _ = ppo.build_models(cfg, info)
+    trained.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=False)["actor"])
+    after = success(trained)
+    env.close()
+    assert after >= before + MARGIN, f"success {before:.2f} -> {after:.2f}, expected a gain of {MARGIN}"
