@@ -5,7 +5,8 @@ All runs drive the linear nominal (action = -x_hat), so most boxes end up presse
 the same controller (``task_space_force`` every substep, norm clipping per control step,
 contact wrench via ``mj_rnePostConstraint`` when there are contacts) in a bare Python loop
 over ``mujoco.MjData``s: the floor for any Python-side implementation. Target (issue #4):
->= 3,000 Box2D env steps/s with N = 100 and a ratio >= 0.5 to the plain loop. Timings on a
+>= 3,000 Box2D env steps/s with N = 100 and a ratio >= 0.5 to the plain loop; the Franka tasks
+(issue #6) >= 800 env steps/s per process, beside their own plain loop. Timings on a
 shared machine are noisy: run it a few times.
 
     OMP_NUM_THREADS=1 python benchmarks/env_throughput.py [--seconds 5] [--num-envs 100]
@@ -115,6 +116,8 @@ def main():
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--num-envs", type=int, default=100)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--franka-envs", type=int, default=16, help="0 skips the Franka tasks")
+    p.add_argument("--franka-steps", type=int, default=200, help="control steps per Franka env")
     a = p.parse_args()
     torch.set_num_threads(1)
     N, S = a.num_envs, a.seconds
@@ -130,6 +133,16 @@ def main():
     print(f"box2d ParallelEnv({a.workers}) x N={N // a.workers}: {par:.0f} env steps/s total")
     print(f"box3d InsertionEnv (+transforms), N={N}, 1 process: "
           f"{torchrl_rate('box3d', N, S):.0f} env steps/s")
+    if a.franka_envs > 0:
+        # The Franka tasks' plain loop needs their controller: benchmarks/franka_throughput.py.
+        from franka_throughput import bench_plain_mujoco, bench_torchrl
+
+        for task in ("franka_box", "franka_ubongo"):
+            env_rate = bench_torchrl(task, a.franka_envs, a.franka_steps)
+            plain_rate = bench_plain_mujoco(task, a.franka_envs, a.franka_steps)
+            print(f"{task} InsertionEnv (+transforms), N={a.franka_envs}, 1 process: {env_rate:.0f} "
+                  f"env steps/s; plain MuJoCo loop {plain_rate:.0f}; ratio {env_rate / plain_rate:.2f} "
+                  f"(target >= 800 env steps/s per process)")
 
 
 if __name__ == "__main__":

@@ -21,14 +21,17 @@ from msvf_rl.training.sweep import ensure_evaluated, ensure_trained, wall_minute
 ROOT = Path("outputs/benchmarks/learning_box2d")
 
 
-def run_variant(variant: list[str], seeds: list[int], epochs: int, episodes: int, policy: str) -> dict:
+def run_variant(variant: list[str], seeds: list[int], epochs: int, episodes: int, policy: str,
+                root: Path = ROOT) -> dict:
+    """Train/evaluate ``policy`` + ``variant`` overrides on Box2D for each seed under
+    ``root/<policy>_<variant>/seed_<s>``; returns {seed: (status, wall minutes, {epoch: result})}."""
     name = "_".join([policy, *variant]).replace("=", "-") or policy
     checkpoints = [e for e in (50, 100, 200, 300) if e <= epochs] or [epochs]
     if epochs not in checkpoints:
         checkpoints.append(epochs)
     rows = {}
     for seed in seeds:
-        run_dir = ROOT / name / f"seed_{seed}"
+        run_dir = Path(root) / name / f"seed_{seed}"
         status = ensure_trained(run_dir, ["env=box2d", f"policy={policy}", f"seed={seed}", "threads=1",
                                           "eval_every=50", *variant], epochs)
         res = {e: ensure_evaluated(run_dir, e, episodes) for e in checkpoints}

@@ -2,7 +2,10 @@
 
 ``python -m msvf_rl.evaluate run=<run_dir> episodes=1000 deterministic=false [epoch=N]``
 writes ``<run_dir>/eval/epoch_<N>[_det][_<tag>].json``. Env overrides for stress tests:
-``clearance=0.002``, ``+env.start_region.x=[-0.99,-0.8]`` (with ``tag=behind``).
+``clearance=0.002``, ``+env.start_region.x=[-0.99,-0.8]`` (with ``tag=behind``),
+``env.max_steps=N`` and a mid-episode push ``+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0]``
+(velocity change of the object in m/s and rad/s before control step 25 of every episode;
+task option ``push``, msvf_rl/envs/task_base.py; with ``tag=push``).
 """
 
 from __future__ import annotations
@@ -48,8 +51,13 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
         cfg.clearance = ecfg.clearance
     overrides = OmegaConf.to_container(ecfg.env, resolve=True)
     for key in overrides:
-        if key not in ("start_region", "max_steps"):
-            raise ConfigError(f"env.{key} is not an evaluation override; valid: env.start_region, env.max_steps")
+        if key not in ("start_region", "max_steps", "push"):
+            raise ConfigError(f"env.{key} is not an evaluation override; "
+                              "valid: env.start_region, env.max_steps, env.push")
+    push = overrides.get("push")
+    if push is not None and (not isinstance(push, dict) or set(push) != {"step", "impulse"}):
+        raise ConfigError(f"env.push={push!r} is not valid; give env.push.step=<control step> and "
+                          "env.push.impulse=[velocity change per task dim]")
     if "start_region" in overrides:
         cfg.env.start_region = overrides["start_region"]
     if "max_steps" in overrides:
@@ -65,7 +73,11 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
     # Load every snapshot first: a corrupt file fails before any result is written.
     states = {e: load_checkpoint(p, required=("format", "actor")) for e, p in snaps.items()}
 
-    env = build_env(cfg, num_envs=min(ecfg.num_envs, ecfg.episodes), seed=ecfg.seed)
+    try:
+        env = build_env(cfg, num_envs=min(ecfg.num_envs, ecfg.episodes), seed=ecfg.seed,
+                        overrides=None if push is None else {"push": push})
+    except ValueError as exc:  # e.g. a push impulse of the wrong length for the task
+        raise ConfigError(str(exc)) from exc
     info = env_info(env)
     actor, _, _ = build_models(cfg, info)
     results = []
@@ -84,6 +96,7 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
                 "seed": cfg.seed,
                 "clearance": cfg.clearance,
                 "start_region": OmegaConf.to_container(cfg.env.start_region),
+                "push": push,
                 "eval_seed": ecfg.seed,
                 "tag": ecfg.tag,
                 "command": "python -m msvf_rl.evaluate " + " ".join(sys.argv[1:]),

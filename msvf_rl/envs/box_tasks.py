@@ -59,7 +59,8 @@ class BoxInsertion(InsertionTask):
     def __init__(self, dim, *, clearance=0.005, start_region=None, max_steps=None,
                  vic=False, learn_rotation=True, limits=None,
                  kp=(KP_POSITION, KP_ORIENTATION),
-                 physics_timestep=None, control_timestep=entities.CONTROL_TIMESTEP):
+                 physics_timestep=None, control_timestep=entities.CONTROL_TIMESTEP,
+                 push=None):
         # The scene comes first: InsertionTask.__init__ sets the timesteps on root_entity.
         if dim not in (2, 3):
             raise ValueError(f"dim must be 2 or 3, got {dim!r}")
@@ -99,7 +100,7 @@ class BoxInsertion(InsertionTask):
             start_region=region, max_force=defaults["max_force"],
             kp_force=[kp[0]] * dim + [kp[1]] * n_rot,
             vic=vic, learn_rotation=learn_rotation,
-            control_timestep=control_timestep, physics_timestep=physics_timestep)
+            control_timestep=control_timestep, physics_timestep=physics_timestep, push=push)
 
         self._xdot = np.zeros(self.task_dim)
         self._tmp3 = np.zeros(3)
@@ -155,6 +156,15 @@ class BoxInsertion(InsertionTask):
         mujoco.mju_negQuat(self._qinv, self._qpos[3:])
         mujoco.mju_rotVecQuat(self._tmp3, wrench[3:], self._qinv)
         self._qfrc[3:] = self._tmp3
+
+    def _add_task_velocity(self, physics, dv):
+        if self.dim == 2:
+            self._qvel += dv
+            return
+        self._qvel[:3] += dv[:3]
+        mujoco.mju_negQuat(self._qinv, self._qpos[3:])  # ball-joint qvel is in the box frame
+        mujoco.mju_rotVecQuat(self._tmp3, dv[3:], self._qinv)
+        self._qvel[3:] += self._tmp3
 
     def _sample_start(self, physics, random_state):
         r = self.start_region

@@ -193,13 +193,14 @@ class FrankaInsertionTask(InsertionTask):
     """Panda + held object + fixture; ``scene`` is "box" or "ubongo".
 
     Start: ``Q_REST`` plus uniform joint noise in ``start_region["joint_noise"]`` (default
-    +-0.05 rad per joint, thesis 5.1.1), zero velocity.
+    +-0.05 rad per joint, thesis 5.1.1), zero velocity. ``push`` (task_base): applied in
+    joint space as the minimum-norm joint velocity change that changes the object twist by dv.
     """
 
     def __init__(self, scene: str = "box", *, clearance: float = 0.005, vic: bool = False,
                  learn_rotation: bool = True, start_region=None, max_steps=None,
                  visual: bool = True, max_force=MAX_FORCE,
-                 physics_timestep: float = PHYSICS_TIMESTEP):
+                 physics_timestep: float = PHYSICS_TIMESTEP, push=None):
         if scene not in ("box", "ubongo"):
             raise ValueError(f"scene must be 'box' or 'ubongo', got {scene!r}")
         if not 0 < clearance < HOLE_WIDTH:
@@ -247,7 +248,7 @@ class FrankaInsertionTask(InsertionTask):
             max_steps=MAX_STEPS if max_steps is None else max_steps,
             start_region=region, max_force=max_force, kp_normalised=np.full(6, KP),
             vic=vic, learn_rotation=learn_rotation,
-            control_timestep=CONTROL_TIMESTEP, physics_timestep=physics_timestep)
+            control_timestep=CONTROL_TIMESTEP, physics_timestep=physics_timestep, push=push)
 
     @property
     def root_entity(self):
@@ -294,6 +295,13 @@ class FrankaInsertionTask(InsertionTask):
     def _apply_task_force(self, physics, wrench: np.ndarray) -> None:
         d = physics.data.ptr
         d.ctrl[self._act_ids] = self.controller.joint_torques(d, wrench)
+
+    def _add_task_velocity(self, physics, dv: np.ndarray) -> None:
+        # Joint-space push: the minimum-norm joint velocity change with J dq = dv (J of this
+        # control step, full row rank away from singularities): the held object's twist
+        # changes by dv, the null space is left alone.
+        d = physics.data.ptr
+        d.qvel[self._dof_ids] += np.linalg.lstsq(self.controller.J, dv, rcond=None)[0]
 
     def _sample_start(self, physics, random_state) -> None:
         lo, hi = self.start_region["joint_noise"]

@@ -2,8 +2,9 @@
 
 A factory is ``factory(**options) -> InsertionTask`` taking at least the keyword options
 ``clearance``, ``start_region``, ``max_steps``, ``vic``, ``learn_rotation`` (plus any task
-kwargs). Entries may be given as ``"module:function"`` strings so that a task module is only
-imported when its task is built (the Franka tasks are registered this way).
+kwargs, e.g. ``push``, which the built-in tasks accept: see ``msvf_rl.envs.task_base``).
+Entries may be given as ``"module:function"`` strings so that a task module is only imported
+when its task is built (the Franka tasks are registered this way).
 """
 
 from __future__ import annotations
@@ -69,8 +70,12 @@ def make_composer_env(task: str, seed=None, **options) -> composer.Environment:
 
 def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
              learn_rotation=True, clearance=0.005, start_region=None, max_steps=None,
-             transforms=True, **task_kwargs):
+             push=None, transforms=True, **task_kwargs):
     """``TransformedEnv(InsertionEnv, Compose(GoalFrameLogMap, ForceNormalisation))``.
+
+    ``push={"step": k, "impulse": dv}``: a velocity change dv (m/s, rad/s; world-frame
+    (v, omega), task dims) of the object before control step k of every episode
+    (``msvf_rl.envs.task_base``); None (default) passes no push option to the task factory.
 
     Module-level and built from plain arguments, so ``functools.partial(make_env, ...)`` is
     a picklable ``ParallelEnv`` factory. ``transforms=False`` returns the bare InsertionEnv.
@@ -80,6 +85,8 @@ def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
     from msvf_rl.envs.torchrl_env import InsertionEnv
     from msvf_rl.envs.transforms import ForceNormalisation, GoalFrameLogMap
 
+    if push is not None:
+        task_kwargs["push"] = push
     env = InsertionEnv(task, num_envs=num_envs, seed=seed, device=device, vic=vic,
                        learn_rotation=learn_rotation, clearance=clearance,
                        start_region=start_region, max_steps=max_steps, **task_kwargs)

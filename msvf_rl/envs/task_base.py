@@ -16,7 +16,14 @@ A task subclass supplies the object/robot specifics (``_bind``, ``object_pose``,
 - success, the dense reward, termination (discount 0 on success) and start-state
   re-drawing when the start overlaps the scene;
 - ``control_step``: the fast path that steps a composer environment through the task's hooks
-  only (see its docstring), with instability detection.
+  only (see its docstring), with instability detection;
+- the optional mid-episode push (robustness tests), task option
+  ``push={"step": k, "impulse": dv}``: once per episode, before control step ``k`` (0-based,
+  i.e. after ``k`` steps), the object's world-frame task velocity (v, omega) is changed by
+  ``dv`` (m/s and rad/s; task_dim entries: 2D vx, vy, wz; 3D v, omega), through the
+  subclass hook ``_add_task_velocity`` (box tasks: the object joints' qvel; Franka: the
+  minimum-norm joint velocity change with J dq = dv). The controller then sees the changed
+  velocity from the first substep on. An episode that ends before step ``k`` is not pushed.
 
 Reward (dense, in [-1, 0]):  r = -( |p| / p_max + |rot| / pi ) / 2, with p the object
 position (goal at the origin), p_max the largest distance inside the workspace
@@ -85,11 +92,12 @@ class InsertionTask(composer.Task, abc.ABC):
       limits: (linear, angular) maxima of the command norms.
       start_region: {name: (low, high)} uniform start ranges, names defined by the subclass.
       max_force: per-component maximum of the wrench used by ``ForceNormalisation``.
+      push: None, or ``{"step": k, "impulse": dv}`` (see the module docstring).
     """
 
     def __init__(self, *, manifold, limits, max_steps, start_region, max_force,
                  kp_force=None, kp_normalised=None, vic=False, learn_rotation=True,
-                 control_timestep, physics_timestep, max_start_attempts=1000):
+                 control_timestep, physics_timestep, max_start_attempts=1000, push=None):
         if manifold not in _POS_DIM:
             raise ValueError(f"manifold must be one of {sorted(_POS_DIM)}, got {manifold!r}")
         if (kp_force is None) == (kp_normalised is None):
@@ -111,6 +119,7 @@ class InsertionTask(composer.Task, abc.ABC):
         self._kp_nominal = (None if kp_normalised is None
                             else np.asarray(kp_normalised, dtype=np.float64))
         self.max_start_attempts = int(max_start_attempts)
+        self._push_step, self._push_dv = self._parse_push(push)
         self.p_max = np.sqrt(self.n_lin) * 1.0  # workspace [-1, 1]^n
         self.set_timesteps(control_timestep=control_timestep,
                            physics_timestep=physics_timestep)
@@ -133,6 +142,30 @@ class InsertionTask(composer.Task, abc.ABC):
         self.max_penetration = 0.0
         self._object_geom_ids = None
         self._object_body_id = 0  # set by the subclass in _bind: the object's body
+
+    def _parse_push(self, push):
+        """(step, dv) of the push option; step -1 = no push."""
+        if push is None:
+            return -1, np.zeros(self.task_dim)
+        if not hasattr(push, "keys") or set(push.keys()) != {"step", "impulse"}:
+            raise ValueError(f"push must be {{'step': k, 'impulse': [{self.task_dim} floats]}}, "
+                             f"got {push!r}")
+        step = push["step"]
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+            raise ValueError(f"push['step'] must be an integer >= 0, got {step!r}")
+        dv = np.asarray(push["impulse"], dtype=np.float64)
+        if dv.shape != (self.task_dim,) or not np.isfinite(dv).all():
+            raise ValueError(f"push['impulse'] must be {self.task_dim} finite numbers (velocity "
+                             f"change (v, omega) of a {self.manifold_full} task), got {push['impulse']!r}")
+        if type(self)._add_task_velocity is InsertionTask._add_task_velocity:
+            raise ValueError(f"{type(self).__name__} does not support the push option")
+        return int(step), dv
+
+    def _add_task_velocity(self, physics, dv: np.ndarray) -> None:
+        """Change the object's world-frame task velocity by ``dv`` (D,) (the push option);
+        called in ``before_step`` after ``_task_inertia``. Subclasses that support pushes
+        override it."""
+        raise NotImplementedError
 
     # ------------------------------------------------------------------ subclass interface
     @abc.abstractmethod
@@ -223,6 +256,8 @@ class InsertionTask(composer.Task, abc.ABC):
             rot_cmd = -rotation_error(self.pose, self.manifold_full)
         self._cmd[nl:] = clip_by_norm(rot_cmd, self.ang_limit)
         self._Lambda = self._task_inertia(physics)
+        if self.steps == self._push_step:
+            self._add_task_velocity(physics, self._push_dv)
         if self._kp_nominal is None:
             self._kp_nominal = self._kp_force / np.diag(self._Lambda)
         if self.vic:

@@ -1,0 +1,486 @@
+"""Reproduce the thesis' comparison (tables 5.1 and 5.2) and test robustness beyond it.
+
+    python benchmarks/reproduce.py --dry-run                     # the grid, each run's state, the commands
+    python benchmarks/reproduce.py --only box2d --max-runs 4     # one sitting: train <= 4 runs, evaluate
+    python benchmarks/reproduce.py --robustness                  # + stress tests of every finished run
+    python benchmarks/reproduce.py --report-only                 # only rewrite docs/results.md
+
+The grid (``GRID`` below, a list of entries: env x methods x seeds x epochs + training
+overrides) is trained with ``msvf_rl.training.sweep``: every run lives in a fixed directory
+``<root>/runs/<entry>/<method>/seed_<s>``, so a second invocation skips finished runs, resumes
+interrupted ones from their last epoch checkpoint and starts missing ones; ``<root>/grid.json``
+records the declared overrides, the state and the commands of every run (``--root``,
+default outputs/reproduce). A finished run's snapshots (every 50 epochs) are each evaluated
+with ``python -m msvf_rl.evaluate`` (``--episodes``, default 1,000 stochastic episodes, as in
+the thesis); ``--robustness`` also evaluates its last snapshot under the stress conditions of
+``ROBUSTNESS`` (tagged result files). Every invocation except ``--dry-run`` ends by writing
+``--docs`` (default docs/results.md, learning curves into docs/results/) from whatever part
+of the grid is finished: our tables beside the thesis' tables 5.1 / 5.2, the robustness
+table, the grid state (missing cells), the budget, env steps and wall time per run, and the
+exact training and evaluation commands behind every number.
+
+Selection: ``--only`` takes words matched against a run's entry name, env, method, block
+(baseline, vic) and ``seed_<s>``; commas inside a word mean "or", several words "and"
+(``--only box2d,box3d msvf_residual``). ``--max-runs N`` trains at most N runs in this
+invocation (finished runs do not count; their missing evaluations are still done).
+``--epochs``, ``--num-envs`` and ``--set KEY=VALUE ...`` override the declared budget and
+training options (for tiny test grids; use them with their own ``--root``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import shlex
+import sys
+import time
+import traceback
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from msvf_rl.training.config import ENVS, METHODS
+from msvf_rl.training.report import Run, cost_markdown, find_runs, mean_ci95, plot_learning_curves, tables_markdown
+from msvf_rl.training.run_files import atomic_write_text
+from msvf_rl.training.sweep import ensure_evaluated, ensure_trained, finished_epochs, train_command
+
+ROOT = Path("outputs/reproduce")
+DOCS = Path("docs/results.md")
+EPISODES = 1000
+# Training options of every run (the thesis settings are the defaults of python -m msvf_rl.train:
+# 100 envs x 100 steps per epoch, conf/ppo/thesis.yaml); snapshots every 50 epochs.
+COMMON = ("threads=1", "eval_every=50")
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One block of the grid: ``env`` x ``methods`` x ``seeds``, ``epochs`` each."""
+
+    name: str
+    env: str
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...]
+    epochs: int
+    block: str = "baseline"  # the thesis table block (msvf_rl.training.report.block_of)
+    overrides: tuple[str, ...] = ()  # extra python -m msvf_rl.train overrides
+
+
+ALL4 = ("mlp", "msvf", "linear_residual", "msvf_residual")
+ALL3 = ("mlp", "linear_residual", "msvf_residual")
+GRID: list[Entry] = [
+    # Thesis tables 5.1 / 5.2, block "baseline" (5.2.1-5.2.2, 5.2.6).
+    Entry("box2d_baseline", "box2d", ALL4, (0, 1, 2), 300),
+    Entry("box3d_baseline", "box3d", ALL4, (0, 1, 2), 300),
+    Entry("franka_box_baseline", "franka_box", ALL3, (0, 1), 300),
+    Entry("franka_ubongo_baseline", "franka_ubongo", ALL3, (0, 1), 300),
+    # Block "vic" (5.2.4): the residual also outputs the stiffness.
+    Entry("box2d_vic", "box2d", ("msvf_residual",), (0, 1, 2), 300, "vic", ("vic=true",)),
+    Entry("box3d_vic", "box3d", ("msvf_residual",), (0, 1, 2), 300, "vic", ("vic=true",)),
+    Entry("franka_box_vic", "franka_box", ("msvf_residual",), (0, 1), 300, "vic", ("vic=true",)),
+    Entry("franka_ubongo_vic", "franka_ubongo", ("msvf_residual",), (0, 1), 300, "vic", ("vic=true",)),
+]
+
+
+@dataclass(frozen=True)
+class Condition:
+    """A stress test: ``python -m msvf_rl.evaluate`` overrides of the last snapshot, ``tag``."""
+
+    tag: str
+    overrides: tuple[str, ...]
+    description: str
+
+
+_PI = "3.14159265"
+ROBUSTNESS: dict[str, list[Condition]] = {
+    "box2d": [
+        Condition("behind", ("+env.start_region.x=[-0.99,-0.8]",),
+                  "start x in [-0.99, -0.8], behind the slot (training: [0.8, 0.99])"),
+        Condition("wide_angle", (f"+env.start_region.theta=[-{_PI},{_PI}]",),
+                  "start theta in [-pi, pi] (training: [-pi/2, pi/2])"),
+        Condition("push", ("+env.push.step=25", "+env.push.impulse=[0.0,0.5,0.0]"),
+                  "push: velocity change +0.5 m/s along y before control step 25 (free-space speed 1 m/s)"),
+    ],
+    "box3d": [
+        Condition("low", ("+env.start_region.z=[0.3,0.5]",),
+                  "start z in [0.3, 0.5], closer above the hole (training: [0.8, 0.99])"),
+        Condition("wide_angle", tuple(f"+env.start_region.{k}=[-{_PI},{_PI}]" for k in ("rx", "ry", "rz")),
+                  "start Euler angles rx, ry, rz in [-pi, pi] (training: [-pi/2, pi/2])"),
+        Condition("push", ("+env.push.step=15", "+env.push.impulse=[0.0,0.5,0.0,0.0,0.0,0.0]"),
+                  "push: velocity change +0.5 m/s along y before control step 15"),
+    ],
+    **{env: [
+        Condition("wide_start", ("+env.start_region.joint_noise=[-0.15,0.15]",),
+                  "start joint noise +-0.15 rad per joint (training: +-0.05 rad)"),
+        Condition("push", ("+env.push.step=15", "+env.push.impulse=[0.0,0.3,0.0,0.0,0.0,0.0]"),
+                  "push: object velocity change +0.3 m/s along y before control step 15 "
+                  "(applied as the minimum-norm joint velocity change)"),
+    ] for env in ("franka_box", "franka_ubongo")},
+}
+
+
+@dataclass
+class RunSpec:
+    entry: Entry
+    method: str
+    seed: int
+    epochs: int
+    overrides: list[str]  # python -m msvf_rl.train overrides (epochs and hydra.run.dir added by sweep)
+    dir: Path
+
+    @property
+    def id(self) -> str:
+        return f"{self.entry.name}/{self.method}/seed_{self.seed}"
+
+    @property
+    def words(self) -> set[str]:
+        return {self.entry.name, self.entry.env, self.method, self.entry.block, f"seed_{self.seed}"}
+
+    def frames_planned(self) -> int:
+        opts = dict(o.split("=", 1) for o in self.overrides if "=" in o)
+        return self.epochs * int(opts.get("num_envs", 100)) * int(opts.get("ppo.horizon", 100))
+
+
+def expand(grid: list[Entry], root: Path, epochs: int | None = None, extra: list[str] = ()) -> list[RunSpec]:
+    """The runs of ``grid`` in sitting order: per entry, seed by seed, all methods of a seed
+    first (a partial grid then has every cell with one seed before any cell has two)."""
+    runs = []
+    for e in grid:
+        for seed in e.seeds:
+            for m in e.methods:
+                ov = [f"env={e.env}", f"policy={m}", f"seed={seed}", *COMMON, *e.overrides, *extra]
+                runs.append(RunSpec(e, m, seed, epochs or e.epochs, ov, root / "runs" / e.name / m / f"seed_{seed}"))
+    return runs
+
+
+def select(runs: list[RunSpec], only: list[str]) -> list[RunSpec]:
+    return [r for r in runs if all(set(w.split(",")) & r.words for w in only)]
+
+
+def _display(cmd: list[str]) -> str:
+    return shlex.join(["python" if c == sys.executable else c for c in cmd])
+
+
+def snapshots(run_dir: Path) -> list[int]:
+    return sorted(int(p.stem.split("_")[1]) for p in (run_dir / "policy").glob("epoch_*.pt"))
+
+
+def state_of(r: RunSpec) -> tuple[str, int]:
+    have = finished_epochs(r.dir) if (r.dir / "checkpoint.pt").is_file() else 0
+    if have >= r.epochs:
+        return "done", have
+    return ("partial", have) if have > 0 else ("missing", 0)
+
+
+def logged_commands(log: Path) -> list[str]:
+    """The commands sweep ran for a run (its log holds a ``$ <command>`` line per call)."""
+    if not log.is_file():
+        return []
+    py = shlex.quote(sys.executable)
+    return [ln[2:].replace(py, "python", 1) for ln in log.read_text(errors="replace").splitlines()
+            if ln.startswith("$ ")]
+
+
+def eval_results(r: RunSpec) -> dict[str, dict]:
+    """Result file name (epoch_N[_tag]) -> evaluation result."""
+    return {p.stem: json.loads(p.read_text()) for p in sorted((r.dir / "eval").glob("epoch_*.json"))}
+
+
+# ----------------------------------------------------------------------------- grid state file
+def load_manifest(root: Path) -> dict:
+    path = root / "grid.json"
+    return json.loads(path.read_text()) if path.is_file() else {"runs": {}, "sittings": []}
+
+
+def save_manifest(root: Path, manifest: dict) -> None:
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(root / "grid.json", json.dumps(manifest, indent=2))
+
+
+def record(manifest: dict, r: RunSpec, **kw) -> None:
+    state, have = state_of(r)
+    entry = manifest["runs"].setdefault(r.id, {})
+    entry.update(dir=str(r.dir), env=r.entry.env, method=r.method, block=r.entry.block, seed=r.seed,
+                 epochs_planned=r.epochs, epochs_done=have, state=state,
+                 train_commands=logged_commands(r.dir.parent / f"{r.dir.name}.log"), **kw)
+    entry.setdefault("overrides", r.overrides)  # the overrides the run was started with
+
+
+# ----------------------------------------------------------------------------- phases
+def train_and_evaluate(runs: list[RunSpec], args, manifest: dict, root: Path) -> list[str]:
+    trained, failures = 0, []
+    for r in runs:
+        state, have = state_of(r)
+        old = manifest["runs"].get(r.id, {}).get("overrides")
+        if state != "missing" and old is not None and old != r.overrides:
+            print(f"[{r.id}] note: started with overrides {old}; a resumed run keeps them "
+                  f"(this invocation declares {r.overrides})", flush=True)
+        try:
+            if state != "done":
+                if args.max_runs is not None and trained >= args.max_runs:
+                    continue
+                t0 = time.time()
+                print(f"[{r.id}] {state} ({have}/{r.epochs} epochs): training ...", flush=True)
+                status = ensure_trained(r.dir, r.overrides, r.epochs)
+                trained += 1
+                print(f"[{r.id}] {status}, {(time.time() - t0) / 60:.1f} min", flush=True)
+            last = [e for e in snapshots(r.dir) if e <= r.epochs]
+            for e in last:
+                ensure_evaluated(r.dir, e, args.episodes)
+            if args.robustness and last:
+                for c in ROBUSTNESS.get(r.entry.env, []):
+                    ensure_evaluated(r.dir, last[-1], args.robustness_episodes, extra=list(c.overrides), tag=c.tag)
+            res = eval_results(r)
+            if last and f"epoch_{last[-1]}" in res:
+                x = res[f"epoch_{last[-1]}"]
+                print(f"[{r.id}] epoch {last[-1]}: success {x['success_rate']:.3f}, "
+                      f"mean steps {x['mean_steps']:.1f}", flush=True)
+            record(manifest, r, error=None)
+        except Exception as exc:  # one failing run must not stop the sitting
+            failures.append(f"{r.id}: {exc}")
+            print(f"[{r.id}] FAILED: {exc}", flush=True)
+            traceback.print_exc()
+            record(manifest, r, error=str(exc))
+        save_manifest(root, manifest)
+        if not args.no_docs:
+            write_results(root, args.docs, expand(GRID, root, args.epochs, _extra(args)), args)
+    return failures
+
+
+def dry_run(runs: list[RunSpec], args) -> None:
+    counts = defaultdict(int)
+    for r in runs:
+        state, have = state_of(r)
+        counts[state] += 1
+        snaps = [e for e in snapshots(r.dir) if e <= r.epochs] if state == "done" else []
+        res = eval_results(r)
+        n_eval = sum(f"epoch_{e}" in res for e in snaps)
+        label = {"done": "done", "missing": "missing", "partial": f"partial {have} epochs"}[state]
+        line = f"{r.id:<46} {label:<20}"
+        if state == "done":
+            line += f" evaluated {n_eval}/{len(snaps)} snapshots"
+            conds = ROBUSTNESS.get(r.entry.env, [])
+            if conds and snaps:
+                line += f", robustness {sum(f'epoch_{snaps[-1]}_{c.tag}' in res for c in conds)}/{len(conds)}"
+        print(line)
+        if state == "missing":
+            print("    train: " + _display(train_command(r.dir, [*r.overrides, f"epochs={r.epochs}"])))
+        elif state == "partial":
+            print(f"    train: python -m msvf_rl.train resume={r.dir} epochs={r.epochs} "
+                  f"hydra.run.dir={r.dir}/.resume/<time> progress=false")
+        print(f"    eval:  python -m msvf_rl.evaluate run={r.dir} epoch=<each snapshot> episodes={args.episodes} "
+              "deterministic=false")
+        if args.robustness:
+            for c in ROBUSTNESS.get(r.entry.env, []):
+                print(f"    robustness: python -m msvf_rl.evaluate run={r.dir} epoch=<last> "
+                      f"episodes={args.robustness_episodes} deterministic=false {' '.join(c.overrides)} tag={c.tag}")
+    print(f"\n{len(runs)} runs selected: {counts['done']} done, {counts['partial']} partial, "
+          f"{counts['missing']} missing" + (f"; this invocation would train at most {args.max_runs}"
+                                            if args.max_runs is not None else ""))
+
+
+# ----------------------------------------------------------------------------- docs/results.md
+def _fmt(values: list[float]) -> str:
+    if not values:
+        return "-"
+    m, ci = mean_ci95(values)
+    return f"{m:.2f} ± {'n/a' if math.isnan(ci) else f'{ci:.2f}'} (n={len(values)})"
+
+
+def robustness_markdown(grid_runs: list[RunSpec]) -> str:
+    lines = []
+    for env in ENVS:
+        conds = ROBUSTNESS.get(env, [])
+        rows = [r for r in grid_runs if r.entry.env == env]
+        if not conds or not rows:
+            continue
+        lines.append(f"### {env}\n")
+        lines.append("| block | method | training starts | " + " | ".join(c.tag for c in conds) + " |")
+        lines.append("|---" * (len(conds) + 3) + "|")
+        cells: dict[tuple[str, str], list[RunSpec]] = defaultdict(list)
+        for r in rows:
+            cells[(r.entry.block, r.method)].append(r)
+        for (block, method), rs in cells.items():
+            vals = defaultdict(list)
+            for r in rs:
+                snaps = [e for e in snapshots(r.dir) if e <= r.epochs]
+                if state_of(r)[0] != "done" or not snaps:
+                    continue
+                res = eval_results(r)
+                for key, name in [("", "training starts"), *((f"_{c.tag}", c.tag) for c in conds)]:
+                    x = res.get(f"epoch_{snaps[-1]}{key}")
+                    if x is not None:
+                        vals[name].append(x["success_rate"])
+            lines.append(f"| {block} | {method} | " + " | ".join(
+                _fmt(vals[n]) for n in ["training starts", *(c.tag for c in conds)]) + " |")
+        lines.append("")
+        for c in conds:
+            lines.append(f"- `{c.tag}`: {c.description}; `{' '.join(c.overrides)} tag={c.tag}`")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _placeholders(grid_runs: list[RunSpec], runs: list[Run]) -> list[Run]:
+    """Empty runs for the grid cells without any evaluated run, so tables show them as "-"."""
+    have = {(r.block, r.env, r.method) for r in runs if r.evals}
+    out, seen = [], set()
+    for g in grid_runs:
+        key = (g.entry.block, g.entry.env, g.method)
+        if key not in have and key not in seen:
+            seen.add(key)
+            out.append(Run(g.dir, g.entry.env, g.method, g.entry.block, g.seed))
+    return out
+
+
+def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> None:
+    docs = Path(docs)
+    found = find_runs([root / "runs"]) if (root / "runs").is_dir() else []
+    by_dir = {Path(r.path).resolve(): r for r in found}
+    done_dirs = {g.dir.resolve() for g in grid_runs if state_of(g)[0] == "done"}
+    # Tables and curves from the finished runs only (a partial run has no evaluations yet).
+    finished = [r for r in found if Path(r.path).resolve() in done_dirs and r.evals]
+    manifest = load_manifest(root)
+    states = {g.id: state_of(g) for g in grid_runs}
+    n = defaultdict(int)
+    for s, _ in states.values():
+        n[s] += 1
+
+    out = ["# Results: reproducing the thesis' comparison\n",
+           f"Written by `python benchmarks/reproduce.py` on {datetime.datetime.now():%Y-%m-%d %H:%M} from the runs "
+           f"under `{root}/runs` (grid state: `{root}/grid.json`). Rewrite this file from what is there with "
+           f"`python benchmarks/reproduce.py --report-only --root {root} --docs {docs}`; continue the grid "
+           f"with `python benchmarks/reproduce.py --root {root} --robustness` (finished runs are skipped, "
+           "interrupted ones resumed).\n",
+           f"**Grid state: {n['done']} of {len(grid_runs)} runs finished, {n['partial']} partial, "
+           f"{n['missing']} missing.** Tables show mean ± 95 % confidence interval over the finished seeds "
+           f"(n = seeds), `@N` the epoch, the thesis' value in brackets; `-` marks a cell without a finished, "
+           f"evaluated run. Evaluation: {args.episodes} stochastic episodes per snapshot "
+           "(`python -m msvf_rl.evaluate`, eval seed 12345: every snapshot sees the same starts), the step "
+           "limit counted for failures, as in the thesis (5.1.3).\n"]
+
+    out.append("## Budget\n")
+    out.append("| entry | env | block | methods | seeds | epochs | env steps per run | training overrides | "
+               "finished | partial | missing |")
+    out.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    for e in GRID:
+        rs = [g for g in grid_runs if g.entry == e]
+        if not rs:
+            continue
+        c = defaultdict(list)
+        for g in rs:
+            s, have = states[g.id]
+            c[s].append(f"{g.method}/s{g.seed}" + (f" ({have} ep)" if s == "partial" else ""))
+        out.append(f"| {e.name} | {e.env} | {e.block} | {', '.join(e.methods)} | {', '.join(map(str, e.seeds))} | "
+                   f"{rs[0].epochs} | {rs[0].frames_planned():,} | `{' '.join(rs[0].overrides[3:])}` | "
+                   f"{len(c['done'])} | {', '.join(c['partial']) or 0} | {len(c['missing'])} |")
+    planned = sum(g.frames_planned() for g in grid_runs)
+    used = sum(r.frames or 0 for r in found)
+    wall = sum(r.wall_s or 0.0 for r in found)
+    out.append(f"\nPlanned: {planned:,} env steps over {len(grid_runs)} runs. Used so far: {used:,} env steps, "
+               f"{wall / 3600:.2f} h of training wall time (one process per run, `threads=1`, "
+               f"`OMP_NUM_THREADS=1`; evaluation time not counted).\n")
+    missing = [g.id for g in grid_runs if states[g.id][0] != "done"]
+    if missing:
+        out.append("Runs not finished (their cells are missing or have fewer seeds): "
+                   + ", ".join(f"`{m}`" for m in missing) + "\n")
+
+    out.append("## Tables 5.1 and 5.2: ours beside the thesis\n")
+    out.append(tables_markdown(finished + _placeholders(grid_runs, finished)))
+
+    out.append("## Learning curves\n")
+    pngs = plot_learning_curves(finished, docs.parent / "results") if finished else []
+    if pngs:
+        out.append("Success rate and steps to insert at every snapshot (mean and 95 % band over seeds; the "
+                   f"{args.episodes}-episode evaluations).\n")
+        for p in pngs:
+            rel = p.relative_to(docs.parent)
+            out.append(f"![{p.stem}]({rel.as_posix()})\n")
+    else:
+        out.append("No finished run yet.\n")
+
+    out.append("## Robustness (beyond the thesis)\n")
+    out.append("Success rate of the last snapshot of every finished run from starts outside the training region "
+               "and under a mid-episode push (`python benchmarks/reproduce.py --robustness`); "
+               f"{args.robustness_episodes} episodes per condition, mean ± 95 % CI over seeds. The push is the "
+               "task option `push={step, impulse}` (msvf_rl/envs/task_base.py): a change of the object's "
+               "world-frame velocity (m/s, rad/s) once per episode before that control step; episodes that end "
+               "before it are not pushed.\n")
+    out.append(robustness_markdown(grid_runs))
+
+    out.append("## Cost per run\n")
+    out.append(cost_markdown(found) if found else "No run started yet.")
+    out.append("")
+
+    out.append("## Commands\n")
+    out.append("Training: `python -m msvf_rl.train` with the overrides below (the resolved configuration is the "
+               "run's `config.yaml`); an interrupted run was continued with the `resume=` command listed after it. "
+               "Evaluation: the `command` field of each result file `eval/epoch_N[_tag].json`.\n")
+    for g in grid_runs:
+        s, have = states[g.id]
+        if s == "missing":
+            continue
+        info = manifest["runs"].get(g.id, {})
+        cmds = logged_commands(g.dir.parent / f"{g.dir.name}.log") or info.get("train_commands", [])
+        out.append(f"### {g.id} ({'done' if s == 'done' else f'partial, {have} epochs'})\n")
+        out.append(f"- config: `{g.dir / 'config.yaml'}`; overrides: `{' '.join(info.get('overrides', g.overrides))}`")
+        for c in cmds:
+            out.append(f"- train: `{c}`")
+        if g.dir.resolve() in by_dir:
+            for name, res in eval_results(g).items():
+                out.append(f"- {name}: success {res['success_rate']:.3f}, mean steps {res['mean_steps']:.2f} "
+                           f"({res['episodes']} episodes): `{res.get('command', '?')}`")
+        out.append("")
+    docs.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(docs, "\n".join(out) + "\n")
+
+
+# ----------------------------------------------------------------------------- main
+def _extra(args) -> list[str]:
+    return ([f"num_envs={args.num_envs}"] if args.num_envs else []) + list(args.set or [])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("--root", type=Path, default=ROOT, help=f"grid directory (default {ROOT})")
+    p.add_argument("--docs", type=Path, default=DOCS, help=f"results file (default {DOCS}; PNGs into its results/)")
+    p.add_argument("--only", nargs="+", default=[], metavar="WORD", help="select runs (see above)")
+    p.add_argument("--max-runs", type=int, default=None, help="train at most N runs in this invocation")
+    p.add_argument("--epochs", type=int, default=None, help="epochs of every run instead of the declared ones")
+    p.add_argument("--num-envs", type=int, default=None, help="num_envs of every run (default: the thesis' 100)")
+    p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="extra python -m msvf_rl.train overrides of every run")
+    p.add_argument("--episodes", type=int, default=EPISODES, help="evaluation episodes per snapshot")
+    p.add_argument("--robustness", action="store_true", help="also evaluate the stress conditions (ROBUSTNESS)")
+    p.add_argument("--robustness-episodes", type=int, default=None, help="episodes per condition (default --episodes)")
+    p.add_argument("--dry-run", action="store_true", help="print each run's state and commands; run nothing")
+    p.add_argument("--report-only", action="store_true", help="only write --docs from the runs there are")
+    p.add_argument("--no-docs", action="store_true", help="do not write --docs")
+    args = p.parse_args(argv)
+    args.robustness_episodes = args.robustness_episodes or args.episodes
+    words = {w for r in expand(GRID, args.root) for w in r.words}
+    bad = [w for arg in args.only for w in arg.split(",") if w not in words]
+    if bad:
+        p.error(f"--only: unknown word(s) {bad}; valid: {sorted(words)}")
+    grid_runs = expand(GRID, args.root, args.epochs, _extra(args))
+    runs = select(grid_runs, args.only)
+    if args.dry_run:
+        dry_run(runs, args)
+        return 0
+    failures = []
+    if not args.report_only:
+        manifest = load_manifest(args.root)
+        manifest["sittings"].append({"started": datetime.datetime.now().isoformat(timespec="seconds"),
+                                     "argv": sys.argv[1:] if argv is None else argv})
+        save_manifest(args.root, manifest)
+        failures = train_and_evaluate(runs, args, manifest, args.root)
+    if not args.no_docs:
+        write_results(args.root, args.docs, grid_runs, args)
+        print(f"wrote {args.docs}", flush=True)
+    for f in failures:
+        print(f"FAILED {f}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
