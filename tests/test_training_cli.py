@@ -126,3 +126,18 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     _assert_same_state(_final_state(ref), _final_state(cut))
     rows = (cut / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + epochs  # header + one row per epoch, none duplicated by the resume
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["local", "slurm_local"])  # joblib; submitit (SLURM's local twin)
+def test_seed_sweep_runs_every_job(launcher, tmp_path):
+    from omegaconf import OmegaConf
+
+    tiny = ["epochs=1", "num_envs=2", "ppo.horizon=10", "ppo.minibatch_size=20", "eval_episodes=0",
+            "progress=false", "tensorboard=false", "threads=1"]
+    run_cli("msvf_rl.train", "-m", f"hydra/launcher={launcher}", "seed=0,1", *tiny,
+            f"hydra.sweep.dir={tmp_path}", check_rc=0)
+    for seed in (0, 1):
+        run = tmp_path / f"box2d_msvf_residual_vicFalse_s{seed}"
+        assert OmegaConf.load(run / "config.yaml").seed == seed
+        assert torch.load(run / "checkpoint.pt", weights_only=False)["epoch"] == 1

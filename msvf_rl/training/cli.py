@@ -42,7 +42,7 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
         if arg.startswith("-") or "=" not in arg:
             continue
         key = arg.split("=", 1)[0]
-        if key[:1] in "+~" or key.startswith("hydra.") or key == "hydra":
+        if key[:1] in "+~" or key.split("/")[0].split(".")[0] == "hydra":
             continue
         if key in groups or key in keys:
             continue

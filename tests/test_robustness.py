@@ -1,0 +1,192 @@
+"""Robustness tests and the reproduction pipeline: the mid-episode push task option, evaluation
+under start-region/push overrides, and benchmarks/reproduce.py end to end on a tiny grid."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+from torchrl.envs.utils import step_mdp
+
+from msvf_rl.envs import make_env
+from msvf_rl.envs.registry import make_composer_env
+from msvf_rl.training.config import ConfigError, EvaluateConfig
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------- the push option
+def _velocity_jumps(task_name, push, steps=5, **kw):
+    """Per control step: the object's task velocity after before_step minus before it (zero
+    command, so only the push can change it there)."""
+    env = make_composer_env(task_name, seed=0, push=push, **kw)
+    env.reset()
+    t, ph = env.task, env.physics
+    m, d = ph.model.ptr, ph.data.ptr
+    a = np.zeros(t.action_dim)
+    jumps = []
+    for _ in range(steps):
+        t._task_inertia(ph)  # the Franka twist uses the control step's Jacobian
+        v0 = t._task_velocity(ph).copy()
+        t.before_step(ph, a, env.random_state)
+        jumps.append(t._task_velocity(ph) - v0)
+        for _ in range(t._n_sub):
+            t.before_substep(ph, a, env.random_state)
+            mujoco.mj_step(m, d)
+            t.after_substep(ph, env.random_state)
+        mujoco.mj_forward(m, d)
+        t.after_step(ph, env.random_state)
+    return np.array(jumps)
+
+
+@pytest.mark.parametrize("task_name, dv, kw", [
+    ("box2d", [0.1, 0.5, 0.3], {}),
+    # a tilted start: the ball joint's qvel is in the box frame, the push in the world frame
+    ("box3d", [0.1, 0.5, -0.2, 0.3, -0.1, 0.2], {"start_region": {"rx": (0.6, 0.6), "rz": (-0.4, -0.4)}}),
+    ("franka_box", [0.0, 0.3, 0.0, 0.0, 0.0, 0.2], {}),  # joint space: J dq = dv
+])
+def test_push_changes_object_velocity_by_the_stated_amount_at_the_stated_step(task_name, dv, kw):
+    jumps = _velocity_jumps(task_name, {"step": 3, "impulse": dv}, **kw)
+    np.testing.assert_allclose(jumps[3], dv, atol=1e-9)
+    np.testing.assert_allclose(np.delete(jumps, 3, axis=0), 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("task_name, region, dv", [
+    ("box2d", {"x": (0.8, 0.8), "y": (0.0, 0.0), "theta": (0.0, 0.0)}, [0.0, 0.5, 0.2]),
+    ("box3d", {k: (0.0, 0.0) for k in ("x", "y", "rx", "ry", "rz")} | {"z": (0.8, 0.8)},
+     [0.5, 0.5, 0.0, 0.2, 0.2, 0.2]),
+])
+def test_pushed_linear_nominal_box_still_converges_in_free_space(task_name, region, dv):
+    # clearance 4 cm: the box never touches the fixture, so the nominal field alone must
+    # absorb the push and still reach the goal.
+    results = {}
+    for name, push in (("free", None), ("pushed", {"step": 5, "impulse": dv})):
+        env = make_env(task_name, num_envs=1, seed=0, start_region=region, push=push, clearance=0.04)
+        td = env.reset()
+        ys, forces, success_at = [], [], None
+        for k in range(env.max_steps):
+            td["action"] = -td["x_hat"]  # the linear nominal field
+            td = env.step(td)
+            ys.append(abs(td["next", "pose"][0, 1].item()))
+            forces.append(td["next", "force"].abs().max().item())
+            if td["next", "success"].item():
+                success_at = k + 1
+                break
+            td = step_mdp(td)
+        results[name] = (success_at, max(ys), max(forces))
+    free, pushed = results["free"], results["pushed"]
+    assert free[0] is not None and pushed[0] is not None, results
+    assert free[1] < 1e-6 and pushed[1] > 0.01, results  # the push moved the box sideways ...
+    assert pushed[2] == 0.0, results  # ... in free space (no contact at all) ...
+    assert pushed[0] <= free[0] + 10, results  # ... and it still converged to the goal
+
+
+@pytest.mark.parametrize("push, match", [
+    ({"step": 3, "impulse": [0.0, 1.0]}, "3 finite numbers"),
+    ({"step": -1, "impulse": [0.0, 0.0, 0.0]}, "integer >= 0"),
+    ({"impulse": [0.0, 0.0, 0.0]}, "push must be"),
+])
+def test_bad_push_is_a_clear_value_error(push, match):
+    with pytest.raises(ValueError, match=match):
+        make_composer_env("box2d", push=push)
+
+
+# ----------------------------------------------------------------------------- reproduce.py
+TINY = ["--only", "box2d", "--max-runs", "1", "--epochs", "2", "--num-envs", "4", "--set", "ppo.horizon=25",
+        "ppo.mini_epochs=1", "ppo.minibatch_size=50", "eval_episodes=4", "tensorboard=false", "--episodes", "10"]
+
+
+def _load_reproduce():
+    spec = importlib.util.spec_from_file_location("reproduce", REPO / "benchmarks" / "reproduce.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["reproduce"] = mod  # its dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def tiny_grid(tmp_path_factory):
+    """One sitting of the tiny grid: trains the first box2d run, evaluates it (+ robustness)."""
+    base = tmp_path_factory.mktemp("reproduce")
+    root, docs = base / "grid", base / "docs" / "results.md"
+    proc = subprocess.run(
+        [sys.executable, "benchmarks/reproduce.py", "--root", str(root), "--docs", str(docs), *TINY, "--robustness"],
+        cwd=REPO, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return root, docs
+
+
+def _main(mod, *argv) -> str:
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert mod.main(list(argv)) == 0
+    return buf.getvalue()
+
+
+def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
+    root, docs = tiny_grid
+    run = root / "runs" / "box2d_baseline" / "mlp" / "seed_0"
+    ev = run / "eval"
+    for name in ("epoch_2", "epoch_2_behind", "epoch_2_wide_angle", "epoch_2_push"):
+        res = json.loads((ev / f"{name}.json").read_text())
+        assert res["episodes"] == 10 and res["command"].startswith("python -m msvf_rl.evaluate")
+    assert json.loads((ev / "epoch_2_behind.json").read_text())["start_region"] == {"x": [-0.99, -0.8]}
+    assert json.loads((ev / "epoch_2_push.json").read_text())["push"] == {"step": 25, "impulse": [0.0, 0.5, 0.0]}
+    grid = json.loads((root / "grid.json").read_text())
+    assert grid["runs"]["box2d_baseline/mlp/seed_0"]["state"] == "done"
+    assert len(grid["runs"]) == 1 and len(grid["sittings"]) == 1
+
+    md = docs.read_text()
+    assert "Grid state: 1 of 46 runs finished, 0 partial, 45 missing" in md
+    assert "@2 [thesis 61.92 ± 3.55]" in md  # box2d mlp steps, beside thesis table 5.1
+    assert "| msvf | - [thesis 169.41 ± 85.72] |" in md  # a grid cell without a run
+    assert "### vic: Success rate" in md  # declared blocks appear even with nothing finished
+    assert (docs.parent / "results" / "learning_curves_baseline.png").stat().st_size > 1000
+    assert "](results/learning_curves_baseline.png)" in md
+    robust = next(ln for ln in md.splitlines() if ln.startswith("| baseline | mlp |") and "(n=1)" in ln)
+    assert robust.count("(n=1)") == 4  # training starts, behind, wide_angle, push
+    assert f"| {run} | box2d | mlp | baseline | 0 | 200 |" in md  # env steps: 2 x 4 envs x 25
+    assert "- train: `python -m msvf_rl.train env=box2d policy=mlp seed=0 threads=1 eval_every=50 num_envs=4" in md
+    assert "+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0] tag=push`" in md
+
+    # A second sitting skips what is finished: no new training or evaluation command.
+    mod = _load_reproduce()
+    logs = {p: p.read_text() for p in run.parent.glob("seed_0*.log")}
+    _main(mod, "--root", str(root), "--docs", str(docs), *TINY[:-4], "--max-runs", "0", "--episodes", "10",
+          "--robustness")
+    assert {p: p.read_text() for p in logs} == logs
+    # --dry-run: the state of every run and the commands that would run next.
+    out = _main(mod, "--dry-run", "--root", str(root), *TINY)
+    assert "box2d_baseline/mlp/seed_0" in out.split("\n")[0] and "done" in out.split("\n")[0]
+    assert "evaluated 1/1 snapshots" in out
+    assert "box2d_baseline/msvf/seed_0" in out and "missing" in out
+    assert "15 runs selected: 1 done, 0 partial, 14 missing" in out
+    out = _main(mod, "--dry-run", "--root", str(root), "--only", "box2d_baseline", "mlp", "seed_0",
+                "--epochs", "3")
+    assert "partial 2 epochs" in out and f"resume={run} epochs=3" in out
+
+
+def test_evaluate_start_region_override_writes_tagged_json(tiny_grid):
+    from msvf_rl.evaluate import evaluate_run
+
+    run = tiny_grid[0] / "runs" / "box2d_baseline" / "mlp" / "seed_0"
+    ecfg = OmegaConf.merge(OmegaConf.structured(EvaluateConfig), {
+        "run": str(run), "episodes": 4, "epoch": 2, "tag": "far", "env": {"start_region": {"x": [-0.99, -0.9]}}})
+    (res,) = evaluate_run(run, ecfg)
+    saved = json.loads((run / "eval" / "epoch_2_far.json").read_text())
+    assert saved == res and saved["tag"] == "far" and saved["start_region"] == {"x": [-0.99, -0.9]}
+    assert saved["episodes"] == 4 and saved["push"] is None
+    bad = OmegaConf.merge(ecfg, {"tag": "bad", "env": {"push": {"step": 5, "impulse": [1.0]}}})
+    with pytest.raises(ConfigError, match="3 finite numbers"):
+        evaluate_run(run, bad)
+    assert not (run / "eval" / "epoch_2_bad.json").exists()
