@@ -102,7 +102,7 @@ def test_bad_push_is_a_clear_value_error(push, match):
 
 
 # ----------------------------------------------------------------------------- reproduce.py
-TINY = ["--only", "box2d", "--max-runs", "1", "--epochs", "2", "--num-envs", "4", "--set", "ppo.horizon=25",
+TINY = ["--only", "box2d", "--epochs", "2", "--num-envs", "4", "--set", "ppo.horizon=25",
         "ppo.mini_epochs=1", "ppo.minibatch_size=50", "eval_episodes=4", "tensorboard=false", "--episodes", "10"]
 
 
@@ -120,7 +120,8 @@ def tiny_grid(tmp_path_factory):
     base = tmp_path_factory.mktemp("reproduce")
     root, docs = base / "grid", base / "docs" / "results.md"
     proc = subprocess.run(
-        [sys.executable, "benchmarks/reproduce.py", "--root", str(root), "--docs", str(docs), *TINY, "--robustness"],
+        [sys.executable, "benchmarks/reproduce.py", "--root", str(root), "--docs", str(docs), *TINY, "--max-runs", "1",
+         "--robustness"],
         cwd=REPO, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return root, docs
@@ -162,8 +163,7 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     # A second sitting skips what is finished: no new training or evaluation command.
     mod = _load_reproduce()
     logs = {p: p.read_text() for p in run.parent.glob("seed_0*.log")}
-    _main(mod, "--root", str(root), "--docs", str(docs), *TINY[:-4], "--max-runs", "0", "--episodes", "10",
-          "--robustness")
+    _main(mod, "--root", str(root), "--docs", str(docs), *TINY, "--max-runs", "0", "--robustness")
     assert {p: p.read_text() for p in logs} == logs
     # --dry-run: the state of every run and the commands that would run next.
     out = _main(mod, "--dry-run", "--root", str(root), *TINY)
