@@ -38,10 +38,10 @@ import sys
 import time
 import traceback
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from msvf_rl.training.config import ENVS, METHODS
+from msvf_rl.training.config import ENVS
 from msvf_rl.training.report import Run, cost_markdown, find_runs, mean_ci95, plot_learning_curves, tables_markdown
 from msvf_rl.training.run_files import atomic_write_text
 from msvf_rl.training.sweep import ensure_evaluated, ensure_trained, finished_epochs, train_command
@@ -441,11 +441,11 @@ def _extra(args) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 2)[2])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", type=Path, default=ROOT, help=f"grid directory (default {ROOT})")
     p.add_argument("--docs", type=Path, default=DOCS, help=f"results file (default {DOCS}; PNGs into its results/)")
-    p.add_argument("--only", nargs="+", default=[], metavar="WORD", help="select runs (see above)")
+    p.add_argument("--only", nargs="+", default=[], metavar="WORD", help="select runs (see below)")
     p.add_argument("--max-runs", type=int, default=None, help="train at most N runs in this invocation")
     p.add_argument("--epochs", type=int, default=None, help="epochs of every run instead of the declared ones")
     p.add_argument("--num-envs", type=int, default=None, help="num_envs of every run (default: the thesis' 100)")

@@ -15,6 +15,7 @@ import functools
 import json
 import math
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -68,6 +69,12 @@ def build_env(cfg, num_envs: int, seed: int, workers: int = 1, overrides: dict |
         env = ParallelEnv(workers, factory, mp_start_method="spawn")
         env.set_seed(seed)
     return TransformedEnv(env, StepCounter())
+
+
+def runtime_state(env) -> dict | None:
+    """The physics state of a single-process env (for exact resume); None across workers."""
+    base = env.base_env
+    return base.get_runtime_state() if hasattr(base, "get_runtime_state") else None
 
 
 def env_info(env) -> dict:
@@ -244,8 +251,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     actor, critic = actor.to(device), critic.to(device)
     msvf = find_msvf(actor)
 
-
-    # 4. loss and advantage
+    # 3. loss and advantage
     loss_module = InsertionPPOLoss(
         actor,
         critic,
@@ -267,7 +273,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
         else None
     )
 
-    # 5. optimisers: separate learning rates for actor and critic (thesis appendix A)
+    # 4. optimisers: separate learning rates for actor and critic (thesis appendix A)
     actor_params = list(actor.parameters())
     critic_params = list(critic.parameters())
     opt_actor = torch.optim.Adam(actor_params, lr=cfg.ppo.lr_actor, weight_decay=cfg.ppo.weight_decay)
@@ -275,7 +281,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     # One Adam over both param groups (its state, not the two inputs', is what steps).
     optim = group_optimizers(opt_actor, opt_critic)
 
-    # 6. resume: weights first, so the collector starts from the trained policy
+    # 5. resume: weights first, so the collector starts from the trained policy
     start_epoch, frames, elapsed = 0, 0, 0.0
     if resume_state is not None:
         actor.load_state_dict(resume_state["actor"])
@@ -283,17 +289,21 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
         optim.load_state_dict(resume_state["optim"])
         start_epoch, frames, elapsed = resume_state["epoch"], resume_state["frames"], resume_state["elapsed"]
 
-    # 7. collector
+    # 6. collector
     frames_per_batch = cfg.num_envs * cfg.ppo.horizon
     collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=device)
     if resume_state is not None:
-        # The collector reset the envs when it was built: put back the episodes in flight and
-        # the observation they were at (the collector keeps it in its private carrier).
-        env.base_env.set_runtime_state(resume_state["env_runtime"])
-        collector._carrier = resume_state["carrier"].to(collector._carrier.device)
+        if resume_state["env_runtime"] is not None:
+            # The collector reset the envs when it was built: put back the episodes in flight
+            # and the observation they were at (the collector keeps it in its private carrier).
+            env.base_env.set_runtime_state(resume_state["env_runtime"])
+            collector._carrier = resume_state["carrier"].to(collector._carrier.device)
+        else:
+            warnings.warn("this run used env.workers > 1, whose physics state is not saved: "
+                          "the resumed run restarts the episodes that were in flight")
         torch.set_rng_state(resume_state["torch_rng"])
 
-    # 8. loggers
+    # 7. loggers
     csv_log = CSVLog(run_dir / "metrics.csv", resume_epoch=start_epoch if resume_state else None)
     if resume_state is None:
         write_run_metadata(run_dir, cfg)
@@ -304,7 +314,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
 
         bar = tqdm(total=cfg.epochs, initial=start_epoch, desc=f"{cfg.env.name}/{cfg.policy.method}", unit="epoch")
 
-    # 9. loop
+    # 8. loop
     row = {}
     collector_iter = iter(collector)
     end_epoch = cfg.epochs if stop_after_epochs is None else min(cfg.epochs, start_epoch + stop_after_epochs)
@@ -384,7 +394,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
                 "actor": actor.state_dict(),
                 "critic": critic.state_dict(),
                 "optim": optim.state_dict(),
-                "env_runtime": env.base_env.get_runtime_state(),
+                "env_runtime": runtime_state(env),
                 "carrier": collector._carrier.clone(),
                 "torch_rng": torch.get_rng_state(),
                 "info": info,
@@ -408,7 +418,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     if wandb_run is not None:
         wandb_run.finish()
     collector.shutdown()
-    env.close()
+    env.close(raise_if_closed=False)  # the collector may have closed it already
     return row
 
 
