@@ -73,8 +73,12 @@ def build_env(cfg, num_envs: int, seed: int, workers: int = 1, overrides: dict |
 
 def runtime_state(env) -> dict | None:
     """The physics state of a single-process env (for exact resume); None across workers."""
+    from msvf_rl.envs.torchrl_env import InsertionEnv
+
+    # A ParallelEnv forwards attribute access to its workers (same arguments to all), so it
+    # cannot hand each worker its own state back: not saved there.
     base = env.base_env
-    return base.get_runtime_state() if hasattr(base, "get_runtime_state") else None
+    return base.get_runtime_state() if isinstance(base, InsertionEnv) else None
 
 
 def env_info(env) -> dict:
