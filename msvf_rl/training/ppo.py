@@ -64,10 +64,11 @@ def build_env(cfg, num_envs: int, seed: int, workers: int = 1, overrides: dict |
     kw = env_kwargs(cfg, overrides)
     if workers == 1:
         env = make_env(cfg.env.name, num_envs=num_envs, seed=seed, **kw)
-    else:
-        factory = functools.partial(make_env, cfg.env.name, num_envs=num_envs // workers, seed=seed, **kw)
-        env = ParallelEnv(workers, factory, mp_start_method="spawn")
-        env.set_seed(seed)
+        env.append_transform(StepCounter())
+        return env
+    factory = functools.partial(make_env, cfg.env.name, num_envs=num_envs // workers, seed=seed, **kw)
+    env = ParallelEnv(workers, factory, mp_start_method="spawn")
+    env.set_seed(seed)
     return TransformedEnv(env, StepCounter())
 
 
@@ -295,7 +296,9 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
 
     # 6. collector
     frames_per_batch = cfg.num_envs * cfg.ppo.horizon
-    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=device)
+    # The policy is memoryless: it needs none of the transforms (InitTracker) TorchRL may add.
+    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=device,
+                          auto_register_policy_transforms=False)
     if resume_state is not None:
         if resume_state["env_runtime"] is not None:
             # The collector reset the envs when it was built: put back the episodes in flight
