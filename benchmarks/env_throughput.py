@@ -18,6 +18,7 @@ import argparse
 import functools
 import time
 
+import msvf_rl  # noqa: F401  (first: it picks the headless GL backend before mujoco loads)
 import mujoco
 import numpy as np
 import torch
