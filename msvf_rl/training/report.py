@@ -173,7 +173,7 @@ def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
         envs = [e for e in ENVS if any(r.env == e for r in brs)]
         if not envs:
             continue
-        fig, axes = plt.subplots(2, len(envs), figsize=(4.2 * len(envs), 6.4), squeeze=False)
+        fig, axes = plt.subplots(2, len(envs), figsize=(max(4.2 * len(envs), 5.0), 6.8), squeeze=False)
         for j, e in enumerate(envs):
             for m in METHODS:
                 rs = [r for r in brs if r.env == e and r.method == m]
@@ -193,7 +193,7 @@ def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
             axes[1][j].set_ylabel("steps to insert")
             axes[1][j].set_xlabel("epoch")
             axes[0][j].legend(fontsize=7)
-        fig.suptitle(f"{block}: mean and 95 % confidence interval over seeds")
+        fig.suptitle(f"{block}\nmean and 95 % confidence interval over seeds", fontsize=10)
         fig.tight_layout()
         path = out_dir / f"learning_curves_{block}.png"
         fig.savefig(path, dpi=110)
