@@ -35,6 +35,7 @@ from msvf_rl.modules import find_msvf, make_actor, make_critic
 from msvf_rl.training.config import ConfigError
 from msvf_rl.training.evaluation import run_episodes
 from msvf_rl.training.run_files import (
+    CheckpointError,
     CSVLog,
     atomic_torch_save,
     atomic_write_text,
@@ -432,7 +433,5 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
 def load_resume_state(run_dir: Path) -> dict:
     state = load_checkpoint(Path(run_dir) / "checkpoint.pt", required=("format", "epoch", "actor", "env_runtime"))
     if state["format"] != CHECKPOINT_FORMAT:
-        from msvf_rl.training.run_files import CheckpointError
-
         raise CheckpointError(f"checkpoint format {state['format']!r} is not {CHECKPOINT_FORMAT!r}")
     return state

@@ -14,6 +14,7 @@ Layout of ``<run_dir>``::
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import platform
@@ -129,8 +130,6 @@ class CSVLog:
                 self.fields = list(rows[0].keys())
             text = ""
             if rows:
-                import io
-
                 buf = io.StringIO()
                 w = csv.DictWriter(buf, fieldnames=self.fields)
                 w.writeheader()
