@@ -30,7 +30,9 @@ training options (for tiny test grids; use them with their own ``--root``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
+import fcntl
 import json
 import math
 import shlex
@@ -193,9 +195,16 @@ def load_manifest(root: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {"runs": {}, "sittings": []}
 
 
-def save_manifest(root: Path, manifest: dict) -> None:
+@contextlib.contextmanager
+def updating_manifest(root: Path):
+    """grid.json read, changed and written under an exclusive lock: two sittings with disjoint
+    ``--only`` selections may run side by side (each keeps the other's run entries)."""
     root.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(root / "grid.json", json.dumps(manifest, indent=2))
+    with open(root / "grid.json.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        manifest = load_manifest(root)
+        yield manifest
+        atomic_write_text(root / "grid.json", json.dumps(manifest, indent=2))
 
 
 def record(manifest: dict, r: RunSpec, **kw) -> None:
@@ -208,11 +217,11 @@ def record(manifest: dict, r: RunSpec, **kw) -> None:
 
 
 # ----------------------------------------------------------------------------- phases
-def train_and_evaluate(runs: list[RunSpec], args, manifest: dict, root: Path) -> list[str]:
+def train_and_evaluate(runs: list[RunSpec], args, root: Path) -> list[str]:
     trained, failures = 0, []
     for r in runs:
         state, have = state_of(r)
-        old = manifest["runs"].get(r.id, {}).get("overrides")
+        old = load_manifest(root)["runs"].get(r.id, {}).get("overrides")
         if state != "missing" and old is not None and old != r.overrides:
             print(f"[{r.id}] note: started with overrides {old}; a resumed run keeps them "
                   f"(this invocation declares {r.overrides})", flush=True)
@@ -236,13 +245,14 @@ def train_and_evaluate(runs: list[RunSpec], args, manifest: dict, root: Path) ->
                 x = res[f"epoch_{last[-1]}"]
                 print(f"[{r.id}] epoch {last[-1]}: success {x['success_rate']:.3f}, "
                       f"mean steps {x['mean_steps']:.1f}", flush=True)
-            record(manifest, r, error=None)
+            error = None
         except Exception as exc:  # one failing run must not stop the sitting
             failures.append(f"{r.id}: {exc}")
             print(f"[{r.id}] FAILED: {exc}", flush=True)
             traceback.print_exc()
-            record(manifest, r, error=str(exc))
-        save_manifest(root, manifest)
+            error = str(exc)
+        with updating_manifest(root) as manifest:
+            record(manifest, r, error=error)
         if not args.no_docs:
             write_results(root, args.docs, expand(GRID, root, args.epochs, _extra(args)), args)
     return failures
@@ -469,11 +479,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     failures = []
     if not args.report_only:
-        manifest = load_manifest(args.root)
-        manifest["sittings"].append({"started": datetime.datetime.now().isoformat(timespec="seconds"),
-                                     "argv": sys.argv[1:] if argv is None else argv})
-        save_manifest(args.root, manifest)
-        failures = train_and_evaluate(runs, args, manifest, args.root)
+        with updating_manifest(args.root) as manifest:
+            manifest["sittings"].append({"started": datetime.datetime.now().isoformat(timespec="seconds"),
+                                         "argv": sys.argv[1:] if argv is None else argv})
+        failures = train_and_evaluate(runs, args, args.root)
     if not args.no_docs:
         write_results(args.root, args.docs, grid_runs, args)
         print(f"wrote {args.docs}", flush=True)
