@@ -165,6 +165,12 @@ def test_wrap_and_so2():
     pi32 = torch.tensor(pi)  # float32(pi) > pi
     out32 = wrap_angle(torch.cat([torch.linspace(-20, 20, 10001), pi32[None], -pi32[None]]))
     assert ((out32 > -pi32) & (out32 <= pi32)).all() and (out32[-2:] == pi32).all()
+    # The envs' physics loop wraps numpy angles with the same function and convention.
+    out_np = wrap_angle(x.numpy())
+    assert isinstance(out_np, np.ndarray) and np.allclose(out_np, out.numpy(), atol=1e-12)
+    assert wrap_angle(-pi) == pi and wrap_angle(pi) == pi
+    with pytest.raises(ValueError, match="NaN or inf"):
+        wrap_angle(np.array([0.0, np.nan]))
 
     theta = torch.linspace(-pi, pi, 101, dtype=F64)[1:]
     R2 = so2_exp(theta)

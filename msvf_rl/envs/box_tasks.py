@@ -21,7 +21,8 @@ import mujoco
 import numpy as np
 
 from msvf_rl.envs import entities
-from msvf_rl.envs.task_base import InsertionTask, euler_xyz_to_quat, wrap_angle
+from msvf_rl.envs.task_base import InsertionTask, euler_xyz_to_quat
+from msvf_rl.geometry import wrap_angle
 
 KP_POSITION = 100.0     # N/m       (thesis appendix A)
 KP_ORIENTATION = 25.0   # N m / rad
@@ -131,7 +132,7 @@ class BoxInsertion(InsertionTask):
     def object_pose(self, physics):
         pose = self._qpos.copy()
         if self.dim == 2:
-            pose[2] = wrap_angle(pose[2])
+            pose[2] = wrap_angle(pose[2], validate=False)
         elif pose[3] < 0:  # one hemisphere (w >= 0), like the geometry package and Franka
             pose[3:] = -pose[3:]
         return pose

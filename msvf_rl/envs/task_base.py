@@ -43,6 +43,7 @@ from dm_control.rl import control as rl_control
 from dm_env import specs
 
 from msvf_rl.control import clip_by_norm, stiffness_from_action, task_space_force
+from msvf_rl.geometry import wrap_angle
 
 SUCCESS_POSITION = 0.025
 SUCCESS_ROTATION = np.deg2rad(5.0)
@@ -56,16 +57,11 @@ _POS_DIM = {"R2xSO2": 2, "R3xSO3": 3}
 _ROT_DIM = {"R2xSO2": 1, "R3xSO3": 3}
 
 
-def wrap_angle(theta):
-    """Angle in [-pi, pi)."""
-    return (np.asarray(theta) + np.pi) % (2 * np.pi) - np.pi
-
-
 def rotation_error(pose: np.ndarray, manifold: str) -> np.ndarray:
     """Rotation part of the goal-frame tangent (identity goal): 2D [wrap(theta)], 3D the
     rotation vector of the object quaternion (short way, angle in [0, pi])."""
     if manifold == "R2xSO2":
-        return np.array([wrap_angle(pose[2])])
+        return np.array([wrap_angle(pose[2], validate=False)])
     rv = np.empty(3)
     mujoco.mju_quat2Vel(rv, np.ascontiguousarray(pose[3:7], dtype=np.float64), 1.0)
     return rv

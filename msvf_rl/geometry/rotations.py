@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import roma
 import torch
 
@@ -172,8 +173,16 @@ def so3_left_jacobian_inv(w: torch.Tensor, *, validate: bool = True) -> torch.Te
     return torch.eye(3, dtype=w.dtype, device=w.device) - 0.5 * W + d * (W @ W)
 
 
-def wrap_angle(theta: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
-    """Angle(s) wrapped to (-pi, pi]; both pi and -pi map to pi."""
+def wrap_angle(theta, *, validate: bool = True):
+    """Angle(s) wrapped to (-pi, pi]; both pi and -pi map to pi.
+
+    Tensors give tensors; floats and numpy arrays (the physics loop of the envs) give numpy,
+    through the same expression, so the envs and the policy share one convention."""
+    if not torch.is_tensor(theta):
+        theta = np.asarray(theta, dtype=np.float64)
+        if validate and not np.isfinite(theta).all():
+            raise ValueError(f"angle contains NaN or inf: {theta}")
+        return math.pi - np.remainder(math.pi - theta, 2 * math.pi)
     if validate:
         check_finite(theta, "angle")
     return math.pi - torch.remainder(math.pi - theta, 2 * math.pi)
