@@ -117,7 +117,27 @@ def add_slide_joints(frame, axes):
             for n, ax in axes]
 
 
-class _Fixture(composer.Entity):
+def box_geom(parent, name, lo, hi, rgba, **kw):
+    """A box geom spanning the corners ``lo`` and ``hi`` (frame of ``parent``), fixture contact."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    return parent.add("geom", name=name, type="box", pos=(lo + hi) / 2, size=(hi - lo) / 2,
+                      rgba=rgba, **CONTACT, **kw)
+
+
+class StaticGeoms(composer.Entity):
+    """Base of the static scenery (fixtures, boards): an MJCF root and the geoms that make
+    contact with the inserted object; subclasses fill ``self._geoms`` in ``_build``."""
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+    @property
+    def geoms(self):
+        return self._geoms
+
+
+class _Fixture(StaticGeoms):
     """A static block with a pocket of width ``box_size + clearance``; welded to the world."""
 
     def _build(self, name, box_size=BOX_SIZE, clearance=0.005, extent=0.5, thickness=0.1):
@@ -132,18 +152,7 @@ class _Fixture(composer.Entity):
         self._add_blocks()
 
     def _block(self, name, lo, hi):
-        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-        self._geoms.append(self._mjcf_root.worldbody.add(
-            "geom", name=name, type="box", pos=(lo + hi) / 2, size=(hi - lo) / 2,
-            rgba=[0.3, 0.45, 0.75, 1.0], **CONTACT))
-
-    @property
-    def mjcf_model(self):
-        return self._mjcf_root
-
-    @property
-    def geoms(self):
-        return self._geoms
+        self._geoms.append(box_geom(self._mjcf_root.worldbody, name, lo, hi, [0.3, 0.45, 0.75, 1.0]))
 
 
 class SlotFixture(_Fixture):

@@ -38,9 +38,9 @@ and the top-bar slot 3c + clearance. The fingers close on the red top bar's midd
 from __future__ import annotations
 
 import numpy as np
-from dm_control import composer, mjcf
+from dm_control import mjcf
 
-from msvf_rl.envs.entities import CONTACT, CONTROL_TIMESTEP, InsertionArena
+from msvf_rl.envs.entities import CONTACT, CONTROL_TIMESTEP, InsertionArena, StaticGeoms, box_geom
 from msvf_rl.envs.panda import (
     Q_REST,
     ROBOT_CONAFFINITY,
@@ -104,13 +104,7 @@ def _look_at(pos, target):
     return dict(pos=pos, xyaxes=np.concatenate([right, np.cross(right, forward)]))
 
 
-def _box(parent, name, lo, hi, rgba, **kw):
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    return parent.add("geom", name=name, type="box", pos=(lo + hi) / 2, size=(hi - lo) / 2,
-                      rgba=rgba, **CONTACT, **kw)
-
-
-class HoleBlock(composer.Entity):
+class HoleBlock(StaticGeoms):
     """0.2 x 0.2 x 0.05 m block with a 0.05 x 0.05 m through hole, top at z = -0.025, from four
     box geoms (MuJoCo collides meshes as convex hulls, which would close the hole)."""
 
@@ -120,19 +114,11 @@ class HoleBlock(composer.Entity):
         e, w = BLOCK_SIZE / 2, HOLE_WIDTH / 2
         z0, z1 = -PEG_LENGTH / 2, -PEG_LENGTH / 2 + BLOCK_HEIGHT
         self._geoms = [
-            _box(body, "wall_xpos", [w, -e, z0], [e, e, z1], FIXTURE_COLOUR),
-            _box(body, "wall_xneg", [-e, -e, z0], [-w, e, z1], FIXTURE_COLOUR),
-            _box(body, "wall_ypos", [-w, w, z0], [w, e, z1], FIXTURE_COLOUR),
-            _box(body, "wall_yneg", [-w, -e, z0], [w, -w, z1], FIXTURE_COLOUR),
+            box_geom(body, "wall_xpos", [w, -e, z0], [e, e, z1], FIXTURE_COLOUR),
+            box_geom(body, "wall_xneg", [-e, -e, z0], [-w, e, z1], FIXTURE_COLOUR),
+            box_geom(body, "wall_ypos", [-w, w, z0], [w, e, z1], FIXTURE_COLOUR),
+            box_geom(body, "wall_yneg", [-w, -e, z0], [w, -w, z1], FIXTURE_COLOUR),
         ]
-
-    @property
-    def mjcf_model(self):
-        return self._mjcf_root
-
-    @property
-    def geoms(self):
-        return self._geoms
 
 
 # Ubongo cells (column, layer) in cubes; see the module docstring.
@@ -154,11 +140,11 @@ def _add_cells(parent, prefix, cells, rgba, dx=0.0, **kw):
         for i0, i1 in runs:
             lo = [(i0 - 0.5) * CUBE + dx, -CUBE / 2, (layer - 1) * CUBE]
             hi = [(i1 + 0.5) * CUBE + dx, CUBE / 2, layer * CUBE]
-            geoms.append(_box(parent, f"{prefix}_{layer}_{i0}", lo, hi, rgba, **kw))
+            geoms.append(box_geom(parent, f"{prefix}_{layer}_{i0}", lo, hi, rgba, **kw))
     return geoms
 
 
-class UbongoBoard(composer.Entity):
+class UbongoBoard(StaticGeoms):
     """The green and blue Ubongo pieces, fixed on the table (the floor plane at z = -c)."""
 
     def _build(self, name="ubongo", clearance=0.005):
@@ -168,14 +154,6 @@ class UbongoBoard(composer.Entity):
         body = self._mjcf_root.worldbody
         self._geoms = (_add_cells(body, "green", GREEN_CELLS, GREEN, dx=-clearance / 2)
                        + _add_cells(body, "blue", BLUE_CELLS, BLUE, dx=clearance / 2))
-
-    @property
-    def mjcf_model(self):
-        return self._mjcf_root
-
-    @property
-    def geoms(self):
-        return self._geoms
 
 
 def _held_body(panda: Panda, offset: float):
