@@ -49,15 +49,21 @@ def run_variant(variant: list[str], seeds: list[int], epochs: int, episodes: int
     return rows
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def parser(doc: str) -> argparse.ArgumentParser:
+    """The options of the Box2D learning benchmarks (this one and learning_vic_box2d.py)."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--epochs", type=int, default=300)
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--policy", default="msvf_residual")
-    p.add_argument("--variant", nargs="*", default=[], help="extra overrides, e.g. vic=true")
-    args = p.parse_args()
-    run_variant(args.variant, args.seeds, args.epochs, args.episodes, args.policy)
+    p.add_argument("--root", type=Path, default=ROOT, help=f"run directory root (default {ROOT})")
+    p.add_argument("--variant", nargs="*", default=[], help="extra python -m msvf_rl.train overrides, e.g. vic=true")
+    return p
+
+
+def main() -> None:
+    args = parser(__doc__).parse_args()
+    run_variant(args.variant, args.seeds, args.epochs, args.episodes, args.policy, root=args.root)
 
 
 if __name__ == "__main__":

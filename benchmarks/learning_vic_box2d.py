@@ -17,13 +17,12 @@ at success 1.00.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from learning_box2d import ROOT, run_variant  # noqa: E402
+from learning_box2d import parser, run_variant  # noqa: E402
 
 from msvf_rl.training.report import mean_ci95  # noqa: E402
 
@@ -31,13 +30,7 @@ THESIS = {"vic=true": (1.00, 22.67), "vic=false": (1.00, 51.82)}
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--epochs", type=int, default=300)
-    p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--policy", default="msvf_residual")
-    p.add_argument("--root", type=Path, default=ROOT, help=f"run directory root (default {ROOT})")
-    p.add_argument("--variant", nargs="*", default=[], help="extra overrides for both arms, e.g. num_envs=50")
+    p = parser(__doc__)
     args = p.parse_args()
     if any(v.split("=", 1)[0] == "vic" for v in args.variant):
         p.error("--variant must not set vic: the benchmark runs both vic=true and vic=false")
