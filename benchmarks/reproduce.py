@@ -44,7 +44,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from msvf_rl.training.config import ENVS
-from msvf_rl.training.report import Run, cost_markdown, find_runs, mean_ci95, plot_learning_curves, tables_markdown
+from msvf_rl.training.report import (Run, cost_markdown, find_runs, mean_ci95, ordering_markdown, plot_learning_curves,
+                                     tables_markdown)
 from msvf_rl.training.run_files import atomic_write_text
 from msvf_rl.training.sweep import ensure_evaluated, ensure_trained, finished_epochs, train_command
 
@@ -343,6 +344,54 @@ def _placeholders(grid_runs: list[RunSpec], runs: list[Run]) -> list[Run]:
     return out
 
 
+DIFFERENCES = """## Differences from the thesis' setup
+
+What differs by construction (the numbers above are ours, measured; the thesis ran IsaacGym):
+
+- **Simulator and contact.** MuJoCo 4 (soft contacts, elliptic friction cones, `impratio` 10,
+  friction 0.4 as in the thesis) instead of IsaacGym/PhysX. Fixtures are flat-rimmed boxes with
+  a 5 mm clearance and no chamfer: a straight-line approach lands on the rim from almost every
+  start (the linear nominal alone inserts in 1.2 % of Box2D and 0.2 % of Box3D episodes,
+  `benchmarks/nominal_baseline.py`), so every method has to line up with the opening before it
+  can slide in. The thesis does not give its fixture geometry.
+- **Control rate.** One action per 20 ms. Physics 1 ms x 20 substeps (Box2D), 0.5 ms x 40
+  (Box3D), 2 ms x 10 (Franka: Lambda, J and the null-space projector once per control step,
+  velocity feedback every substep), chosen so peak penetration stays at or below 1-2 mm at full
+  command speed (tests/test_box_physics.py, tests/test_franka.py). The thesis does not state
+  its control rate, so steps to insert compare in shape, not in absolute value: with the
+  thesis' velocity limits (0.2 linear on Box2D, 0.7 on Box3D) and the `Kp a / Kd` steady speed,
+  a Box2D box needs at least about 40 steps from the start region to the slot at our rate.
+- **Budget.** The thesis' 300 epochs x 10,000 frames (100 envs x 100 steps) and appendix A PPO
+  settings for every cell that is finished; rows with fewer epochs or seeds say so in the
+  budget table above and in the `@N` / `n=` of each cell. The thesis uses 3 or more seeds per
+  cell; cells here with n = 1 are single runs with no interval.
+- **Evaluation.** As the thesis (5.1.3): stochastic policy, 1,000 episodes per snapshot, the
+  step limit counted for a failed episode. Our evaluation starts are fixed by eval seed 12345,
+  so every snapshot and method sees the same 1,000 starts.
+- **Robot.** The Franka tasks use the Panda of example-robot-data with torque-controlled
+  operational-space control (Kp 150, critically damped, null space Kp 10) and gravity
+  compensation, as in appendix A; joint damping of 1 N m s/rad is left uncompensated.
+
+"""
+
+
+def _target_lines(finished: list[Run]) -> str:
+    """The issue's acceptance target: msvf_residual success >= 0.95 on Box2D and Box3D (baseline)."""
+    lines = []
+    for env in ("box2d", "box3d"):
+        rs = [r for r in finished if r.block == "baseline" and r.env == env and r.method == "msvf_residual"]
+        finals = [r.evals[max(r.evals)]["success_rate"] for r in rs if r.evals]
+        if not finals:
+            lines.append(f"- msvf_residual on {env}: no finished run yet (target success >= 0.95).")
+            continue
+        m, ci = mean_ci95(finals)
+        verdict = "meets" if min(finals) >= 0.95 else "misses"
+        lines.append(f"- msvf_residual on {env}: success {m:.3f}" + ("" if math.isnan(ci) else f" ± {ci:.3f}")
+                     + f" over {len(finals)} seed(s) at epoch {max(max(r.evals) for r in rs)}, lowest seed "
+                     f"{min(finals):.3f}: {verdict} the target >= 0.95 (thesis 1.00).")
+    return "\n".join(lines) + "\n"
+
+
 def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> None:
     docs = Path(docs)
     found = find_runs([root / "runs"]) if (root / "runs").is_dir() else []
@@ -397,6 +446,16 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
 
     out.append("## Tables 5.1 and 5.2: ours beside the thesis\n")
     out.append(tables_markdown(finished + _placeholders(grid_runs, finished)))
+
+    out.append("## Method ordering\n")
+    out.append("Methods ranked by mean steps to insert (failures count as the step limit, so a rank also reflects "
+               "the success rate) at epoch 50 (learning speed) and at the last epoch every seed has evaluated, "
+               "beside the thesis' rank of the same methods at epoch 300 (table 5.1). `≈`: the neighbours' 95 % "
+               "intervals overlap (n >= 2 both); `<` otherwise, which with n = 1 is one seed, not a significant "
+               "difference.\n")
+    out.append(ordering_markdown(finished) or "Fewer than two methods finished on any task yet.\n")
+    out.append(_target_lines(finished))
+    out.append(DIFFERENCES)
 
     out.append("## Learning curves\n")
     pngs = plot_learning_curves(finished, docs.parent / "results") if finished else []

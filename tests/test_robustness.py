@@ -159,12 +159,22 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     assert f"| {run} | box2d | mlp | baseline | 0 | 200 |" in md  # env steps: 2 x 4 envs x 25
     assert "- train: `python -m msvf_rl.train env=box2d policy=mlp seed=0 threads=1 eval_every=50 num_envs=4" in md
     assert "+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0] tag=push`" in md
+    assert "## Method ordering" in md and "Fewer than two methods finished on any task yet." in md
+    assert "- msvf_residual on box2d: no finished run yet (target success >= 0.95)." in md
+    assert "## Differences from the thesis' setup" in md
+
+    # A sitting running beside this one (disjoint --only) wrote its own entry meanwhile:
+    # updates are read-modify-write under a lock, so the next sitting keeps it.
+    grid["runs"]["other_sitting/run"] = {"state": "partial"}
+    (root / "grid.json").write_text(json.dumps(grid))
 
     # A second sitting skips what is finished: no new training or evaluation command.
     mod = _load_reproduce()
     logs = {p: p.read_text() for p in run.parent.glob("seed_0*.log")}
     _main(mod, "--root", str(root), "--docs", str(docs), *TINY, "--max-runs", "0", "--robustness")
     assert {p: p.read_text() for p in logs} == logs
+    grid = json.loads((root / "grid.json").read_text())
+    assert grid["runs"]["other_sitting/run"] == {"state": "partial"} and len(grid["sittings"]) == 2
     # --dry-run: the state of every run and the commands that would run next.
     out = _main(mod, "--dry-run", "--root", str(root), *TINY)
     assert "box2d_baseline/mlp/seed_0" in out.split("\n")[0] and "done" in out.split("\n")[0]
@@ -190,3 +200,35 @@ def test_evaluate_start_region_override_writes_tagged_json(tiny_grid):
     with pytest.raises(ConfigError, match="3 finite numbers"):
         evaluate_run(run, bad)
     assert not (run / "eval" / "epoch_2_bad.json").exists()
+
+
+# ----------------------------------------------------------------------------- method ordering
+def _run(method, seed, steps_by_epoch, env="box2d"):
+    from msvf_rl.training.report import Run
+    return Run(Path(f"/runs/{method}/{seed}"), env, method, "baseline", seed,
+               evals={e: {"mean_steps": s, "success_rate": 1.0} for e, s in steps_by_epoch.items()})
+
+
+def test_ordering_ranks_methods_and_compares_with_thesis():
+    from msvf_rl.training.report import ordering_markdown
+    runs = [_run("msvf_residual", s, {50: 90 + s, 300: 52 + 0.1 * s}) for s in range(3)]
+    runs += [_run("mlp", s, {50: 120 + s, 300: 62 + 0.1 * s}) for s in range(3)]
+    runs += [_run("linear_residual", 0, {50: 100, 300: 64})]
+    rows = [ln for ln in ordering_markdown(runs).splitlines() if ln.startswith("| baseline")]
+    assert len(rows) == 2
+    at50, at300 = rows
+    # Thesis table 5.1, Box2D: msvf_residual 51.82 < mlp 61.92 < linear_residual 63.25.
+    assert "msvf_residual 91.0 (n=3) < linear_residual 100.0 (n=1) < mlp 121.0 (n=3)" in at50
+    assert at50.endswith("| no |")
+    assert "| 300 | msvf_residual 52.1 (n=3) < mlp 62.1 (n=3) < linear_residual 64.0 (n=1)" in at300
+    assert at300.endswith("| yes |")
+
+
+def test_ordering_marks_overlapping_intervals():
+    from msvf_rl.training.report import ordering_markdown
+    runs = [_run("msvf_residual", s, {300: v}) for s, v in enumerate((60, 70, 80))]
+    runs += [_run("mlp", s, {300: v}) for s, v in enumerate((62, 72, 82))]
+    row = [ln for ln in ordering_markdown(runs, epochs=(None,)).splitlines() if ln.startswith("| baseline")][0]
+    assert "msvf_residual 70.0 (n=3) ≈ mlp 72.0 (n=3)" in row
+    # A task with one method has no ordering.
+    assert ordering_markdown([_run("mlp", 0, {300: 60}, env="box3d")]) == ""

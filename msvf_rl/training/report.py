@@ -113,6 +113,16 @@ def _cell(values: list[float], fmt: str) -> str:
     return f"{format(m, fmt)} ± {ci_s} (n={len(values)})"
 
 
+def _last_common_epoch(rs: list[Run]) -> int | None:
+    """The last epoch every run of ``rs`` has evaluated."""
+    common = set.intersection(*[set(r.evals or r.curve) for r in rs]) if rs else set()
+    return max(common) if common else None
+
+
+def _values(rs: list[Run], epoch: int | None, key: str) -> list[float]:
+    return [(r.evals or r.curve)[epoch][key] for r in rs if epoch is not None and epoch in (r.evals or r.curve)]
+
+
 def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool = True) -> str:
     """Markdown tables in the form of thesis tables 5.1 and 5.2, one pair per block."""
     groups: dict[tuple[str, str, str], list[Run]] = defaultdict(list)
@@ -134,11 +144,8 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                 cells = []
                 for e in envs:
                     rs = groups.get((block, e, m), [])
-                    ep = epoch
-                    if ep is None:  # the last epoch every seed has evaluated
-                        common = set.intersection(*[set(r.evals or r.curve) for r in rs]) if rs else set()
-                        ep = max(common) if common else None
-                    vals = [(r.evals or r.curve)[ep][key] for r in rs if ep is not None and ep in (r.evals or r.curve)]
+                    ep = _last_common_epoch(rs) if epoch is None else epoch
+                    vals = _values(rs, ep, key)
                     cell = _cell(vals, fmt) + (f" @{ep}" if ep is not None and vals else "")
                     if thesis is not None:
                         ref = thesis[metric].get(block, {}).get(m)
@@ -149,6 +156,50 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                 lines.append(f"| {m} | " + " | ".join(cells) + " |")
             lines.append("")
     return "\n".join(lines)
+
+
+def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, None)) -> str:
+    """Methods ranked by mean steps to insert (failures count as the step limit, so the rank
+    also reflects success), ours beside the thesis' rank of the same methods (epoch 300).
+
+    One row per (block, env) with at least two methods and per epoch of ``epochs`` (None: the
+    last epoch every run of the cell has evaluated). Neighbours whose 95 % intervals overlap
+    (both with n >= 2) are joined by "≈", otherwise by "<"; n = 1 cells count as separated,
+    and say so with their n."""
+    thesis = thesis_tables()["steps"]
+    groups: dict[tuple[str, str], dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        if r.evals or r.curve:
+            groups[(r.block, r.env)][r.method].append(r)
+    lines = ["| block | env | epoch | ours (mean steps, n seeds) | thesis @300 (same methods) | same order |",
+             "|---|---|---|---|---|---|"]
+    for (block, env), by_method in sorted(groups.items(), key=lambda kv: (kv[0][0], ENVS.index(kv[0][1]))):
+        if len(by_method) < 2:
+            continue
+        for epoch in epochs:
+            stats = {}
+            for m, rs in by_method.items():
+                ep = _last_common_epoch(rs) if epoch is None else epoch
+                vals = _values(rs, ep, "mean_steps")
+                if vals:
+                    stats[m] = (*mean_ci95(vals), len(vals), ep)
+            if len(stats) < 2:
+                continue
+            ours = sorted(stats, key=lambda m: stats[m][0])
+            parts = [f"{ours[0]} {stats[ours[0]][0]:.1f} (n={stats[ours[0]][2]})"]
+            for a, b in zip(ours, ours[1:]):
+                (ma, ca, na, _), (mb, cb, nb, _) = stats[a], stats[b]
+                overlap = na >= 2 and nb >= 2 and mb - cb <= ma + ca
+                parts.append(f"{'≈' if overlap else '<'} {b} {mb:.1f} (n={nb})")
+            ref = {m: thesis.get(block, {}).get(m) for m in ours}
+            ref = {m: v[ENVS.index(env)][0] for m, v in ref.items() if v is not None and v[ENVS.index(env)] is not None}
+            theirs = sorted(ref, key=ref.get)
+            th = " < ".join(f"{m} {ref[m]:.1f}" for m in theirs) if len(theirs) >= 2 else "-"
+            same = ("-" if len(theirs) < 2 else
+                    "yes" if [m for m in ours if m in ref] == theirs else "no")
+            eps = sorted({v[3] for v in stats.values()})
+            lines.append(f"| {block} | {env} | {'/'.join(map(str, eps))} | {' '.join(parts)} | {th} | {same} |")
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
 def cost_markdown(runs: list[Run]) -> str:
