@@ -99,14 +99,16 @@ def _assert_same_state(a: dict, b: dict):
 
 
 @pytest.mark.slow
-def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])  # 2: a ParallelEnv, each worker restores its own episodes
+def test_killed_run_resumes_to_the_uninterrupted_result(workers, tmp_path):
     epochs = 4
     ref, cut = tmp_path / "ref", tmp_path / "cut"
-    run_cli("msvf_rl.train", *SMALL, f"epochs={epochs}", f"hydra.run.dir={ref}", check_rc=0)
+    small = [*SMALL, f"env.workers={workers}"]
+    run_cli("msvf_rl.train", *small, f"epochs={epochs}", f"hydra.run.dir={ref}", check_rc=0)
 
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "msvf_rl.train", *SMALL, f"epochs={epochs}", f"hydra.run.dir={cut}"],
+        [sys.executable, "-m", "msvf_rl.train", *small, f"epochs={epochs}", f"hydra.run.dir={cut}"],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )
     deadline = time.time() + 240
@@ -122,7 +124,8 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     killed_at = _final_state(cut)["epoch"]
     assert killed_at < epochs, "the run finished before the kill"
 
-    run_cli("msvf_rl.train", f"resume={cut}", f"hydra.run.dir={tmp_path / 'resume_log'}", check_rc=0)
+    resumed = run_cli("msvf_rl.train", f"resume={cut}", f"hydra.run.dir={tmp_path / 'resume_log'}", check_rc=0)
+    assert "restarts the episodes" not in resumed.stderr  # the episodes in flight were restored
     _assert_same_state(_final_state(ref), _final_state(cut))
     rows = (cut / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + epochs  # header + one row per epoch, none duplicated by the resume

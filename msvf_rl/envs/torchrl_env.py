@@ -94,6 +94,7 @@ class InsertionEnv(EnvBase):
 
     # ------------------------------------------------------------------ TorchRL API
     def _set_seed(self, seed: int | None) -> None:
+        self._seeded_with = seed  # names this env's part of a ParallelEnv's saved state
         children = np.random.SeedSequence(seed).spawn(len(self._envs))
         for env, ss in zip(self._envs, children):
             env.random_state.seed(ss.generate_state(4))
@@ -161,11 +162,21 @@ class InsertionEnv(EnvBase):
                 "task": _numeric_attributes(env.task),
                 "reset_next_step": env._reset_next_step,
             })
-        return {"task": self.task_name, "envs": envs,
+        return {"task": self.task_name, "seed": self._seeded_with, "envs": envs,
                 "buffers": {k: getattr(self, k).copy() for k in self._BUFFERS},
                 "instability_count": self.instability_count}
 
-    def set_runtime_state(self, state: dict) -> None:
+    def set_runtime_state(self, state: dict | list[dict]) -> None:
+        """Restore ``get_runtime_state()``. A list holds one state per worker of a ParallelEnv
+        (which sends every worker the same arguments): this env takes the one saved under the
+        seed it was given, as the workers of a rebuilt ParallelEnv get the same seeds."""
+        if isinstance(state, (list, tuple)):
+            mine = [s for s in state if s.get("seed") == self._seeded_with]
+            if len(mine) != 1:
+                raise ValueError(f"{len(mine)} of {len(state)} worker states were saved under this env's seed "
+                                 f"{self._seeded_with} (saved seeds: {[s.get('seed') for s in state]}); "
+                                 "resume with the seed and env.workers the run was started with")
+            state = mine[0]
         if state.get("task") != self.task_name or len(state.get("envs", ())) != len(self._envs):
             raise ValueError(f"runtime state of task {state.get('task')!r} with "
                              f"{len(state.get('envs', ()))} envs does not fit this "

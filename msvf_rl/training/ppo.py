@@ -74,13 +74,19 @@ def build_env(cfg, num_envs: int, seed: int, workers: int = 1, overrides: dict |
 
 
 def runtime_state(env) -> dict | None:
-    """The physics state of a single-process env (for exact resume); None across workers."""
+    """The physics state of the env, for exact resume (``restore_runtime_state``)."""
     from msvf_rl.envs.torchrl_env import InsertionEnv
 
-    # A ParallelEnv forwards attribute access to its workers (same arguments to all), so it
-    # cannot hand each worker its own state back: not saved there.
     base = env.base_env
+    if isinstance(base, ParallelEnv):
+        # A ParallelEnv forwards method calls to its workers and returns their results in order.
+        return {"workers": base.get_runtime_state()}
     return base.get_runtime_state() if isinstance(base, InsertionEnv) else None
+
+
+def restore_runtime_state(env, state: dict) -> None:
+    # Every worker receives the whole list and takes its own part (InsertionEnv.set_runtime_state).
+    env.base_env.set_runtime_state(state["workers"] if "workers" in state else state)
 
 
 def env_info(env) -> dict:
@@ -304,11 +310,12 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
         if resume_state["env_runtime"] is not None:
             # The collector reset the envs when it was built: put back the episodes in flight
             # and the observation they were at (the collector keeps it in its private carrier).
-            env.base_env.set_runtime_state(resume_state["env_runtime"])
+            restore_runtime_state(env, resume_state["env_runtime"])
             collector._carrier = resume_state["carrier"].to(collector._carrier.device)
         else:
-            warnings.warn("this run used env.workers > 1, whose physics state is not saved: "
-                          "the resumed run restarts the episodes that were in flight")
+            # Checkpoints of multi-worker runs written before their env state was saved.
+            warnings.warn("this checkpoint holds no env state: the resumed run restarts the episodes "
+                          "that were in flight")
         torch.set_rng_state(resume_state["torch_rng"])
 
     # 7. loggers
