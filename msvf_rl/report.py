@@ -2,7 +2,7 @@
 
 ``python -m msvf_rl.report multirun/ outputs/ --out docs/report [--epoch 300]`` writes
 ``<out>/tables.md`` (thesis tables 5.1/5.2 form, mean ± 95 % CI over seeds, thesis values in
-brackets) and ``<out>/learning_curves_<block>.png``.
+brackets; the methods ranked per task beside the thesis' ranking) and ``<out>/learning_curves_<block>.png``.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from msvf_rl.training.report import cost_markdown, find_runs, plot_learning_curves, tables_markdown
+from msvf_rl.training.report import cost_markdown, find_runs, ordering_markdown, plot_learning_curves, tables_markdown
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,7 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     if not runs:
         p.error(f"no runs (directories with config.yaml) under {', '.join(map(str, args.dirs))}")
     args.out.mkdir(parents=True, exist_ok=True)
-    md = "# Results\n\n" + tables_markdown(runs, args.epoch, not args.no_thesis) + "\n## Cost\n\n" + cost_markdown(runs) + "\n"
+    md = "# Results\n\n" + tables_markdown(runs, args.epoch, not args.no_thesis)
+    ordering = ordering_markdown(runs, (args.epoch,))
+    if ordering:
+        md += "\n## Method ordering (mean steps to insert; thesis table 5.1 beside)\n\n" + ordering
+    md += "\n## Cost\n\n" + cost_markdown(runs) + "\n"
     (args.out / "tables.md").write_text(md)
     pngs = plot_learning_curves(runs, args.out)
     print(md)

@@ -232,3 +232,18 @@ def test_ordering_marks_overlapping_intervals():
     assert "msvf_residual 70.0 (n=3) ≈ mlp 72.0 (n=3)" in row
     # A task with one method has no ordering.
     assert ordering_markdown([_run("mlp", 0, {300: 60}, env="box3d")]) == ""
+
+
+def test_report_cli_writes_tables_and_curves(tiny_grid, tmp_path, capsys):
+    from msvf_rl import report
+    root, _ = tiny_grid
+    out = tmp_path / "report"
+    assert report.main([str(root / "runs"), "--out", str(out)]) == 0
+    md = (out / "tables.md").read_text()
+    assert "### baseline: Steps to insert (thesis table 5.1 form)" in md
+    assert "| mlp | " in md and "[thesis 61.92 ± 3.55]" in md
+    assert "## Method ordering" not in md  # one method only: nothing to rank
+    assert (out / "learning_curves_baseline.png").stat().st_size > 1000
+    with pytest.raises(SystemExit):
+        report.main([str(tmp_path / "nowhere")])
+    assert "directory not found" in capsys.readouterr().err
