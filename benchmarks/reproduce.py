@@ -36,6 +36,7 @@ import fcntl
 import json
 import math
 import shlex
+import shutil
 import sys
 import time
 import traceback
@@ -408,9 +409,14 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     out = ["# Results: reproducing the thesis' comparison\n",
            f"Written by `python benchmarks/reproduce.py` on {datetime.datetime.now():%Y-%m-%d %H:%M} from the runs "
            f"under `{root}/runs` (grid state: `{root}/grid.json`). Rewrite this file from what is there with "
-           f"`python benchmarks/reproduce.py --report-only --root {root} --docs {docs}`; continue the grid "
+           f"`python benchmarks/reproduce.py --report-only --root {root} --docs {docs}"
+           + (f" --archive {args.archive}" if getattr(args, "archive", None) else "") + "`; continue the grid "
            f"with `python benchmarks/reproduce.py --root {root} --robustness` (finished runs are skipped, "
-           "interrupted ones resumed).\n",
+           "interrupted ones resumed)."
+           + (f" The evidence of every finished run (resolved config, versions, git commit, metrics, every "
+              f"evaluation result, last policy snapshot) is copied into `{args.archive}`, so each number below "
+              f"can be checked, and re-evaluated with `python -m msvf_rl.evaluate run=<that dir>`."
+              if getattr(args, "archive", None) else "") + "\n",
            f"**Grid state: {n['done']} of {len(grid_runs)} runs finished, {n['partial']} partial, "
            f"{n['missing']} missing.** Tables show mean ± 95 % confidence interval over the finished seeds "
            f"(n = seeds), `@N` the epoch, the thesis' value in brackets; `-` marks a cell without a finished, "
@@ -504,6 +510,33 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     atomic_write_text(docs, "\n".join(out) + "\n")
 
 
+# ----------------------------------------------------------------------------- archive
+ARCHIVED = ("config.yaml", "git.json", "versions.json", "metrics.csv")
+
+
+def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
+    """Copy the evidence of every finished run into ``dest/<entry>/<method>/seed_<s>``: resolved
+    config, versions, git commit, per-epoch metrics, every evaluation result and the last policy
+    snapshot (enough for ``python -m msvf_rl.evaluate|record|plot_fields run=<that dir>``), a
+    few hundred kB per run instead of the full run directory."""
+    n = 0
+    for g in grid_runs:
+        snaps = [e for e in snapshots(g.dir) if e <= g.epochs]
+        if state_of(g)[0] != "done" or not snaps:
+            continue
+        out = dest / g.dir.relative_to(root / "runs")
+        (out / "eval").mkdir(parents=True, exist_ok=True)
+        (out / "policy").mkdir(exist_ok=True)
+        for name in ARCHIVED:
+            if (g.dir / name).is_file():
+                shutil.copy2(g.dir / name, out / name)
+        for res in (g.dir / "eval").glob("epoch_*.json"):
+            shutil.copy2(res, out / "eval" / res.name)
+        shutil.copy2(g.dir / "policy" / f"epoch_{snaps[-1]}.pt", out / "policy" / f"epoch_{snaps[-1]}.pt")
+        n += 1
+    return n
+
+
 # ----------------------------------------------------------------------------- main
 def _extra(args) -> list[str]:
     return ([f"num_envs={args.num_envs}"] if args.num_envs else []) + list(args.set or [])
@@ -525,6 +558,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dry-run", action="store_true", help="print each run's state and commands; run nothing")
     p.add_argument("--report-only", action="store_true", help="only write --docs from the runs there are")
     p.add_argument("--no-docs", action="store_true", help="do not write --docs")
+    p.add_argument("--archive", type=Path, default=None, metavar="DIR",
+                   help="also copy each finished run's config, metrics, evaluations and last policy into DIR")
     args = p.parse_args(argv)
     args.robustness_episodes = args.robustness_episodes or args.episodes
     words = {w for r in expand(GRID, args.root) for w in r.words}
@@ -545,6 +580,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_docs:
         write_results(args.root, args.docs, grid_runs, args)
         print(f"wrote {args.docs}", flush=True)
+    if args.archive is not None:
+        print(f"archived {archive_runs(args.root, grid_runs, args.archive)} finished runs into {args.archive}", flush=True)
     for f in failures:
         print(f"FAILED {f}", file=sys.stderr)
     return 1 if failures else 0

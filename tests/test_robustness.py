@@ -247,3 +247,16 @@ def test_report_cli_writes_tables_and_curves(tiny_grid, tmp_path, capsys):
     with pytest.raises(SystemExit):
         report.main([str(tmp_path / "nowhere")])
     assert "directory not found" in capsys.readouterr().err
+
+
+def test_archive_keeps_the_evidence_of_finished_runs(tiny_grid, tmp_path):
+    root, _ = tiny_grid
+    mod = _load_reproduce()
+    out = _main(mod, "--root", str(root), *TINY, "--report-only", "--no-docs", "--archive", str(tmp_path / "arch"))
+    assert "archived 1 finished runs" in out
+    run = tmp_path / "arch" / "box2d_baseline" / "mlp" / "seed_0"
+    assert sorted(p.name for p in run.iterdir()) == ["config.yaml", "eval", "git.json", "metrics.csv", "policy",
+                                                    "versions.json"]
+    assert sorted(p.name for p in (run / "policy").iterdir()) == ["epoch_2.pt"]
+    src = root / "runs" / "box2d_baseline" / "mlp" / "seed_0" / "eval"
+    assert {p.name for p in (run / "eval").iterdir()} == {p.name for p in src.glob("epoch_*.json")}
