@@ -314,18 +314,21 @@ def robustness_markdown(grid_runs: list[RunSpec]) -> str:
         for r in rows:
             cells[(r.entry.block, r.method)].append(r)
         for (block, method), rs in cells.items():
-            vals = defaultdict(list)
+            vals, epochs = defaultdict(list), defaultdict(set)
             for r in rs:
-                snaps = [e for e in snapshots(r.dir) if e <= r.epochs]
-                if state_of(r)[0] != "done" or not snaps:
-                    continue
+                # The last evaluated snapshot: the run's end, or where a shorter sitting stopped.
                 res = eval_results(r)
+                snaps = [e for e in snapshots(r.dir) if e <= r.epochs and f"epoch_{e}" in res]
+                if not snaps:
+                    continue
                 for key, name in [("", "training starts"), *((f"_{c.tag}", c.tag) for c in conds)]:
                     x = res.get(f"epoch_{snaps[-1]}{key}")
                     if x is not None:
                         vals[name].append(x["success_rate"])
+                        epochs[name].add(snaps[-1])
             lines.append(f"| {block} | {method} | " + " | ".join(
-                _fmt(vals[n]) for n in ["training starts", *(c.tag for c in conds)]) + " |")
+                _fmt(vals[n]) + (f" @{'/'.join(map(str, sorted(epochs[n])))}" if vals[n] else "")
+                for n in ["training starts", *(c.tag for c in conds)]) + " |")
         lines.append("")
         for c in conds:
             lines.append(f"- `{c.tag}`: {c.description}; `{' '.join(c.overrides)} tag={c.tag}`")
@@ -376,14 +379,14 @@ What differs by construction (the numbers above are ours, measured; the thesis r
 """
 
 
-def _target_lines(finished: list[Run]) -> str:
+def _target_lines(evaluated: list[Run]) -> str:
     """The issue's acceptance target: msvf_residual success >= 0.95 on Box2D and Box3D (baseline)."""
     lines = []
     for env in ("box2d", "box3d"):
-        rs = [r for r in finished if r.block == "baseline" and r.env == env and r.method == "msvf_residual"]
+        rs = [r for r in evaluated if r.block == "baseline" and r.env == env and r.method == "msvf_residual"]
         finals = [r.evals[max(r.evals)]["success_rate"] for r in rs if r.evals]
         if not finals:
-            lines.append(f"- msvf_residual on {env}: no finished run yet (target success >= 0.95).")
+            lines.append(f"- msvf_residual on {env}: no evaluated run yet (target success >= 0.95).")
             continue
         m, ci = mean_ci95(finals)
         verdict = "meets" if min(finals) >= 0.95 else "misses"
@@ -397,9 +400,10 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     docs = Path(docs)
     found = find_runs([root / "runs"]) if (root / "runs").is_dir() else []
     by_dir = {Path(r.path).resolve(): r for r in found}
-    done_dirs = {g.dir.resolve() for g in grid_runs if state_of(g)[0] == "done"}
-    # Tables and curves from the finished runs only (a partial run has no evaluations yet).
-    finished = [r for r in found if Path(r.path).resolve() in done_dirs and r.evals]
+    grid_dirs = {g.dir.resolve() for g in grid_runs}
+    # Tables and curves from every evaluated snapshot of the grid's runs: a finished run's, and
+    # a shorter sitting's (--epochs), whose cells then say the epoch they are at (@N).
+    evaluated = [r for r in found if Path(r.path).resolve() in grid_dirs and r.evals]
     manifest = load_manifest(root)
     states = {g.id: state_of(g) for g in grid_runs}
     n = defaultdict(int)
@@ -413,13 +417,13 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
            + (f" --archive {args.archive}" if getattr(args, "archive", None) else "") + "`; continue the grid "
            f"with `python benchmarks/reproduce.py --root {root} --robustness` (finished runs are skipped, "
            "interrupted ones resumed)."
-           + (f" The evidence of every finished run (resolved config, versions, git commit, metrics, every "
+           + (f" The evidence of every evaluated run (resolved config, versions, git commit, metrics, every "
               f"evaluation result, last policy snapshot) is copied into `{args.archive}`, so each number below "
               f"can be checked, and re-evaluated with `python -m msvf_rl.evaluate run=<that dir>`."
               if getattr(args, "archive", None) else "") + "\n",
            f"**Grid state: {n['done']} of {len(grid_runs)} runs finished, {n['partial']} partial, "
-           f"{n['missing']} missing.** Tables show mean ± 95 % confidence interval over the finished seeds "
-           f"(n = seeds), `@N` the epoch, the thesis' value in brackets; `-` marks a cell without a finished, "
+           f"{n['missing']} missing.** Tables show mean ± 95 % confidence interval over the evaluated seeds "
+           f"(n = seeds), `@N` the epoch, the thesis' value in brackets; `-` marks a cell without an "
            f"evaluated run. Evaluation: {args.episodes} stochastic episodes per snapshot "
            "(`python -m msvf_rl.evaluate`, eval seed 12345: every snapshot sees the same starts), the step "
            "limit counted for failures, as in the thesis (5.1.3).\n"]
@@ -451,7 +455,7 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
                    + ", ".join(f"`{m}`" for m in missing) + "\n")
 
     out.append("## Tables 5.1 and 5.2: ours beside the thesis\n")
-    out.append(tables_markdown(finished + _placeholders(grid_runs, finished)))
+    out.append(tables_markdown(evaluated + _placeholders(grid_runs, evaluated)))
 
     out.append("## Method ordering\n")
     out.append("Methods ranked by mean steps to insert (failures count as the step limit, so a rank also reflects "
@@ -459,12 +463,12 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
                "beside the thesis' rank of the same methods at epoch 300 (table 5.1). `≈`: the neighbours' 95 % "
                "intervals overlap (n >= 2 both); `<` otherwise, which with n = 1 is one seed, not a significant "
                "difference.\n")
-    out.append(ordering_markdown(finished) or "Fewer than two methods finished on any task yet.\n")
-    out.append(_target_lines(finished))
+    out.append(ordering_markdown(evaluated) or "Fewer than two methods evaluated on any task yet.\n")
+    out.append(_target_lines(evaluated))
     out.append(DIFFERENCES)
 
     out.append("## Learning curves\n")
-    pngs = plot_learning_curves(finished, docs.parent / "results") if finished else []
+    pngs = plot_learning_curves(evaluated, docs.parent / "results") if evaluated else []
     if pngs:
         out.append("Success rate and steps to insert at every snapshot (mean and 95 % band over seeds; the "
                    f"{args.episodes}-episode evaluations).\n")
@@ -472,10 +476,10 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
             rel = p.relative_to(docs.parent)
             out.append(f"![{p.stem}]({rel.as_posix()})\n")
     else:
-        out.append("No finished run yet.\n")
+        out.append("No evaluated run yet.\n")
 
     out.append("## Robustness (beyond the thesis)\n")
-    out.append("Success rate of the last snapshot of every finished run from starts outside the training region "
+    out.append("Success rate of the last evaluated snapshot of every run (`@N`) from starts outside the training region "
                "and under a mid-episode push (`python benchmarks/reproduce.py --robustness`); "
                f"{args.robustness_episodes} episodes per condition, mean ± 95 % CI over seeds. The push is the "
                "task option `push={step, impulse}` (msvf_rl/envs/task_base.py): a change of the object's "
@@ -515,14 +519,15 @@ ARCHIVED = ("config.yaml", "git.json", "versions.json", "metrics.csv")
 
 
 def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
-    """Copy the evidence of every finished run into ``dest/<entry>/<method>/seed_<s>``: resolved
+    """Copy the evidence of every evaluated run into ``dest/<entry>/<method>/seed_<s>``: resolved
     config, versions, git commit, per-epoch metrics, every evaluation result and the last policy
     snapshot (enough for ``python -m msvf_rl.evaluate|record|plot_fields run=<that dir>``), a
-    few hundred kB per run instead of the full run directory."""
+    few hundred kB per run instead of the full run directory. Returns the number of runs."""
     n = 0
     for g in grid_runs:
-        snaps = [e for e in snapshots(g.dir) if e <= g.epochs]
-        if state_of(g)[0] != "done" or not snaps:
+        res = eval_results(g)
+        snaps = [e for e in snapshots(g.dir) if e <= g.epochs and f"epoch_{e}" in res]
+        if not snaps:  # not evaluated yet
             continue
         out = dest / g.dir.relative_to(root / "runs")
         (out / "eval").mkdir(parents=True, exist_ok=True)
@@ -559,7 +564,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--report-only", action="store_true", help="only write --docs from the runs there are")
     p.add_argument("--no-docs", action="store_true", help="do not write --docs")
     p.add_argument("--archive", type=Path, default=None, metavar="DIR",
-                   help="also copy each finished run's config, metrics, evaluations and last policy into DIR")
+                   help="also copy each evaluated run's config, metrics, evaluations and last policy into DIR")
     args = p.parse_args(argv)
     args.robustness_episodes = args.robustness_episodes or args.episodes
     words = {w for r in expand(GRID, args.root) for w in r.words}
@@ -581,7 +586,7 @@ def main(argv: list[str] | None = None) -> int:
         write_results(args.root, args.docs, grid_runs, args)
         print(f"wrote {args.docs}", flush=True)
     if args.archive is not None:
-        print(f"archived {archive_runs(args.root, grid_runs, args.archive)} finished runs into {args.archive}", flush=True)
+        print(f"archived {archive_runs(args.root, grid_runs, args.archive)} evaluated runs into {args.archive}", flush=True)
     for f in failures:
         print(f"FAILED {f}", file=sys.stderr)
     return 1 if failures else 0

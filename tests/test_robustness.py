@@ -159,8 +159,8 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     assert f"| {run} | box2d | mlp | baseline | 0 | 200 |" in md  # env steps: 2 x 4 envs x 25
     assert "- train: `python -m msvf_rl.train env=box2d policy=mlp seed=0 threads=1 eval_every=50 num_envs=4" in md
     assert "+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0] tag=push`" in md
-    assert "## Method ordering" in md and "Fewer than two methods finished on any task yet." in md
-    assert "- msvf_residual on box2d: no finished run yet (target success >= 0.95)." in md
+    assert "## Method ordering" in md and "Fewer than two methods evaluated on any task yet." in md
+    assert "- msvf_residual on box2d: no evaluated run yet (target success >= 0.95)." in md
     assert "## Differences from the thesis' setup" in md
 
     # A sitting running beside this one (disjoint --only) wrote its own entry meanwhile:
@@ -253,10 +253,23 @@ def test_archive_keeps_the_evidence_of_finished_runs(tiny_grid, tmp_path):
     root, _ = tiny_grid
     mod = _load_reproduce()
     out = _main(mod, "--root", str(root), *TINY, "--report-only", "--no-docs", "--archive", str(tmp_path / "arch"))
-    assert "archived 1 finished runs" in out
+    assert "archived 1 evaluated runs" in out
     run = tmp_path / "arch" / "box2d_baseline" / "mlp" / "seed_0"
     assert sorted(p.name for p in run.iterdir()) == ["config.yaml", "eval", "git.json", "metrics.csv", "policy",
                                                     "versions.json"]
     assert sorted(p.name for p in (run / "policy").iterdir()) == ["epoch_2.pt"]
     src = root / "runs" / "box2d_baseline" / "mlp" / "seed_0" / "eval"
     assert {p.name for p in (run / "eval").iterdir()} == {p.name for p in src.glob("epoch_*.json")}
+
+
+def test_a_shorter_sitting_counts_at_the_epoch_it_reached(tiny_grid, tmp_path):
+    """Without --epochs the tiny run is partial (2 of the declared 300 epochs): its evaluated
+    snapshot still fills the tables, marked with the epoch it is at."""
+    root, _ = tiny_grid
+    docs = tmp_path / "results.md"
+    _main(_load_reproduce(), "--root", str(root), "--docs", str(docs), "--report-only", "--episodes", "10")
+    md = docs.read_text()
+    assert "Grid state: 0 of 46 runs finished, 1 partial, 45 missing" in md
+    assert "@2 [thesis 61.92 ± 3.55]" in md
+    robust = next(ln for ln in md.splitlines() if ln.startswith("| baseline | mlp |") and "(n=1)" in ln)
+    assert robust.count("(n=1) @2") == 4
