@@ -370,8 +370,11 @@ What differs by construction (the numbers above are ours, measured; the thesis r
   budget table above and in the `@N` / `n=` of each cell. The thesis uses 3 or more seeds per
   cell; cells here with n = 1 are single runs with no interval.
 - **Evaluation.** As the thesis (5.1.3): stochastic policy, 1,000 episodes per snapshot, the
-  step limit counted for a failed episode. Our evaluation starts are fixed by eval seed 12345,
-  so every snapshot and method sees the same 1,000 starts.
+  step limit counted for a failed episode. Each of the 100 evaluation envs runs its 10
+  episodes back to back from starts fixed by eval seed 12345, so every snapshot and method
+  sees the same 1,000 starts (result files with `"protocol": "back_to_back"`). Results written
+  before that protocol (no `protocol` field) ran 10 rounds of one episode per env: the same
+  estimator and the same first 100 starts, later starts depending on episode lengths.
 - **Robot.** The Franka tasks use the Panda of example-robot-data with torque-controlled
   operational-space control (Kp 150, critically damped, null space Kp 10) and gravity
   compensation, as in appendix A; joint damping of 1 N m s/rad is left uncompensated.

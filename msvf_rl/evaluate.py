@@ -98,6 +98,9 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
                 "start_region": OmegaConf.to_container(cfg.env.start_region),
                 "push": push,
                 "eval_seed": ecfg.seed,
+                # Results without this field ran one episode per env per round (same estimator,
+                # but starts after the first round depended on episode lengths).
+                "protocol": "back_to_back",
                 "tag": ecfg.tag,
                 "command": "python -m msvf_rl.evaluate " + " ".join(sys.argv[1:]),
             }

@@ -1,7 +1,8 @@
 """Evaluation with the thesis protocol (section 5.1.3).
 
-Each environment of the batch runs exactly one episode per round, until it inserts or hits the
-step limit; steps-to-insert counts the step limit for failures, as in thesis tables 5.1/5.2.
+Every environment of the batch runs its share of the episodes back to back, each until it
+inserts or hits the step limit; steps-to-insert counts the step limit for failures, as in thesis
+tables 5.1/5.2.
 """
 
 from __future__ import annotations
@@ -39,36 +40,49 @@ def _flat(td: TensorDictBase, key) -> torch.Tensor:
 
 @torch.no_grad()
 def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int) -> EpisodeStats:
-    """Run ``episodes`` episodes of ``policy`` on the batched ``env`` (one per env per round)."""
+    """Run ``episodes`` episodes of ``policy`` on the batched ``env`` of n envs.
+
+    Env i runs episodes i, i + n, i + 2n, ... back to back (the env resets itself when an
+    episode ends), so a failing episode holds up only its own env instead of the whole batch,
+    and the start states an env draws depend only on the seed, not on how long the episodes
+    were: every policy evaluated after the same ``env.set_seed`` sees the same starts. Results
+    are listed in episode order (k-th round, env i = episode k n + i)."""
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes}: need at least 1")
     n = math.prod(env.batch_size)
-    steps_all: list[int] = []
-    success_all: list[bool] = []
+    quota = torch.tensor([episodes // n + (i < episodes % n) for i in range(n)])
+    done_count = torch.zeros(n, dtype=torch.long)
+    t_episode = torch.zeros(n, dtype=torch.long)
+    steps = torch.full((int(quota.max()), n), -1, dtype=torch.long)
+    success = torch.zeros((int(quota.max()), n), dtype=torch.bool)
     unstable = 0
     explore = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with set_exploration_type(explore):
-        while len(steps_all) < episodes:
-            td = env.reset()
-            finished = torch.zeros(n, dtype=torch.bool)
-            steps = torch.full((n,), max_steps, dtype=torch.long)
-            success = torch.zeros(n, dtype=torch.bool)
-            for t in range(max_steps + 1):
-                td = policy(td)
-                td, td_next = env.step_and_maybe_reset(td)
-                done = _flat(td, ("next", "done"))
-                new = done & ~finished
-                if new.any():
-                    succ = _flat(td, ("next", "success"))
-                    success[new] = succ[new]
-                    steps[new & succ] = t + 1
-                    if ("next", "unstable") in td.keys(True):
-                        unstable += int((_flat(td, ("next", "unstable")) & new).sum())
-                finished |= done
-                if finished.all():
-                    break
-                td = td_next
-            take = min(n, episodes - len(steps_all))
-            steps_all += steps[:take].tolist()
-            success_all += success[:take].tolist()
+        td = env.reset()
+        # Each env's episodes end within max_steps + 1 steps each: a bound against a done flag
+        # that never comes.
+        for _ in range(int(quota.max()) * (max_steps + 1)):
+            td = policy(td)
+            td, td_next = env.step_and_maybe_reset(td)
+            t_episode += 1
+            done = _flat(td, ("next", "done")).cpu()
+            counted = done & (done_count < quota)
+            if counted.any():
+                succ = _flat(td, ("next", "success")).cpu()
+                idx = counted.nonzero().squeeze(-1)
+                success[done_count[idx], idx] = succ[idx]
+                steps[done_count[idx], idx] = torch.where(succ[idx], t_episode[idx], torch.full_like(idx, max_steps))
+                if ("next", "unstable") in td.keys(True):
+                    unstable += int((_flat(td, ("next", "unstable")).cpu() & counted).sum())
+                done_count += counted.long()
+            t_episode[done] = 0
+            if bool((done_count >= quota).all()):
+                break
+            td = td_next
+        else:
+            raise RuntimeError(f"evaluation did not finish {episodes} episodes within the step limit {max_steps}")
+    valid = steps >= 0
+    steps_all, success_all = steps[valid].tolist(), success[valid].tolist()  # row-major: episode order
     ok = [s for s, k in zip(steps_all, success_all) if k]
     return EpisodeStats(
         episodes=len(steps_all),
