@@ -236,7 +236,8 @@ def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
                     mu = [s[0] for s in stats]
                     ci = [0.0 if math.isnan(s[1]) else s[1] for s in stats]
                     ax = axes[i][j]
-                    (line,) = ax.plot(epochs, mu, marker="o", ms=3, label=f"{m} (n={len(rs)})")
+                    (line,) = ax.plot(epochs, mu, marker="o", ms=3, label=f"{m} (n={len(rs)})",
+                                      color=f"C{METHODS.index(m)}")  # one colour per method in every panel
                     ax.fill_between(epochs, [a - b for a, b in zip(mu, ci)], [a + b for a, b in zip(mu, ci)],
                                     color=line.get_color(), alpha=0.2)
             axes[0][j].set_title(e)
