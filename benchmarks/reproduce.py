@@ -191,6 +191,12 @@ def eval_results(r: RunSpec) -> dict[str, dict]:
     return {p.stem: json.loads(p.read_text()) for p in sorted((r.dir / "eval").glob("epoch_*.json"))}
 
 
+def evaluated_snapshots(r: RunSpec, res: dict[str, dict]) -> list[int]:
+    """The run's snapshots with an (untagged) result in ``res``: the last is the run's end, or
+    where a shorter sitting (--epochs) stopped."""
+    return [e for e in snapshots(r.dir) if e <= r.epochs and f"epoch_{e}" in res]
+
+
 # ----------------------------------------------------------------------------- grid state file
 def load_manifest(root: Path) -> dict:
     path = root / "grid.json"
@@ -316,9 +322,8 @@ def robustness_markdown(grid_runs: list[RunSpec]) -> str:
         for (block, method), rs in cells.items():
             vals, epochs = defaultdict(list), defaultdict(set)
             for r in rs:
-                # The last evaluated snapshot: the run's end, or where a shorter sitting stopped.
                 res = eval_results(r)
-                snaps = [e for e in snapshots(r.dir) if e <= r.epochs and f"epoch_{e}" in res]
+                snaps = evaluated_snapshots(r, res)
                 if not snaps:
                     continue
                 for key, name in [("", "training starts"), *((f"_{c.tag}", c.tag) for c in conds)]:
@@ -528,8 +533,7 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
     few hundred kB per run instead of the full run directory. Returns the number of runs."""
     n = 0
     for g in grid_runs:
-        res = eval_results(g)
-        snaps = [e for e in snapshots(g.dir) if e <= g.epochs and f"epoch_{e}" in res]
+        snaps = evaluated_snapshots(g, eval_results(g))
         if not snaps:  # not evaluated yet
             continue
         out = dest / g.dir.relative_to(root / "runs")
