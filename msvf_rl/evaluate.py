@@ -19,7 +19,7 @@ import hydra
 import torch
 from omegaconf import OmegaConf
 
-from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail
+from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, fail
 from msvf_rl.training.config import ConfigError, EvaluateConfig, TrainConfig, register_configs, validate_config
 from msvf_rl.training.run_files import CheckpointError, atomic_write_text, load_checkpoint, load_run_config
 
@@ -115,10 +115,7 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
 
 @hydra.main(config_path=CONF_DIR, config_name="evaluate", version_base="1.3")
 def main(ecfg) -> None:
-    if not ecfg.run:
-        fail(PROG, "run=<run_dir> is required (a directory written by python -m msvf_rl.train)")
-    if ecfg.episodes <= 0:
-        fail(PROG, f"episodes={ecfg.episodes} is not valid; it must be > 0")
+    check_run_target(PROG, ecfg)
     try:
         evaluate_run(Path(ecfg.run), ecfg)
     except (ConfigError, CheckpointError) as exc:
@@ -127,5 +124,5 @@ def main(ecfg) -> None:
 
 if __name__ == "__main__":
     check_overrides(PROG, sys.argv[1:], EvaluateConfig)
-    check_composition(PROG, sys.argv[1:], "evaluate")
+    check_run_target(PROG, check_composition(PROG, sys.argv[1:], "evaluate"))
     main()

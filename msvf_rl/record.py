@@ -29,7 +29,7 @@ import hydra
 import torch  # noqa: F401  (before mujoco and dm_control: STACK_NOTES)
 
 from msvf_rl.recording.video import configure_headless_gl
-from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail
+from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, fail
 from msvf_rl.training.config import ConfigError, RecordConfig, register_configs
 from msvf_rl.training.run_files import CheckpointError
 
@@ -117,10 +117,7 @@ def plot_gains_run(run_dir: Path, rcfg, prog: str = "msvf_rl.plot_gains") -> Pat
 
 def run_command(prog: str, action, rcfg) -> None:
     """Shared body of the record / plot entry points: checks, then one error line on failure."""
-    if not rcfg.run:
-        fail(prog, "run=<run_dir> is required (a directory written by python -m msvf_rl.train)")
-    if rcfg.episodes <= 0:
-        fail(prog, f"episodes={rcfg.episodes} is not valid; it must be > 0")
+    check_run_target(prog, rcfg)
     try:
         action(Path(rcfg.run), rcfg, prog)
     except (ConfigError, CheckpointError) as exc:
@@ -136,7 +133,7 @@ def entry_point(prog: str, action):
     # First: the GL backend is fixed when mujoco is imported (torchrl.envs imports it too).
     configure_headless_gl()
     check_overrides(prog, sys.argv[1:], RecordConfig)
-    check_composition(prog, sys.argv[1:], "record")
+    check_run_target(prog, check_composition(prog, sys.argv[1:], "record"))
     main()
 
 

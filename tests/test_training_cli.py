@@ -29,10 +29,10 @@ SMALL = [
 ]
 
 
-def run_cli(module: str, *args: str, timeout: float = 300, check_rc: int | None = None):
+def run_cli(module: str, *args: str, timeout: float = 300, check_rc: int | None = None, cwd=REPO):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
     proc = subprocess.run(
-        [sys.executable, "-m", module, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env
+        [sys.executable, "-m", module, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
     )
     if check_rc is not None:
         assert proc.returncode == check_rc, proc.stderr[-3000:]
@@ -67,6 +67,14 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
 
 def _digest(d: Path) -> dict[str, str]:
     return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("module", ["msvf_rl.evaluate", "msvf_rl.record", "msvf_rl.plot_gains"])
+def test_command_without_run_dir_fails_and_writes_nothing(module, tmp_path):
+    # Their Hydra log dir is <run>/...: a missing run= once left a `None/` dir in the cwd.
+    line = error_line(run_cli(module, "episodes=2", cwd=tmp_path))
+    assert "run=<run_dir> is required" in line
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_resume_from_missing_or_corrupt_checkpoint_fails_and_keeps_files(tmp_path):

@@ -55,12 +55,12 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
         fail(prog, f"unknown option {key!r}{maybe}; valid options: {', '.join(valid)} (and their sub-keys, e.g. ppo.lr_actor)")
 
 
-def check_composition(prog: str, argv: list[str], config_name: str) -> None:
+def check_composition(prog: str, argv: list[str], config_name: str):
     """Compose the config once before Hydra's own run, so a bad value (``vic=maybe``) or a
     missing group option (``env=box9``) ends with one error line instead of Hydra's report.
-    Sweeps (-m) are checked per job by the job itself."""
+    Returns the composed config (None for sweeps (-m), which each job checks itself)."""
     if any(a.startswith("-") for a in argv):
-        return
+        return None
     from hydra import compose, initialize_config_dir
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
@@ -68,7 +68,7 @@ def check_composition(prog: str, argv: list[str], config_name: str) -> None:
     overrides = [a for a in argv if not a.lstrip("+~").startswith("hydra")]
     try:
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3", job_name=prog):
-            compose(config_name=config_name, overrides=overrides)
+            return compose(config_name=config_name, overrides=overrides)
     except (HydraException, OmegaConfBaseException, ValueError) as exc:
         text = str(exc).split("Config search path")[0]
         if exc.__cause__ is not None:
@@ -76,3 +76,15 @@ def check_composition(prog: str, argv: list[str], config_name: str) -> None:
         skip = ("full_key", "object_type", "reference_type", "Set the environment variable")
         lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(skip)]
         fail(prog, " ".join(lines).replace(": ", ": ", 1))
+
+
+def check_run_target(prog: str, cfg) -> None:
+    """``run=`` and ``episodes=`` of the commands that read a training run (evaluate, record,
+    plots). Called before Hydra starts too: their Hydra log dir lives under ``run``, so a
+    missing ``run=`` must stop them before Hydra creates ``None/...`` in the working dir."""
+    if cfg is None:
+        return
+    if not cfg.run:
+        fail(prog, "run=<run_dir> is required (a directory written by python -m msvf_rl.train)")
+    if cfg.episodes <= 0:
+        fail(prog, f"episodes={cfg.episodes} is not valid; it must be > 0")
