@@ -102,7 +102,7 @@ def bench_plain_mujoco(task: str, num_envs: int, steps: int, seed: int = 0) -> f
             a[3:] = clip_by_norm(a[3:], LIMITS[1])
             c.update_dynamics(m, d)
             for _ in range(n_sub):
-                d.ctrl[:] = c.torques(d, a, kp, kd)
+                d.ctrl[:] = c.torques(m, d, a, kp, kd)
                 mujoco.mj_step(m, d)
             counts[i] += 1
             if counts[i] >= MAX_STEPS:

@@ -8,6 +8,7 @@ from msvf_rl.control import (
     critical_damping,
     nullspace_torques,
     opspace_matrices,
+    saturate_torques,
     stiffness_from_action,
     task_space_force,
 )
@@ -85,3 +86,20 @@ def test_nullspace_torques_pull_posture_without_task_motion():
     # The resulting joint acceleration moves the posture towards q_rest (positive projection).
     qdd = np.linalg.solve(M, tau)
     assert qdd @ (q_rest - q) > 0
+
+
+def test_saturate_torques_keeps_direction_within_limits():
+    rng = np.random.default_rng(0)
+    limits = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+    for _ in range(200):
+        u = rng.normal(0, 60, 7)
+        b = rng.normal(0, 3, 7)
+        tau = saturate_torques(u, b, limits)
+        assert np.all(np.abs(tau) <= limits + 1e-9)
+        s = np.dot(tau - b, u) / np.dot(u, u)  # tau - b must be s * u, s in [0, 1]
+        np.testing.assert_allclose(tau - b, s * u, atol=1e-9)
+        assert 0.0 <= s <= 1.0
+        # the largest such s: some joint is at its limit unless nothing was scaled
+        assert s == pytest.approx(1.0) or np.isclose(np.abs(tau) / limits, 1.0).any()
+    small = np.array([1.0, -2.0, 3.0, 0.0, 0.5, -0.5, 0.1])
+    np.testing.assert_allclose(saturate_torques(small, 0.1 * small, limits), 1.1 * small)

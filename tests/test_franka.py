@@ -135,6 +135,27 @@ def test_osc_tracks_cartesian_step_in_free_space(env):
     assert worst_limit < 0.0
 
 
+def test_osc_moves_object_along_the_commanded_line_at_full_speed(env):
+    # A 0.36 m move commanded as one PD step asks the shoulder for ~3x its torque limit and
+    # reaches ~2 m/s: without the Jdot qdot / Coriolis terms and with per-joint clipping the
+    # object left the line by 2-4 cm; here it must stay within 5 mm of it (3.8 mm measured), and no motor is
+    # ever asked for more than its limit.
+    _set_rest(env)
+    task, physics = env.task, env.physics
+    start = task.pose.copy()
+    target = start[:3] + np.array([0.03, -0.03, -0.35])
+    line = (target - start[:3]) / np.linalg.norm(target - start[:3])
+    worst_off_line, worst_torque = 0.0, 0.0
+    for _ in range(40):
+        assert not control_step(env, _hold_action(task.pose, target, start[3:]))
+        rel = task.pose[:3] - start[:3]
+        worst_off_line = max(worst_off_line, float(np.linalg.norm(rel - (rel @ line) * line)))
+        worst_torque = max(worst_torque, float(np.max(np.abs(physics.data.ctrl[task._act_ids]) / TORQUE_LIMITS)))
+    assert np.linalg.norm(task.pose[:3] - target) < 0.005
+    assert worst_off_line < 0.005, worst_off_line
+    assert worst_torque <= 1.0 + 1e-9
+
+
 def test_nullspace_term_restores_posture_while_hand_holds(env):
     _set_rest(env)
     task, physics = env.task, env.physics

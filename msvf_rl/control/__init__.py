@@ -5,6 +5,7 @@ from msvf_rl.control.osc import (
     critical_damping,
     nullspace_torques,
     opspace_matrices,
+    saturate_torques,
     stiffness_from_action,
     task_space_force,
 )
@@ -14,6 +15,7 @@ __all__ = [
     "critical_damping",
     "nullspace_torques",
     "opspace_matrices",
+    "saturate_torques",
     "stiffness_from_action",
     "task_space_force",
 ]

@@ -102,3 +102,23 @@ def nullspace_torques(
     ``N^T M (kp_null (q_rest - q) - kd_null qdot)``."""
     tau_posture = M @ (kp_null * (q_rest - q) - kd_null * qdot)
     return N.T @ tau_posture
+
+
+def saturate_torques(tau_control: np.ndarray, tau_bias: np.ndarray, limits: np.ndarray) -> np.ndarray:
+    """``tau_bias + s * tau_control`` with the largest ``s`` in [0, 1] that keeps every joint
+    within ``|tau| <= limits``.
+
+    Clipping each joint on its own (what an actuator's ctrlrange does) turns the commanded
+    task acceleration: the Panda's shoulder asks for 3x its 87 Nm when a 0.4 m error is
+    commanded at Kp 150, and per-joint clipping then swings the held object 4 cm sideways.
+    One common scale keeps the direction of the task (and posture) acceleration and only
+    slows it down. ``tau_bias`` (the dynamics compensation) is applied in full; where it alone
+    exceeds a limit, ``s`` is 0 and the actuator clips the rest.
+    """
+    u = np.asarray(tau_control, dtype=np.float64)
+    b = np.asarray(tau_bias, dtype=np.float64)
+    room = np.maximum(np.asarray(limits, dtype=np.float64) - np.sign(u) * b, 0.0)
+    need = np.abs(u)
+    over = need > room
+    s = float(np.min(room[over] / need[over])) if over.any() else 1.0
+    return b + s * u

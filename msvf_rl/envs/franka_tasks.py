@@ -8,9 +8,10 @@ of the object, and the OSC of the task base turns it into ``F = Lambda (kp a - k
 Lambda, J and the null-space projector of the object's Jacobian. Kp 150 per task dimension on
 accelerations, Kd = 2 sqrt(Kp), null-space Kp 10 / Kd 2 sqrt(10) towards ``Q_REST`` (thesis
 appendix A). Lambda, J and N are evaluated once per control step, the velocity and the
-null-space error every substep (``OperationalSpaceController``). The controller does not
-compensate the joint damping (1 Nm s/rad, ``panda.py``): like unmodelled joint friction it
-deflects the object sideways in proportion to speed (~1 mm at a 0.3 m/s descent).
+null-space error every substep (``OperationalSpaceController``). The controller also cancels
+the Coriolis/centrifugal forces, the joint damping and the task-space ``Jdot qdot`` term, and
+scales its torques uniformly into the Panda's limits, so the object follows the commanded
+direction even at the 2 m/s a large command reaches.
 
 In the rest pose the hand points down (hand z = world -z, hand x ~ world x, 3.4 deg yaw), so
 the object frame is the hand frame turned by pi about x; its origin is ``object_offset`` along
@@ -272,7 +273,7 @@ class FrankaInsertionTask(InsertionTask):
 
     def _apply_task_force(self, physics, wrench: np.ndarray) -> None:
         d = physics.data.ptr
-        d.ctrl[self._act_ids] = self.controller.joint_torques(d, wrench)
+        d.ctrl[self._act_ids] = self.controller.actuator_torques(physics.model.ptr, d, wrench)
 
     def _add_task_velocity(self, physics, dv: np.ndarray) -> None:
         # Joint-space push: the minimum-norm joint velocity change with J dq = dv (J of this

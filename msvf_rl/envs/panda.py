@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 from dm_control import composer, mjcf
 
-from msvf_rl.control.osc import nullspace_torques, opspace_matrices, task_space_force
+from msvf_rl.control.osc import nullspace_torques, opspace_matrices, saturate_torques, task_space_force
 
 # Thesis appendix A: rest pose = initial pose of the Franka tasks.
 Q_REST = np.array([-0.1692, 0.4817, 0.1881, -1.8218, -0.1215, 2.3025, 0.8042])
@@ -253,12 +253,19 @@ class Panda(composer.Entity):
 class OperationalSpaceController:
     """OSC with null-space posture control for a 7-dof arm, on a raw ``MjModel``/``MjData``.
 
-        tau = J^T Lambda (kp * a - kd * xdot) + N^T M (kp_null (q_rest - q) - kd_null qdot)
+        tau = c + s (J^T Lambda (kp * a - kd * xdot - Jdot qdot)
+                     + N^T M (kp_null (q_rest - q) - kd_null qdot))
 
     with J the 6x7 world-frame Jacobian (linear; angular) of ``site_id`` -- the held object's
     frame -- so that ``a`` is a world-frame twist-like error (v, omega) and ``xdot = J qdot``
     the object's world twist. The gains are mass-normalised (Lambda turns them into forces), so
-    the critical damping is ``kd = 2 sqrt(kp)``.
+    the critical damping is ``kd = 2 sqrt(kp)``. ``c`` cancels the joint-space Coriolis and
+    centrifugal forces and the joint damping; ``Jdot qdot`` is the task-space part of the same
+    effect (Khatib's mu term). Both matter at the speeds the tasks reach: without them the
+    object, sent 0.44 m straight down at up to 2 m/s, lands 2 cm to the side (measured on
+    franka_box with the linear nominal; 1 mm with them). ``s`` scales the control torques down
+    uniformly to the Panda's torque limits (``saturate_torques``), so a saturated command
+    still moves the object along the commanded direction.
 
     Speed-up: ``update_dynamics`` computes J, M, Lambda and N once per control step;
     ``twist``/``joint_torques`` run every physics substep and re-evaluate only the velocity
@@ -279,6 +286,8 @@ class OperationalSpaceController:
         kp_null: float = 10.0,
         kd_null: float | None = None,
         damping: float = 1e-4,
+        torque_limits: np.ndarray = TORQUE_LIMITS,
+        joint_damping: float = JOINT_DAMPING,
     ):
         self.site_id = int(site_id)
         self.dof_ids = np.asarray(dof_ids, dtype=np.int64)
@@ -287,7 +296,12 @@ class OperationalSpaceController:
         self.kp_null = float(kp_null)
         self.kd_null = 2.0 * np.sqrt(kp_null) if kd_null is None else float(kd_null)
         self.damping = damping
+        self.torque_limits = np.asarray(torque_limits, dtype=np.float64)
+        self.joint_damping = float(joint_damping)
         self._jacp = np.zeros((3, model.nv))
+        self._jdp = np.zeros((3, model.nv))
+        self._jdr = np.zeros((3, model.nv))
+        self._site_body = int(model.site_bodyid[self.site_id])
         self._jacr = np.zeros((3, model.nv))
         self._M_full = np.zeros((model.nv, model.nv))
         self.J = np.zeros((6, len(self.dof_ids)))
@@ -322,8 +336,26 @@ class OperationalSpaceController:
         )
         return self.J.T @ wrench + tau_null
 
+    def task_bias_acceleration(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """``Jdot qdot``: the site's (linear; angular) acceleration at zero joint acceleration."""
+        mujoco.mj_jacDot(model, data, self._jdp, self._jdr, data.site_xpos[self.site_id], self._site_body)
+        qd = data.qvel[self.dof_ids]
+        return np.concatenate([self._jdp[:, self.dof_ids] @ qd, self._jdr[:, self.dof_ids] @ qd])
+
+    def bias_torques(self, data: mujoco.MjData) -> np.ndarray:
+        """Coriolis/centrifugal forces (``qfrc_bias`` less the gravity ``gravcomp`` cancels) and
+        the joint damping, cancelled."""
+        i = self.dof_ids
+        return data.qfrc_bias[i] - data.qfrc_gravcomp[i] + self.joint_damping * data.qvel[i]
+
+    def actuator_torques(self, model: mujoco.MjModel, data: mujoco.MjData, wrench: np.ndarray) -> np.ndarray:
+        """Motor torques for the task wrench ``wrench = Lambda (kp a - kd xdot)``: the
+        ``Jdot qdot`` term subtracted, dynamics compensated, scaled to the torque limits."""
+        wrench = wrench - self.Lambda @ self.task_bias_acceleration(model, data)
+        return saturate_torques(self.joint_torques(data, wrench), self.bias_torques(data), self.torque_limits)
+
     def torques(
-        self, data: mujoco.MjData, a: np.ndarray, kp: np.ndarray, kd: np.ndarray
+        self, model: mujoco.MjModel, data: mujoco.MjData, a: np.ndarray, kp: np.ndarray, kd: np.ndarray
     ) -> np.ndarray:
-        """Joint torques for the task command ``a`` (6,) with per-dimension gains (6,)."""
-        return self.joint_torques(data, task_space_force(self.Lambda, kp, kd, a, self.twist(data)))
+        """Motor torques for the task command ``a`` (6,) with per-dimension gains (6,)."""
+        return self.actuator_torques(model, data, task_space_force(self.Lambda, kp, kd, a, self.twist(data)))
