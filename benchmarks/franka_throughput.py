@@ -10,6 +10,10 @@ field ``a = -x_hat`` plus Gaussian noise (so episodes approach the fixture and m
   task hooks: OSC, contact wrench, outcome), i.e. the env minus TorchRL/tensor overhead;
 - ``plain mujoco``: the same compiled model and ``OperationalSpaceController`` in a bare
   ``mj_step`` loop (no contact-wrench accumulation, no composer), the physics+controller floor.
+
+Then the controller's own cost per physics substep, side by side: ``joint_torques`` alone
+(``J^T F`` + null space, the first controller) and ``actuator_torques`` (plus ``Jdot qdot``,
+Coriolis and damping cancellation and the uniform torque saturation).
 """
 
 from __future__ import annotations
@@ -111,6 +115,25 @@ def bench_plain_mujoco(task: str, num_envs: int, steps: int, seed: int = 0) -> f
     return num_envs * steps / (time.perf_counter() - t0)
 
 
+def controller_cost_us(task: str, calls: int = 20000) -> tuple[float, float]:
+    """Microseconds per call of ``joint_torques`` and of ``actuator_torques`` at the rest pose."""
+    from msvf_rl.envs.registry import make_composer_env
+
+    env = make_composer_env(task, seed=0)
+    env.reset()
+    m, d = env.physics.model.ptr, env.physics.data.ptr
+    c = env.task.controller
+    c.update_dynamics(m, d)
+    wrench = np.ones(6)
+    out = []
+    for f in (lambda: c.joint_torques(d, wrench), lambda: c.actuator_torques(m, d, wrench)):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            f()
+        out.append(1e6 * (time.perf_counter() - t0) / calls)
+    return out[0], out[1]
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=["franka_box", "franka_ubongo"])
@@ -124,6 +147,10 @@ def main(argv=None):
         rates = [f(task, args.num_envs, args.steps)
                  for f in (bench_torchrl, bench_control_step, bench_plain_mujoco)]
         print(f"{task:<15}" + "".join(f"{r:>{w}.0f}" for r, w in zip(rates, (12, 15, 15))))
+    for task in args.tasks:
+        jt, full = controller_cost_us(task)
+        print(f"{task}: controller per substep: joint_torques {jt:.1f} us, actuator_torques (full OSC) "
+              f"{full:.1f} us, ratio {full / jt:.1f}")
 
 
 if __name__ == "__main__":

@@ -117,8 +117,8 @@ def saturate_torques(tau_control: np.ndarray, tau_bias: np.ndarray, limits: np.n
     """
     u = np.asarray(tau_control, dtype=np.float64)
     b = np.asarray(tau_bias, dtype=np.float64)
-    room = np.maximum(np.asarray(limits, dtype=np.float64) - np.sign(u) * b, 0.0)
-    need = np.abs(u)
-    over = need > room
-    s = float(np.min(room[over] / need[over])) if over.any() else 1.0
-    return b + s * u
+    room = limits - np.sign(u) * b
+    # Runs every physics substep on 7 numbers, so few numpy calls; a joint with u = 0 binds
+    # (s = 0) only where its bias alone exceeds the limit.
+    s = float((room / np.maximum(np.abs(u), 1e-300)).min())
+    return b + min(max(s, 0.0), 1.0) * u

@@ -291,6 +291,11 @@ class OperationalSpaceController:
     ):
         self.site_id = int(site_id)
         self.dof_ids = np.asarray(dof_ids, dtype=np.int64)
+        # The per-substep terms index qvel and the Jacobians with this: a slice (a view, no
+        # copy) when the arm's dofs are contiguous, as they are in every task here.
+        lo = int(self.dof_ids[0])
+        contiguous = np.array_equal(self.dof_ids, np.arange(lo, lo + len(self.dof_ids)))
+        self._dofs = slice(lo, lo + len(self.dof_ids)) if contiguous else self.dof_ids
         self.qpos_ids = np.asarray(qpos_ids, dtype=np.int64)
         self.q_rest = np.asarray(q_rest, dtype=np.float64).copy()
         self.kp_null = float(kp_null)
@@ -299,8 +304,7 @@ class OperationalSpaceController:
         self.torque_limits = np.asarray(torque_limits, dtype=np.float64)
         self.joint_damping = float(joint_damping)
         self._jacp = np.zeros((3, model.nv))
-        self._jdp = np.zeros((3, model.nv))
-        self._jdr = np.zeros((3, model.nv))
+        self._jdd = np.zeros((6, model.nv))  # (linear; angular) Jdot
         self._site_body = int(model.site_bodyid[self.site_id])
         self._jacr = np.zeros((3, model.nv))
         self._M_full = np.zeros((model.nv, model.nv))
@@ -338,14 +342,13 @@ class OperationalSpaceController:
 
     def task_bias_acceleration(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         """``Jdot qdot``: the site's (linear; angular) acceleration at zero joint acceleration."""
-        mujoco.mj_jacDot(model, data, self._jdp, self._jdr, data.site_xpos[self.site_id], self._site_body)
-        qd = data.qvel[self.dof_ids]
-        return np.concatenate([self._jdp[:, self.dof_ids] @ qd, self._jdr[:, self.dof_ids] @ qd])
+        mujoco.mj_jacDot(model, data, self._jdd[:3], self._jdd[3:], data.site_xpos[self.site_id], self._site_body)
+        return self._jdd[:, self._dofs] @ data.qvel[self._dofs]
 
     def bias_torques(self, data: mujoco.MjData) -> np.ndarray:
         """Coriolis/centrifugal forces (``qfrc_bias`` less the gravity ``gravcomp`` cancels) and
         the joint damping, cancelled."""
-        i = self.dof_ids
+        i = self._dofs
         return data.qfrc_bias[i] - data.qfrc_gravcomp[i] + self.joint_damping * data.qvel[i]
 
     def actuator_torques(self, model: mujoco.MjModel, data: mujoco.MjData, wrench: np.ndarray) -> np.ndarray:
