@@ -135,11 +135,13 @@ def test_osc_tracks_cartesian_step_in_free_space(env):
     assert worst_limit < 0.0
 
 
-def test_osc_moves_object_along_the_commanded_line_at_full_speed(env):
+@pytest.mark.parametrize("task_name", TASKS)
+def test_full_osc_moves_object_along_the_commanded_line_at_full_speed(task_name):
     # A 0.36 m move commanded as one PD step asks the shoulder for ~3x its torque limit and
-    # reaches ~2 m/s: without the Jdot qdot / Coriolis terms and with per-joint clipping the
-    # object left the line by 2-4 cm; here it must stay within 5 mm of it (3.8 mm measured), and no motor is
-    # ever asked for more than its limit.
+    # reaches ~2 m/s: the default controller (no Jdot qdot / Coriolis terms, per-joint
+    # clipping) leaves the line by 3.9 cm; full_osc must stay within 5 mm of it (3.8 mm
+    # measured), and no motor is ever asked for more than its limit.
+    env = _env(task_name, full_osc=True)
     _set_rest(env)
     task, physics = env.task, env.physics
     start = task.pose.copy()

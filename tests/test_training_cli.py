@@ -55,6 +55,7 @@ def error_line(proc) -> str:
         ("vicc=true", ["'vicc'", "did you mean 'vic'", "learn_rotation"]),
         ("epochs=-1", ["epochs=-1", "> 0"]),
         ("policy.residual_output=velocity", ["residual_output='velocity'", "both, gains"]),
+        ("env.full_osc=true", ["env.full_osc=true", "env='box2d'", "franka_box"]),
     ],
 )
 def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):

@@ -8,10 +8,11 @@ of the object, and the OSC of the task base turns it into ``F = Lambda (kp a - k
 Lambda, J and the null-space projector of the object's Jacobian. Kp 150 per task dimension on
 accelerations, Kd = 2 sqrt(Kp), null-space Kp 10 / Kd 2 sqrt(10) towards ``Q_REST`` (thesis
 appendix A). Lambda, J and N are evaluated once per control step, the velocity and the
-null-space error every substep (``OperationalSpaceController``). The controller also cancels
-the Coriolis/centrifugal forces, the joint damping and the task-space ``Jdot qdot`` term, and
-scales its torques uniformly into the Panda's limits, so the object follows the commanded
-direction even at the 2 m/s a large command reaches.
+null-space error every substep (``OperationalSpaceController``). By default the motors clip
+each joint's torque and the joint damping (1 Nm s/rad, ``panda.py``) is left uncompensated,
+as in robosuite's and IsaacGym's OSC; ``full_osc=True`` (``env.full_osc=true``) also cancels
+Coriolis forces, the damping and the task-space ``Jdot qdot`` term and scales the torques
+uniformly into the limits, so fast commands keep their direction (see the controller).
 
 In the rest pose the hand points down (hand z = world -z, hand x ~ world x, 3.4 deg yaw), so
 the object frame is the hand frame turned by pi about x; its origin is ``object_offset`` along
@@ -179,13 +180,14 @@ class FrankaInsertionTask(InsertionTask):
     def __init__(self, scene: str = "box", *, clearance: float = 0.005, vic: bool = False,
                  learn_rotation: bool = True, start_region=None, max_steps=None,
                  visual: bool = True, max_force=MAX_FORCE,
-                 physics_timestep: float = PHYSICS_TIMESTEP, push=None):
+                 physics_timestep: float = PHYSICS_TIMESTEP, push=None, full_osc: bool = False):
         if scene not in ("box", "ubongo"):
             raise ValueError(f"scene must be 'box' or 'ubongo', got {scene!r}")
         if not 0 < clearance < HOLE_WIDTH:
             raise ValueError(f"clearance must be in (0, {HOLE_WIDTH}), got {clearance!r}")
         self.scene = scene
         self.clearance = float(clearance)
+        self.full_osc = bool(full_osc)
         if scene == "box":
             width = HOLE_WIDTH - clearance
             offset, floor = PEG_OFFSET, -PEG_LENGTH / 2
@@ -255,7 +257,8 @@ class FrankaInsertionTask(InsertionTask):
         self._site_id = int(physics.bind(site).element_id)
         self._object_body_id = int(m.site_bodyid[self._site_id])
         self.controller = OperationalSpaceController(
-            m, self._site_id, self._dof_ids, self._qpos_ids, q_rest=Q_REST, kp_null=KP_NULL)
+            m, self._site_id, self._dof_ids, self._qpos_ids, q_rest=Q_REST, kp_null=KP_NULL,
+            full_dynamics=self.full_osc)
 
     def object_pose(self, physics) -> np.ndarray:
         d = physics.data.ptr

@@ -253,19 +253,28 @@ class Panda(composer.Entity):
 class OperationalSpaceController:
     """OSC with null-space posture control for a 7-dof arm, on a raw ``MjModel``/``MjData``.
 
-        tau = c + s (J^T Lambda (kp * a - kd * xdot - Jdot qdot)
-                     + N^T M (kp_null (q_rest - q) - kd_null qdot))
+        tau = J^T Lambda (kp * a - kd * xdot) + N^T M (kp_null (q_rest - q) - kd_null qdot)
+
+    clipped per joint to the torque limits by the motors (robosuite's and IsaacGym's OSC), or
+    with ``full_dynamics``
+
+        tau = c + s (J^T Lambda (kp * a - kd * xdot - Jdot qdot) + N^T M (...))
 
     with J the 6x7 world-frame Jacobian (linear; angular) of ``site_id`` -- the held object's
     frame -- so that ``a`` is a world-frame twist-like error (v, omega) and ``xdot = J qdot``
     the object's world twist. The gains are mass-normalised (Lambda turns them into forces), so
     the critical damping is ``kd = 2 sqrt(kp)``. ``c`` cancels the joint-space Coriolis and
     centrifugal forces and the joint damping; ``Jdot qdot`` is the task-space part of the same
-    effect (Khatib's mu term). Both matter at the speeds the tasks reach: without them the
-    object, sent 0.44 m straight down at up to 2 m/s, lands 2 cm to the side (measured on
-    franka_box with the linear nominal; 1 mm with them). ``s`` scales the control torques down
-    uniformly to the Panda's torque limits (``saturate_torques``), so a saturated command
-    still moves the object along the commanded direction.
+    effect (Khatib's mu term); ``s`` scales the control torques down uniformly to the Panda's
+    torque limits (``saturate_torques``), so a saturated command keeps its direction.
+
+    Why both exist (measured on franka_box, docs/benchmarks.md): a 0.36 m move commanded in
+    one step asks the shoulder for 3x its limit and reaches 2 m/s; the default controller then
+    leaves the commanded line by 3.9 cm (the linear nominal lands on the rim: 0/100
+    insertions), the full one by 3.8 mm (12/100). But cancelling the joint damping also lets
+    PPO's exploration noise fling the arm (mean reward under N(0, 0.6) command noise -0.171 vs
+    -0.125), and msvf_residual learned far slower with it (success 0.005 vs 0.408 after 100
+    epochs, one seed each). The default is the controller the thesis' IsaacGym setup used.
 
     Speed-up: ``update_dynamics`` computes J, M, Lambda and N once per control step;
     ``twist``/``joint_torques`` run every physics substep and re-evaluate only the velocity
@@ -288,6 +297,7 @@ class OperationalSpaceController:
         damping: float = 1e-4,
         torque_limits: np.ndarray = TORQUE_LIMITS,
         joint_damping: float = JOINT_DAMPING,
+        full_dynamics: bool = False,
     ):
         self.site_id = int(site_id)
         self.dof_ids = np.asarray(dof_ids, dtype=np.int64)
@@ -303,6 +313,7 @@ class OperationalSpaceController:
         self.damping = damping
         self.torque_limits = np.asarray(torque_limits, dtype=np.float64)
         self.joint_damping = float(joint_damping)
+        self.full_dynamics = bool(full_dynamics)
         self._jacp = np.zeros((3, model.nv))
         self._jdd = np.zeros((6, model.nv))  # (linear; angular) Jdot
         self._site_body = int(model.site_bodyid[self.site_id])
@@ -352,8 +363,11 @@ class OperationalSpaceController:
         return data.qfrc_bias[i] - data.qfrc_gravcomp[i] + self.joint_damping * data.qvel[i]
 
     def actuator_torques(self, model: mujoco.MjModel, data: mujoco.MjData, wrench: np.ndarray) -> np.ndarray:
-        """Motor torques for the task wrench ``wrench = Lambda (kp a - kd xdot)``: the
-        ``Jdot qdot`` term subtracted, dynamics compensated, scaled to the torque limits."""
+        """Motor torques for the task wrench ``wrench = Lambda (kp a - kd xdot)``: with
+        ``full_dynamics`` the ``Jdot qdot`` term subtracted, dynamics compensated, scaled to
+        the torque limits; else ``J^T F`` + null space, clipped per joint by the motors."""
+        if not self.full_dynamics:
+            return self.joint_torques(data, wrench)
         wrench = wrench - self.Lambda @ self.task_bias_acceleration(model, data)
         return saturate_torques(self.joint_torques(data, wrench), self.bias_torques(data), self.torque_limits)
 

@@ -33,6 +33,9 @@ class EnvConfig:
     max_steps: Optional[int] = None
     # Worker processes for the batched env (1 = all envs in this process).
     workers: int = 1
+    # Franka tasks: the full OSC (Coriolis, joint damping and Jdot qdot cancelled, torques
+    # scaled uniformly into the limits) instead of the default per-joint clipped one.
+    full_osc: bool = False
 
 
 @dataclass
@@ -153,6 +156,9 @@ def validate_config(cfg) -> None:
     _positive("ppo.minibatch_size", cfg.ppo.minibatch_size)
     _positive("ppo.lr_actor", cfg.ppo.lr_actor)
     _positive("ppo.lr_critic", cfg.ppo.lr_critic)
+    if cfg.env.get("full_osc") and not cfg.env.name.startswith("franka"):
+        raise ConfigError(f"env.full_osc=true is a Franka controller option; env={cfg.env.name!r} has no "
+                          "arm: use env=franka_box or env=franka_ubongo")
     if cfg.num_envs % cfg.env.workers:
         raise ConfigError(
             f"num_envs={cfg.num_envs} must be a multiple of env.workers={cfg.env.workers}"

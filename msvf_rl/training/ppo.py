@@ -56,6 +56,8 @@ def env_kwargs(cfg, overrides: dict | None = None) -> dict:
         kw["start_region"] = env_cfg["start_region"]
     if env_cfg.get("max_steps") is not None:
         kw["max_steps"] = env_cfg["max_steps"]
+    if env_cfg.get("full_osc"):
+        kw["full_osc"] = True
     kw.update(overrides or {})
     return kw
 
