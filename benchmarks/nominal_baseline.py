@@ -6,6 +6,7 @@ goal the SO(3) part maps to the world command -rotvec), clipped by the env. Each
 evaluation protocol of trained policies). Failures count as the step limit.
 
     OMP_NUM_THREADS=1 python benchmarks/nominal_baseline.py [--episodes 1000] [--tasks box2d box3d]
+        [--full-osc]   # Franka tasks with the full OSC (env.full_osc=true)
 """
 
 from __future__ import annotations
@@ -45,11 +46,13 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tasks", nargs="+", default=["box2d", "box3d"])
     p.add_argument("--clearance", type=float, default=0.005)
+    p.add_argument("--full-osc", action="store_true", help="Franka tasks: the full OSC (env.full_osc=true)")
     a = p.parse_args()
     torch.set_num_threads(1)
     for task in a.tasks:
-        r = run(task, a.episodes, a.num_envs, a.seed, clearance=a.clearance)
-        print(f"{r['task']}: linear nominal over {r['episodes']} episodes "
+        kw = dict(full_osc=True) if a.full_osc and task.startswith("franka") else {}
+        r = run(task, a.episodes, a.num_envs, a.seed, clearance=a.clearance, **kw)
+        print(f"{r['task']}{' (full OSC)' if kw else ''}: linear nominal over {r['episodes']} episodes "
               f"(clearance {a.clearance}): success rate {r['success_rate']:.3f}, "
               f"mean steps {r['mean_steps']:.1f} +- {r['ci95_steps']:.1f} (95% CI; failures "
               f"count as the step limit), mean steps of successes "

@@ -360,8 +360,8 @@ What differs by construction (the numbers above are ours, measured; the thesis r
 - **Simulator and contact.** MuJoCo 4 (soft contacts, elliptic friction cones, `impratio` 10,
   friction 0.4 as in the thesis) instead of IsaacGym/PhysX. Fixtures are flat-rimmed boxes with
   a 5 mm clearance and no chamfer: a straight-line approach lands on the rim from almost every
-  start (the linear nominal alone inserts in 1.2 % of Box2D and 0.2 % of Box3D episodes, 12 %
-  of franka_box and 18 % of franka_ubongo ones, `benchmarks/nominal_baseline.py`), so every method has to line up with the opening before it
+  start (the linear nominal alone inserts in 1.2 % of Box2D and 0.2 % of Box3D episodes and
+  in none of 100 franka_box ones, `benchmarks/nominal_baseline.py`), so every method has to line up with the opening before it
   can slide in. The thesis does not give its fixture geometry.
 - **Control rate.** One action per 20 ms. Physics 1 ms x 20 substeps (Box2D), 0.5 ms x 40
   (Box3D), 2 ms x 10 (Franka: Lambda, J and the null-space projector once per control step,
@@ -382,10 +382,11 @@ What differs by construction (the numbers above are ours, measured; the thesis r
   estimator and the same first 100 starts, later starts depending on episode lengths.
 - **Robot.** The Franka tasks use the Panda of example-robot-data with torque-controlled
   operational-space control (Kp 150, critically damped, null space Kp 10) and gravity
-  compensation, as in appendix A; the controller also cancels Coriolis forces, the 1 N m s/rad
-  joint damping and the `Jdot qdot` term and scales its torques uniformly into the Panda's
-  limits (87 / 12 N m). Franka runs trained before that controller (lateral drift of 2-4 cm at
-  full speed, linear nominal 0 %) were discarded, not mixed in.
+  compensation, as in appendix A, in the robosuite/IsaacGym form: torques clipped per joint to
+  the Panda's limits, joint damping of 1 N m s/rad and `Jdot qdot` left uncompensated. At the
+  speeds a large command reaches this bends the commanded line by ~4 cm, which the policies
+  have to learn around (`env.full_osc=true` removes that but learned far slower here:
+  docs/benchmarks.md).
 
 """
 
