@@ -460,3 +460,14 @@ def test_invalid_variant_combinations_raise_config_error(overrides, must_contain
         validate_config(cfg)
     for s in must_contain:
         assert s in str(exc.value), str(exc.value)
+
+
+@pytest.mark.parametrize("flag", [False, True])
+def test_full_osc_override_reaches_the_franka_controller(flag):
+    cfg = make_cfg("env=franka_box", "num_envs=2", f"env.full_osc={str(flag).lower()}")
+    validate_config(cfg)
+    env = build_env(cfg, num_envs=2, seed=0)
+    try:
+        assert all(t.controller.full_dynamics is flag for t in tasks_of(env))
+    finally:
+        env.close()
