@@ -12,8 +12,9 @@ field ``a = -x_hat`` plus Gaussian noise (so episodes approach the fixture and m
   ``mj_step`` loop (no contact-wrench accumulation, no composer), the physics+controller floor.
 
 Then the controller's own cost per physics substep, side by side: ``joint_torques`` alone
-(``J^T F`` + null space, the first controller) and ``actuator_torques`` (plus ``Jdot qdot``,
-Coriolis and damping cancellation and the uniform torque saturation).
+(``J^T F`` + null space: the default controller) and ``actuator_torques`` of the full OSC
+(``full_osc=True``: plus ``Jdot qdot``, Coriolis and damping cancellation and the uniform
+torque saturation).
 """
 
 from __future__ import annotations
@@ -116,10 +117,10 @@ def bench_plain_mujoco(task: str, num_envs: int, steps: int, seed: int = 0) -> f
 
 
 def controller_cost_us(task: str, calls: int = 20000) -> tuple[float, float]:
-    """Microseconds per call of ``joint_torques`` and of ``actuator_torques`` at the rest pose."""
+    """Microseconds per call of ``joint_torques`` and of the full OSC's ``actuator_torques``."""
     from msvf_rl.envs.registry import make_composer_env
 
-    env = make_composer_env(task, seed=0)
+    env = make_composer_env(task, seed=0, full_osc=True)
     env.reset()
     m, d = env.physics.model.ptr, env.physics.data.ptr
     c = env.task.controller

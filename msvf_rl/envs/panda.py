@@ -274,7 +274,8 @@ class OperationalSpaceController:
     insertions), the full one by 3.8 mm (12/100). But cancelling the joint damping also lets
     PPO's exploration noise fling the arm (mean reward under N(0, 0.6) command noise -0.171 vs
     -0.125), and msvf_residual learned far slower with it (success 0.005 vs 0.408 after 100
-    epochs, one seed each). The default is the controller the thesis' IsaacGym setup used.
+    epochs, one seed each). The default is the OSC of robosuite and of IsaacGym's Franka
+    examples; the thesis states only its gains (appendix A), not these terms.
 
     Speed-up: ``update_dynamics`` computes J, M, Lambda and N once per control step;
     ``twist``/``joint_torques`` run every physics substep and re-evaluate only the velocity
@@ -315,9 +316,9 @@ class OperationalSpaceController:
         self.joint_damping = float(joint_damping)
         self.full_dynamics = bool(full_dynamics)
         self._jacp = np.zeros((3, model.nv))
+        self._jacr = np.zeros((3, model.nv))
         self._jdd = np.zeros((6, model.nv))  # (linear; angular) Jdot
         self._site_body = int(model.site_bodyid[self.site_id])
-        self._jacr = np.zeros((3, model.nv))
         self._M_full = np.zeros((model.nv, model.nv))
         self.J = np.zeros((6, len(self.dof_ids)))
         self.M = np.eye(len(self.dof_ids))
