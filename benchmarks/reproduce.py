@@ -19,6 +19,14 @@ of the grid is finished: our tables beside the thesis' tables 5.1 / 5.2, the rob
 table, the grid state (missing cells), the budget, env steps and wall time per run, and the
 exact training and evaluation commands behind every number.
 
+Durable state: ``--root`` (under outputs/, ignored by git) is a working copy. Each run is
+mirrored, after every evaluation and at the end of every invocation, into the archive
+(``--archive``, default docs/results/runs when ``--root`` is the default, else none): resolved
+config, versions, git commit, metrics, the training commands, every evaluation result and the
+last policy snapshot, plus the training checkpoint and every snapshot while a run is short of
+its declared epochs, so it can resume. Committing the archive keeps the grid across machines:
+every invocation first restores runs missing under ``--root`` from it.
+
 Selection: ``--only`` takes words matched against a run's entry name, env, method, block
 (baseline, vic) and ``seed_<s>``; commas inside a word mean "or", several words "and"
 (``--only box2d,box3d msvf_residual``). ``--max-runs N`` trains at most N runs in this
@@ -52,6 +60,7 @@ from msvf_rl.training.sweep import ensure_evaluated, ensure_trained, finished_ep
 
 ROOT = Path("outputs/reproduce")
 DOCS = Path("docs/results.md")
+ARCHIVE = Path("docs/results/runs")  # the archive of ROOT (committed: the grid's durable state)
 EPISODES = 1000
 # Training options of every run (the thesis settings are the defaults of python -m msvf_rl.train:
 # 100 envs x 100 steps per epoch, conf/ppo/thesis.yaml); snapshots every 50 epochs.
@@ -172,9 +181,15 @@ def snapshots(run_dir: Path) -> list[int]:
 
 def state_of(r: RunSpec) -> tuple[str, int]:
     have = finished_epochs(r.dir) if (r.dir / "checkpoint.pt").is_file() else 0
+    if have == 0 and (r.dir / "policy" / f"epoch_{r.epochs}.pt").is_file() \
+            and (r.dir / "eval" / f"epoch_{r.epochs}.json").is_file():
+        return "done", r.epochs  # restored from the archive, which keeps no checkpoint of a finished run
     if have >= r.epochs:
         return "done", have
     return ("partial", have) if have > 0 else ("missing", 0)
+
+
+TRAIN_COMMANDS = "train_commands.json"  # a run's training commands, kept with it in the archive
 
 
 def logged_commands(log: Path) -> list[str]:
@@ -184,6 +199,14 @@ def logged_commands(log: Path) -> list[str]:
     py = shlex.quote(sys.executable)
     return [ln[2:].replace(py, "python", 1) for ln in log.read_text(errors="replace").splitlines()
             if ln.startswith("$ ")]
+
+
+def train_commands(r: RunSpec) -> list[str]:
+    """The run's training commands: those of its log here, else those archived with it."""
+    cmds = logged_commands(r.dir.parent / f"{r.dir.name}.log")
+    if not cmds and (r.dir / TRAIN_COMMANDS).is_file():
+        cmds = json.loads((r.dir / TRAIN_COMMANDS).read_text())["commands"]
+    return cmds
 
 
 def eval_results(r: RunSpec) -> dict[str, dict]:
@@ -220,7 +243,7 @@ def record(manifest: dict, r: RunSpec, **kw) -> None:
     entry = manifest["runs"].setdefault(r.id, {})
     entry.update(dir=str(r.dir), env=r.entry.env, method=r.method, block=r.entry.block, seed=r.seed,
                  epochs_planned=r.epochs, epochs_done=have, state=state,
-                 train_commands=logged_commands(r.dir.parent / f"{r.dir.name}.log"), **kw)
+                 train_commands=train_commands(r), **kw)
     entry.setdefault("overrides", r.overrides)  # the overrides the run was started with
 
 
@@ -237,6 +260,12 @@ def train_and_evaluate(runs: list[RunSpec], args, root: Path) -> list[str]:
             if state != "done":
                 if args.max_runs is not None and trained >= args.max_runs:
                     continue
+                if state == "missing" and r.dir.is_dir() and any(r.dir.iterdir()):
+                    # A restored shorter run without a checkpoint cannot be extended: start over,
+                    # keeping the old files aside (its results stay archived until this one is).
+                    aside = r.dir.with_name(f"{r.dir.name}.replaced-{int(time.time())}")
+                    r.dir.rename(aside)
+                    print(f"[{r.id}] has no checkpoint to resume from: moved to {aside}, training anew", flush=True)
                 t0 = time.time()
                 print(f"[{r.id}] {state} ({have}/{r.epochs} epochs): training ...", flush=True)
                 status = ensure_trained(r.dir, r.overrides, r.epochs)
@@ -261,6 +290,8 @@ def train_and_evaluate(runs: list[RunSpec], args, root: Path) -> list[str]:
             error = str(exc)
         with updating_manifest(root) as manifest:
             record(manifest, r, error=error)
+        if args.archive is not None:
+            archive_runs(root, [r], args.archive)
         if not args.no_docs:
             write_results(root, args.docs, expand(GRID, root, args.epochs, _extra(args)), args)
     return failures
@@ -275,7 +306,9 @@ def dry_run(runs: list[RunSpec], args) -> None:
         res = eval_results(r)
         n_eval = sum(f"epoch_{e}" in res for e in snaps)
         label = {"done": "done", "missing": "missing", "partial": f"partial {have} epochs"}[state]
-        line = f"{r.id:<46} {label:<20}"
+        if state == "missing" and evaluated_snapshots(r, res):
+            label += f" (evaluated @{evaluated_snapshots(r, res)[-1]}, no checkpoint: trains anew)"
+        line = f"{r.id:<46} {label:<22}"
         if state == "done":
             line += f" evaluated {n_eval}/{len(snaps)} snapshots"
             conds = ROBUSTNESS.get(r.entry.env, [])
@@ -512,7 +545,7 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
         if s == "missing":
             continue
         info = manifest["runs"].get(g.id, {})
-        cmds = logged_commands(g.dir.parent / f"{g.dir.name}.log") or info.get("train_commands", [])
+        cmds = train_commands(g) or info.get("train_commands", [])
         out.append(f"### {g.id} ({'done' if s == 'done' else f'partial, {have} epochs'})\n")
         out.append(f"- config: `{g.dir / 'config.yaml'}`; overrides: `{' '.join(info.get('overrides', g.overrides))}`")
         for c in cmds:
@@ -531,24 +564,55 @@ ARCHIVED = ("config.yaml", "git.json", "versions.json", "metrics.csv")
 
 
 def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
-    """Copy the evidence of every evaluated run into ``dest/<entry>/<method>/seed_<s>``: resolved
-    config, versions, git commit, per-epoch metrics, every evaluation result and the last policy
-    snapshot (enough for ``python -m msvf_rl.evaluate|record|plot_fields run=<that dir>``), a
-    few hundred kB per run instead of the full run directory. Returns the number of runs."""
+    """Mirror every started run into ``dest/<entry>/<method>/seed_<s>``: resolved config,
+    versions, git commit, per-epoch metrics, training commands, every evaluation result and the
+    last policy snapshot (enough for ``python -m msvf_rl.evaluate|record|plot_fields run=<that
+    dir>``), a few hundred kB per run; a run short of its declared epochs (``Entry.epochs``)
+    also keeps its training checkpoint and every snapshot, so a later sitting elsewhere can
+    resume or extend it. Returns the number of runs archived."""
     n = 0
     for g in grid_runs:
-        snaps = evaluated_snapshots(g, eval_results(g))
-        if not snaps:  # not evaluated yet
-            continue
         out = dest / g.dir.relative_to(root / "runs")
-        (out / "eval").mkdir(parents=True, exist_ok=True)
-        (out / "policy").mkdir(exist_ok=True)
-        for name in ARCHIVED:
+        state, have = state_of(g)
+        if state == "missing" or out.resolve() == g.dir.resolve():
+            continue
+        short = have < g.entry.epochs and (g.dir / "checkpoint.pt").is_file()
+        snaps = snapshots(g.dir)
+        archived = [int(p.stem.split("_")[1]) for p in (out / "eval").glob("epoch_*.json") if p.stem.count("_") == 1]
+        if archived and max(archived) > max(snaps, default=0):
+            print(f"[{g.id}] not archived: the archive holds a run evaluated at epoch {max(archived)}, "
+                  f"this one is at {have} epochs", flush=True)
+            continue
+        tmp = out.with_name(out.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        (tmp / "eval").mkdir(parents=True)
+        (tmp / "policy").mkdir()
+        for name in ARCHIVED + (("checkpoint.pt",) if short else ()):
             if (g.dir / name).is_file():
-                shutil.copy2(g.dir / name, out / name)
+                shutil.copy2(g.dir / name, tmp / name)
+        atomic_write_text(tmp / TRAIN_COMMANDS, json.dumps({"overrides": g.overrides, "commands": train_commands(g)},
+                                                           indent=2))
         for res in (g.dir / "eval").glob("epoch_*.json"):
-            shutil.copy2(res, out / "eval" / res.name)
-        shutil.copy2(g.dir / "policy" / f"epoch_{snaps[-1]}.pt", out / "policy" / f"epoch_{snaps[-1]}.pt")
+            shutil.copy2(res, tmp / "eval" / res.name)
+        for e in snaps if short else snaps[-1:]:
+            shutil.copy2(g.dir / "policy" / f"epoch_{e}.pt", tmp / "policy" / f"epoch_{e}.pt")
+        shutil.rmtree(out, ignore_errors=True)  # a mirror: nothing stale (a replaced run's results) survives
+        tmp.rename(out)
+        n += 1
+    return n
+
+
+def restore_runs(root: Path, grid_runs: list[RunSpec], src: Path) -> int:
+    """Copy the archived runs that ``root`` lacks (no checkpoint, no evaluation) back into it, so
+    the grid continues where the archive left it. Returns the number of runs restored."""
+    n = 0
+    for g in grid_runs:
+        arch = src / g.dir.relative_to(root / "runs")
+        if not (arch / "config.yaml").is_file() or arch.resolve() == g.dir.resolve():
+            continue
+        if (g.dir / "checkpoint.pt").is_file() or any((g.dir / "eval").glob("epoch_*.json")):
+            continue  # the working copy is ahead of (or equal to) the archive
+        shutil.copytree(arch, g.dir, dirs_exist_ok=True)
         n += 1
     return n
 
@@ -575,8 +639,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--report-only", action="store_true", help="only write --docs from the runs there are")
     p.add_argument("--no-docs", action="store_true", help="do not write --docs")
     p.add_argument("--archive", type=Path, default=None, metavar="DIR",
-                   help="also copy each evaluated run's config, metrics, evaluations and last policy into DIR")
+                   help=f"mirror every run into DIR and restore from it (default {ARCHIVE} with the default --root)")
+    p.add_argument("--no-archive", action="store_true", help="neither mirror into nor restore from an archive")
     args = p.parse_args(argv)
+    if args.no_archive:
+        args.archive = None
+    elif args.archive is None and args.root == ROOT:
+        args.archive = ARCHIVE
     args.robustness_episodes = args.robustness_episodes or args.episodes
     words = {w for r in expand(GRID, args.root) for w in r.words}
     bad = [w for arg in args.only for w in arg.split(",") if w not in words]
@@ -584,6 +653,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--only: unknown word(s) {bad}; valid: {sorted(words)}")
     grid_runs = expand(GRID, args.root, args.epochs, _extra(args))
     runs = select(grid_runs, args.only)
+    if args.archive is not None and args.archive.is_dir():
+        restored = restore_runs(args.root, grid_runs, args.archive)
+        if restored:
+            print(f"restored {restored} runs from {args.archive}", flush=True)
     if args.dry_run:
         dry_run(runs, args)
         return 0
@@ -597,7 +670,9 @@ def main(argv: list[str] | None = None) -> int:
         write_results(args.root, args.docs, grid_runs, args)
         print(f"wrote {args.docs}", flush=True)
     if args.archive is not None:
-        print(f"archived {archive_runs(args.root, grid_runs, args.archive)} evaluated runs into {args.archive}", flush=True)
+        # A training sitting mirrors only its own runs: another sitting may be writing the rest.
+        mirrored = grid_runs if args.report_only else runs
+        print(f"archived {archive_runs(args.root, mirrored, args.archive)} runs into {args.archive}", flush=True)
     for f in failures:
         print(f"FAILED {f}", file=sys.stderr)
     return 1 if failures else 0

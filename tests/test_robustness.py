@@ -253,13 +253,44 @@ def test_archive_keeps_the_evidence_of_finished_runs(tiny_grid, tmp_path):
     root, _ = tiny_grid
     mod = _load_reproduce()
     out = _main(mod, "--root", str(root), *TINY, "--report-only", "--no-docs", "--archive", str(tmp_path / "arch"))
-    assert "archived 1 evaluated runs" in out
+    assert "archived 1 runs" in out
     run = tmp_path / "arch" / "box2d_baseline" / "mlp" / "seed_0"
-    assert sorted(p.name for p in run.iterdir()) == ["config.yaml", "eval", "git.json", "metrics.csv", "policy",
-                                                    "versions.json"]
+    # 2 of the declared 300 epochs: the checkpoint is kept, so a sitting elsewhere can go on.
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "config.yaml", "eval", "git.json", "metrics.csv",
+                                                    "policy", "train_commands.json", "versions.json"]
     assert sorted(p.name for p in (run / "policy").iterdir()) == ["epoch_2.pt"]
     src = root / "runs" / "box2d_baseline" / "mlp" / "seed_0" / "eval"
     assert {p.name for p in (run / "eval").iterdir()} == {p.name for p in src.glob("epoch_*.json")}
+    cmds = json.loads((run / "train_commands.json").read_text())["commands"]
+    assert len(cmds) == 1 and cmds[0].startswith("python -m msvf_rl.train env=box2d policy=mlp seed=0")
+
+    # A fresh machine (empty --root) continues from the archive: nothing is trained or
+    # evaluated again, and the report still gives the training command.
+    fresh, docs = tmp_path / "fresh", tmp_path / "fresh_results.md"
+    out = _main(mod, "--root", str(fresh), "--docs", str(docs), *TINY, "--max-runs", "0", "--robustness",
+                "--archive", str(tmp_path / "arch"))
+    assert "restored 1 runs" in out
+    restored = fresh / "runs" / "box2d_baseline" / "mlp" / "seed_0"
+    assert not (restored.parent / "seed_0.log").exists() and not (restored.parent / "seed_0.eval.log").exists()
+    md = docs.read_text()
+    assert "Grid state: 1 of 46 runs finished" in md and f"- train: `{cmds[0]}`" in md
+    out = _main(mod, "--dry-run", "--root", str(fresh), "--only", "box2d_baseline", "mlp", "seed_0", "--epochs", "3")
+    assert "partial 2 epochs" in out and f"resume={restored} epochs=3" in out
+
+
+def test_archive_of_a_finished_run_drops_its_checkpoint_and_restores_as_done(tiny_grid, tmp_path):
+    root, _ = tiny_grid
+    mod = _load_reproduce()
+    entry = mod.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)  # declared as long as the tiny run
+    (run,) = mod.expand([entry], root)
+    assert mod.archive_runs(root, [run], tmp_path / "arch") == 1
+    arch = tmp_path / "arch" / "box2d_baseline" / "mlp" / "seed_0"
+    assert not (arch / "checkpoint.pt").exists() and (arch / "policy" / "epoch_2.pt").is_file()
+    (fresh,) = mod.expand([entry], tmp_path / "fresh")
+    assert mod.state_of(fresh) == ("missing", 0)
+    assert mod.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 1
+    assert mod.state_of(fresh) == ("done", 2)
+    assert mod.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 0  # the working copy is kept
 
 
 def test_a_shorter_sitting_counts_at_the_epoch_it_reached(tiny_grid, tmp_path):
