@@ -462,9 +462,10 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
            + (f" --archive {args.archive}" if getattr(args, "archive", None) else "") + "`; continue the grid "
            f"with `python benchmarks/reproduce.py --root {root} --robustness` (finished runs are skipped, "
            "interrupted ones resumed)."
-           + (f" The evidence of every evaluated run (resolved config, versions, git commit, metrics, every "
-              f"evaluation result, last policy snapshot) is copied into `{args.archive}`, so each number below "
-              f"can be checked, and re-evaluated with `python -m msvf_rl.evaluate run=<that dir>`."
+           + (f" The evidence of every run (resolved config, versions, git commit, metrics, training commands, "
+              f"every evaluation result, last policy snapshot; the checkpoint of a run short of its epochs) is "
+              f"mirrored into `{args.archive}`, so each number below can be checked and re-evaluated with "
+              f"`python -m msvf_rl.evaluate run=<that dir>`, and a fresh clone continues the grid from there."
               if getattr(args, "archive", None) else "") + "\n",
            f"**Grid state: {n['done']} of {len(grid_runs)} runs finished, {n['partial']} partial, "
            f"{n['missing']} missing.** Tables show mean ± 95 % confidence interval over the evaluated seeds "
