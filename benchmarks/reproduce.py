@@ -452,8 +452,9 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     manifest = load_manifest(root)
     states = {g.id: state_of(g) for g in grid_runs}
     n = defaultdict(int)
-    for s, _ in states.values():
-        n[s] += 1
+    for g in grid_runs:  # a shorter run restored without its checkpoint counts as partial
+        s = states[g.id][0]
+        n["partial" if s == "missing" and evaluated_snapshots(g, eval_results(g)) else s] += 1
 
     out = ["# Results: reproducing the thesis' comparison\n",
            f"Written by `python benchmarks/reproduce.py` on {datetime.datetime.now():%Y-%m-%d %H:%M} from the runs "
@@ -485,7 +486,11 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
         c = defaultdict(list)
         for g in rs:
             s, have = states[g.id]
-            c[s].append(f"{g.method}/s{g.seed}" + (f" ({have} ep)" if s == "partial" else ""))
+            evaluated_at = evaluated_snapshots(g, eval_results(g)) if s == "missing" else []
+            if evaluated_at:  # a shorter run restored from the archive without its checkpoint
+                c["partial"].append(f"{g.method}/s{g.seed} ({evaluated_at[-1]} ep, no checkpoint)")
+            else:
+                c[s].append(f"{g.method}/s{g.seed}" + (f" ({have} ep)" if s == "partial" else ""))
         out.append(f"| {e.name} | {e.env} | {e.block} | {', '.join(e.methods)} | {', '.join(map(str, e.seeds))} | "
                    f"{rs[0].epochs} | {rs[0].frames_planned():,} | `{' '.join(rs[0].overrides[3:])}` | "
                    f"{len(c['done'])} | {', '.join(c['partial']) or 0} | {len(c['missing'])} |")

@@ -304,3 +304,25 @@ def test_a_shorter_sitting_counts_at_the_epoch_it_reached(tiny_grid, tmp_path):
     assert "@2 [thesis 61.92 ± 3.55]" in md
     robust = next(ln for ln in md.splitlines() if ln.startswith("| baseline | mlp |") and "(n=1)" in ln)
     assert robust.count("(n=1) @2") == 4
+
+
+def test_a_restored_shorter_run_without_checkpoint_is_retrained_not_mixed(tiny_grid, tmp_path):
+    """An archived run that stopped short of the declared epochs and kept no checkpoint cannot be
+    extended: the next sitting trains it anew, and no result of the old run survives in the mirror."""
+    root, _ = tiny_grid
+    mod = _load_reproduce()
+    short = mod.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
+    assert mod.archive_runs(root, mod.expand([short], root), tmp_path / "arch") == 1
+    fresh, arch = tmp_path / "fresh", tmp_path / "arch"
+    sel = ["--only", "box2d_baseline", "mlp", "seed_0"]
+    tiny3 = ["--epochs", "3", *TINY[4:]]  # the tiny settings, 3 epochs instead of 2
+    out = _main(mod, "--dry-run", "--root", str(fresh), "--archive", str(arch), *sel, *tiny3)
+    assert "missing (evaluated @2, no checkpoint: trains anew)" in out
+    out = _main(mod, "--root", str(fresh), "--no-docs", "--archive", str(arch), *sel, *tiny3)
+    assert "no checkpoint to resume from: moved to" in out
+    run = fresh / "runs" / "box2d_baseline" / "mlp" / "seed_0"
+    assert mod.finished_epochs(run) == 3 and not (run / "eval" / "epoch_2.json").exists()
+    assert len(list(run.parent.glob("seed_0.replaced-*"))) == 1
+    mirrored = arch / "box2d_baseline" / "mlp" / "seed_0"
+    assert sorted(p.name for p in (mirrored / "eval").glob("epoch_*.json")) == ["epoch_3.json"]
+    assert sorted(p.name for p in (mirrored / "policy").iterdir()) == ["epoch_3.pt"]
