@@ -220,6 +220,15 @@ def evaluated_snapshots(r: RunSpec, res: dict[str, dict]) -> list[int]:
     return [e for e in snapshots(r.dir) if e <= r.epochs and f"epoch_{e}" in res]
 
 
+def stranded_at(r: RunSpec) -> int | None:
+    """The last evaluated epoch of a run restored from the archive short of its epochs without a
+    checkpoint ("missing": it cannot resume, but its results count), else None."""
+    if state_of(r)[0] != "missing":
+        return None
+    evaluated = evaluated_snapshots(r, eval_results(r))
+    return evaluated[-1] if evaluated else None
+
+
 # ----------------------------------------------------------------------------- grid state file
 def load_manifest(root: Path) -> dict:
     path = root / "grid.json"
@@ -306,8 +315,8 @@ def dry_run(runs: list[RunSpec], args) -> None:
         res = eval_results(r)
         n_eval = sum(f"epoch_{e}" in res for e in snaps)
         label = {"done": "done", "missing": "missing", "partial": f"partial {have} epochs"}[state]
-        if state == "missing" and evaluated_snapshots(r, res):
-            label += f" (evaluated @{evaluated_snapshots(r, res)[-1]}, no checkpoint: trains anew)"
+        if stranded_at(r):
+            label += f" (evaluated @{stranded_at(r)}, no checkpoint: trains anew)"
         line = f"{r.id:<46} {label:<22}"
         if state == "done":
             line += f" evaluated {n_eval}/{len(snaps)} snapshots"
@@ -453,8 +462,7 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     states = {g.id: state_of(g) for g in grid_runs}
     n = defaultdict(int)
     for g in grid_runs:  # a shorter run restored without its checkpoint counts as partial
-        s = states[g.id][0]
-        n["partial" if s == "missing" and evaluated_snapshots(g, eval_results(g)) else s] += 1
+        n["partial" if stranded_at(g) else states[g.id][0]] += 1
 
     out = ["# Results: reproducing the thesis' comparison\n",
            f"Written by `python benchmarks/reproduce.py` on {datetime.datetime.now():%Y-%m-%d %H:%M} from the runs "
@@ -486,9 +494,8 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
         c = defaultdict(list)
         for g in rs:
             s, have = states[g.id]
-            evaluated_at = evaluated_snapshots(g, eval_results(g)) if s == "missing" else []
-            if evaluated_at:  # a shorter run restored from the archive without its checkpoint
-                c["partial"].append(f"{g.method}/s{g.seed} ({evaluated_at[-1]} ep, no checkpoint)")
+            if stranded_at(g):
+                c["partial"].append(f"{g.method}/s{g.seed} ({stranded_at(g)} ep, no checkpoint)")
             else:
                 c[s].append(f"{g.method}/s{g.seed}" + (f" ({have} ep)" if s == "partial" else ""))
         out.append(f"| {e.name} | {e.env} | {e.block} | {', '.join(e.methods)} | {', '.join(map(str, e.seeds))} | "
