@@ -315,8 +315,8 @@ def dry_run(runs: list[RunSpec], args) -> None:
         res = eval_results(r)
         n_eval = sum(f"epoch_{e}" in res for e in snaps)
         label = {"done": "done", "missing": "missing", "partial": f"partial {have} epochs"}[state]
-        if stranded_at(r):
-            label += f" (evaluated @{stranded_at(r)}, no checkpoint: trains anew)"
+        if (at := stranded_at(r)) is not None:
+            label += f" (evaluated @{at}, no checkpoint: trains anew)"
         line = f"{r.id:<46} {label:<22}"
         if state == "done":
             line += f" evaluated {n_eval}/{len(snaps)} snapshots"
@@ -460,9 +460,10 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     evaluated = [r for r in found if Path(r.path).resolve() in grid_dirs and r.evals]
     manifest = load_manifest(root)
     states = {g.id: state_of(g) for g in grid_runs}
+    stranded = {g.id: stranded_at(g) for g in grid_runs}  # these count as partial
     n = defaultdict(int)
-    for g in grid_runs:  # a shorter run restored without its checkpoint counts as partial
-        n["partial" if stranded_at(g) else states[g.id][0]] += 1
+    for g in grid_runs:
+        n["partial" if stranded[g.id] is not None else states[g.id][0]] += 1
 
     out = ["# Results: reproducing the thesis' comparison\n",
            f"Written by `python benchmarks/reproduce.py` on {datetime.datetime.now():%Y-%m-%d %H:%M} from the runs "
@@ -494,8 +495,8 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
         c = defaultdict(list)
         for g in rs:
             s, have = states[g.id]
-            if stranded_at(g):
-                c["partial"].append(f"{g.method}/s{g.seed} ({stranded_at(g)} ep, no checkpoint)")
+            if stranded[g.id] is not None:
+                c["partial"].append(f"{g.method}/s{g.seed} ({stranded[g.id]} ep, no checkpoint)")
             else:
                 c[s].append(f"{g.method}/s{g.seed}" + (f" ({have} ep)" if s == "partial" else ""))
         out.append(f"| {e.name} | {e.env} | {e.block} | {', '.join(e.methods)} | {', '.join(map(str, e.seeds))} | "
