@@ -175,8 +175,14 @@ def _display(cmd: list[str]) -> str:
     return shlex.join(["python" if c == sys.executable else c for c in cmd])
 
 
+def epoch_of(path: Path) -> int | None:
+    """N of an untagged ``epoch_N.<ext>`` file; None for a tagged result (``epoch_N_<tag>``)."""
+    parts = path.stem.split("_", 2)
+    return int(parts[1]) if len(parts) == 2 else None
+
+
 def snapshots(run_dir: Path) -> list[int]:
-    return sorted(int(p.stem.split("_")[1]) for p in (run_dir / "policy").glob("epoch_*.pt"))
+    return sorted(epoch_of(p) for p in (run_dir / "policy").glob("epoch_*.pt"))
 
 
 def state_of(r: RunSpec) -> tuple[str, int]:
@@ -592,7 +598,7 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
             continue
         short = have < g.entry.epochs and (g.dir / "checkpoint.pt").is_file()
         snaps = snapshots(g.dir)
-        archived = [int(p.stem.split("_")[1]) for p in (out / "eval").glob("epoch_*.json") if p.stem.count("_") == 1]
+        archived = [e for e in map(epoch_of, (out / "eval").glob("epoch_*.json")) if e is not None]
         if archived and max(archived) > max(snaps, default=0):
             print(f"[{g.id}] not archived: the archive holds a run evaluated at epoch {max(archived)}, "
                   f"this one is at {have} epochs", flush=True)
