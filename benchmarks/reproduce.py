@@ -587,17 +587,20 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
     """Mirror every started run into ``dest/<entry>/<method>/seed_<s>``: resolved config,
     versions, git commit, per-epoch metrics, training commands, every evaluation result and the
     last policy snapshot (enough for ``python -m msvf_rl.evaluate|record|plot_fields run=<that
-    dir>``), a few hundred kB per run; a run short of its declared epochs (``Entry.epochs``)
-    also keeps its training checkpoint and every snapshot, so a later sitting elsewhere can
-    resume or extend it. Returns the number of runs archived."""
+    dir>``), a few hundred kB per run; a run short of its declared epochs (``Entry.epochs``) or
+    with a snapshot not yet evaluated also keeps its training checkpoint and every snapshot, so
+    a later sitting elsewhere can resume, extend or finish evaluating it. Returns the number of runs archived."""
     n = 0
     for g in grid_runs:
         out = dest / g.dir.relative_to(root / "runs")
         state, have = state_of(g)
         if state == "missing" or out.resolve() == g.dir.resolve():
             continue
-        short = have < g.entry.epochs and (g.dir / "checkpoint.pt").is_file()
         snaps = snapshots(g.dir)
+        # Short of its epochs, or trained but killed before every snapshot was evaluated: keep
+        # what resuming needs (the checkpoint and every snapshot), or those evaluations are lost.
+        unevaluated = [e for e in snaps if not (g.dir / "eval" / f"epoch_{e}.json").is_file()]
+        short = (have < g.entry.epochs or bool(unevaluated)) and (g.dir / "checkpoint.pt").is_file()
         archived = [e for e in map(epoch_of, (out / "eval").glob("epoch_*.json")) if e is not None]
         if archived and max(archived) > max(snaps, default=0):
             print(f"[{g.id}] not archived: the archive holds a run evaluated at epoch {max(archived)}, "

@@ -293,6 +293,29 @@ def test_archive_of_a_finished_run_drops_its_checkpoint_and_restores_as_done(tin
     assert mod.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 0  # the working copy is kept
 
 
+def test_a_trained_run_stopped_before_its_evaluation_keeps_what_finishing_needs(tiny_grid, tmp_path):
+    """A sitting stopped after training but before every snapshot was evaluated: the archive keeps
+    the checkpoint, so the next sitting evaluates the run instead of training it again."""
+    import shutil
+    root, _ = tiny_grid
+    mod = _load_reproduce()
+    entry = mod.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
+    copy = tmp_path / "copy"
+    shutil.copytree(root / "runs", copy / "runs")
+    (run,) = mod.expand([entry], copy)
+    for res in (run.dir / "eval").glob("epoch_2*.json"):
+        res.unlink()
+    assert mod.archive_runs(copy, [run], tmp_path / "arch") == 1
+    assert (tmp_path / "arch" / "box2d_baseline" / "mlp" / "seed_0" / "checkpoint.pt").is_file()
+    (fresh,) = mod.expand([entry], tmp_path / "fresh")
+    assert mod.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 1
+    assert mod.state_of(fresh) == ("done", 2)
+    out = _main(mod, "--root", str(tmp_path / "fresh"), "--no-docs", "--only", "box2d_baseline", "mlp", "seed_0",
+                *TINY[2:])
+    assert "training" not in out and "epoch 2: success" in out
+    assert (fresh.dir / "eval" / "epoch_2.json").is_file()
+
+
 def test_a_shorter_sitting_counts_at_the_epoch_it_reached(tiny_grid, tmp_path):
     """Without --epochs the tiny run is partial (2 of the declared 300 epochs): its evaluated
     snapshot still fills the tables, marked with the epoch it is at."""
