@@ -599,7 +599,7 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
         snaps = snapshots(g.dir)
         # Short of its epochs, or trained but killed before every snapshot was evaluated: keep
         # what resuming needs (the checkpoint and every snapshot), or those evaluations are lost.
-        unevaluated = [e for e in snaps if not (g.dir / "eval" / f"epoch_{e}.json").is_file()]
+        unevaluated = set(snaps) - set(evaluated_snapshots(g, eval_results(g)))
         short = (have < g.entry.epochs or bool(unevaluated)) and (g.dir / "checkpoint.pt").is_file()
         archived = [e for e in map(epoch_of, (out / "eval").glob("epoch_*.json")) if e is not None]
         if archived and max(archived) > max(snaps, default=0):
