@@ -589,7 +589,8 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
     last policy snapshot (enough for ``python -m msvf_rl.evaluate|record|plot_fields run=<that
     dir>``), a few hundred kB per run; a run short of its declared epochs (``Entry.epochs``) or
     with a snapshot not yet evaluated also keeps its training checkpoint and every snapshot, so
-    a later sitting elsewhere can resume, extend or finish evaluating it. Returns the number of runs archived."""
+    a later sitting elsewhere can resume, extend or finish evaluating it. Returns the number of
+    runs archived."""
     n = 0
     for g in grid_runs:
         out = dest / g.dir.relative_to(root / "runs")

@@ -8,6 +8,7 @@ import importlib.util
 import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -296,7 +297,6 @@ def test_archive_of_a_finished_run_drops_its_checkpoint_and_restores_as_done(tin
 def test_a_trained_run_stopped_before_its_evaluation_keeps_what_finishing_needs(tiny_grid, tmp_path):
     """A sitting stopped after training but before every snapshot was evaluated: the archive keeps
     the checkpoint, so the next sitting evaluates the run instead of training it again."""
-    import shutil
     root, _ = tiny_grid
     mod = _load_reproduce()
     entry = mod.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
