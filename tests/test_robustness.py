@@ -225,6 +225,16 @@ def test_ordering_ranks_methods_and_compares_with_thesis():
     assert at300.endswith("| yes |")
 
 
+def test_ordering_ranks_methods_at_one_budget():
+    from msvf_rl.training.report import ordering_markdown
+    # linear_residual reached epoch 300, mlp only 100: the last-epoch row ranks both at 100.
+    runs = [_run("linear_residual", 0, {50: 390, 100: 386, 300: 30}, env="franka_ubongo"),
+            _run("mlp", 0, {50: 398, 100: 376}, env="franka_ubongo")]
+    rows = [ln for ln in ordering_markdown(runs).splitlines() if ln.startswith("| baseline")]
+    assert len(rows) == 2 and "| 100 | mlp 376.0 (n=1) < linear_residual 386.0 (n=1)" in rows[1]
+    assert "30.0" not in rows[1]
+
+
 def test_ordering_marks_overlapping_intervals():
     from msvf_rl.training.report import ordering_markdown
     runs = [_run("msvf_residual", s, {300: v}) for s, v in enumerate((60, 70, 80))]

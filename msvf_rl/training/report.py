@@ -163,7 +163,8 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
     also reflects success), ours beside the thesis' rank of the same methods (epoch 300).
 
     One row per (block, env) with at least two methods and per epoch of ``epochs`` (None: the
-    last epoch every run of the cell has evaluated). Neighbours whose 95 % intervals overlap
+    last epoch every run of every method on that task has evaluated, so a rank never compares
+    budgets that differ). Neighbours whose 95 % intervals overlap
     (both with n >= 2) are joined by "≈", otherwise by "<"; n = 1 cells count as separated,
     and say so with their n."""
     thesis = thesis_tables()["steps"]
@@ -176,19 +177,20 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
     for (block, env), by_method in sorted(groups.items(), key=lambda kv: (kv[0][0], ENVS.index(kv[0][1]))):
         if len(by_method) < 2:
             continue
+        last_common = _last_common_epoch([r for rs in by_method.values() for r in rs])
         for epoch in epochs:
             stats = {}
+            ep = last_common if epoch is None else epoch
             for m, rs in by_method.items():
-                ep = _last_common_epoch(rs) if epoch is None else epoch
                 vals = _values(rs, ep, "mean_steps")
                 if vals:
-                    stats[m] = (*mean_ci95(vals), len(vals), ep)
+                    stats[m] = (*mean_ci95(vals), len(vals))
             if len(stats) < 2:
                 continue
             ours = sorted(stats, key=lambda m: stats[m][0])
             parts = [f"{ours[0]} {stats[ours[0]][0]:.1f} (n={stats[ours[0]][2]})"]
             for a, b in zip(ours, ours[1:]):
-                (ma, ca, na, _), (mb, cb, nb, _) = stats[a], stats[b]
+                (ma, ca, na), (mb, cb, nb) = stats[a], stats[b]
                 overlap = na >= 2 and nb >= 2 and mb - cb <= ma + ca
                 parts.append(f"{'≈' if overlap else '<'} {b} {mb:.1f} (n={nb})")
             ref = {m: thesis.get(block, {}).get(m) for m in ours}
@@ -197,8 +199,7 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
             th = " < ".join(f"{m} {ref[m]:.1f}" for m in theirs) if len(theirs) >= 2 else "-"
             same = ("-" if len(theirs) < 2 else
                     "yes" if [m for m in ours if m in ref] == theirs else "no")
-            eps = sorted({v[3] for v in stats.values()})
-            lines.append(f"| {block} | {env} | {'/'.join(map(str, eps))} | {' '.join(parts)} | {th} | {same} |")
+            lines.append(f"| {block} | {env} | {ep} | {' '.join(parts)} | {th} | {same} |")
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
