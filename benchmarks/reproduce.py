@@ -524,10 +524,10 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
 
     out.append("## Method ordering\n")
     out.append("Methods ranked by mean steps to insert (failures count as the step limit, so a rank also reflects "
-               "the success rate) at epoch 50 (learning speed) and at the last epoch every run of every method on the task has evaluated (one budget per row), "
-               "beside the thesis' rank of the same methods at epoch 300 (table 5.1). `≈`: the neighbours' 95 % "
-               "intervals overlap (n >= 2 both); `<` otherwise, which with n = 1 is one seed, not a significant "
-               "difference.\n")
+               "the success rate) at epoch 50 (learning speed) and at the last epoch every run of every method "
+               "on the task has evaluated (one budget per row), beside the thesis' rank of the same methods at "
+               "epoch 300 (table 5.1). `≈`: the neighbours' 95 % intervals overlap (n >= 2 both); `<` otherwise, "
+               "which with n = 1 is one seed, not a significant difference.\n")
     out.append(ordering_markdown(evaluated) or "Fewer than two methods evaluated on any task yet.\n")
     out.append(_target_lines(evaluated))
     out.append(DIFFERENCES)

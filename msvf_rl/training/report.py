@@ -164,9 +164,8 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
 
     One row per (block, env) with at least two methods and per epoch of ``epochs`` (None: the
     last epoch every run of every method on that task has evaluated, so a rank never compares
-    budgets that differ). Neighbours whose 95 % intervals overlap
-    (both with n >= 2) are joined by "≈", otherwise by "<"; n = 1 cells count as separated,
-    and say so with their n."""
+    budgets that differ). Neighbours whose 95 % intervals overlap (both with n >= 2) are joined
+    by "≈", otherwise by "<"; n = 1 cells count as separated, and say so with their n."""
     thesis = thesis_tables()["steps"]
     groups: dict[tuple[str, str], dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
     for r in runs:
