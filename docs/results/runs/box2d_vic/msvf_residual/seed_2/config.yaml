@@ -35,7 +35,7 @@ force_obs: false
 learn_rotation: true
 clearance: null
 num_envs: 100
-epochs: 100
+epochs: 300
 eval_every: 50
 eval_episodes: 100
 resume: null
