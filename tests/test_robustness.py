@@ -233,6 +233,10 @@ def test_ordering_ranks_methods_at_one_budget():
     rows = [ln for ln in ordering_markdown(runs).splitlines() if ln.startswith("| baseline")]
     assert len(rows) == 2 and "| 100 | mlp 376.0 (n=1) < linear_residual 386.0 (n=1)" in rows[1]
     assert "30.0" not in rows[1]
+    # Every run stopped at 50: the last common epoch is 50 itself, ranked in one row, not two.
+    early = [_run(m, 0, {50: v}, env="franka_ubongo") for m, v in (("mlp", 398), ("linear_residual", 390))]
+    rows = [ln for ln in ordering_markdown(early).splitlines() if ln.startswith("| baseline")]
+    assert len(rows) == 1 and "| 50 | linear_residual 390.0 (n=1) < mlp 398.0 (n=1)" in rows[0]
 
 
 def test_ordering_marks_overlapping_intervals():

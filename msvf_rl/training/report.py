@@ -177,9 +177,9 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
         if len(by_method) < 2:
             continue
         last_common = _last_common_epoch([r for rs in by_method.values() for r in rs])
-        for epoch in epochs:
+        # dict.fromkeys: when the last common epoch is also a listed one, rank it once.
+        for ep in dict.fromkeys(last_common if e is None else e for e in epochs):
             stats = {}
-            ep = last_common if epoch is None else epoch
             for m, rs in by_method.items():
                 vals = _values(rs, ep, "mean_steps")
                 if vals:
