@@ -13,7 +13,8 @@ records the declared overrides, the state and the commands of every run (``--roo
 default outputs/reproduce). A finished run's snapshots (every 50 epochs) are each evaluated
 with ``python -m msvf_rl.evaluate`` (``--episodes``, default 1,000 stochastic episodes, as in
 the thesis); ``--robustness`` also evaluates its last snapshot under the stress conditions of
-``ROBUSTNESS`` (tagged result files). Every invocation except ``--dry-run`` ends by writing
+``ROBUSTNESS`` (tagged result files), including the mean action (``MEAN_ACTION``,
+``epoch_N_det``). Every invocation except ``--dry-run`` ends by writing
 ``--docs`` (default docs/results.md, learning curves into docs/results/) from whatever part
 of the grid is finished: our tables beside the thesis' tables 5.1 / 5.2, the robustness
 table, the grid state (missing cells), the budget, env steps and wall time per run, and the
@@ -103,6 +104,21 @@ class Condition:
     tag: str
     overrides: tuple[str, ...]
     description: str
+    deterministic: bool = False  # evaluate the mean action instead of sampling
+
+    def evaluate(self, run_dir: Path, epoch: int, episodes: int) -> None:
+        # ensure_evaluated names a deterministic result epoch_N_det: MEAN_ACTION's tag
+        ensure_evaluated(run_dir, epoch, episodes, deterministic=self.deterministic, extra=list(self.overrides),
+                         tag=None if self.deterministic else self.tag)
+
+    @property
+    def flags(self) -> str:
+        """What this condition adds to a stochastic ``msvf_rl.evaluate`` command."""
+        return "deterministic=true" if self.deterministic else " ".join([*self.overrides, f"tag={self.tag}"])
+
+    def command(self, run_dir: Path, epoch: str, episodes: int) -> str:
+        return (f"python -m msvf_rl.evaluate run={run_dir} epoch={epoch} episodes={episodes} "
+                + ("" if self.deterministic else "deterministic=false ") + self.flags)
 
 
 _PI = "3.14159265"
@@ -131,6 +147,12 @@ ROBUSTNESS: dict[str, list[Condition]] = {
                   "(applied as the minimum-norm joint velocity change)"),
     ] for env in ("franka_box", "franka_ubongo")},
 }
+# Not a stress test but the policy a user deploys: the thesis samples its evaluation actions as
+# we do (5.1.3); the mean action can stall where sampling gets past the rim.
+MEAN_ACTION = Condition("det", (), "the mean action (`deterministic=true`) from the training starts",
+                        deterministic=True)
+for _conds in ROBUSTNESS.values():
+    _conds.append(MEAN_ACTION)
 
 
 @dataclass
@@ -291,7 +313,7 @@ def train_and_evaluate(runs: list[RunSpec], args, root: Path) -> list[str]:
                 ensure_evaluated(r.dir, e, args.episodes)
             if args.robustness and last:
                 for c in ROBUSTNESS.get(r.entry.env, []):
-                    ensure_evaluated(r.dir, last[-1], args.robustness_episodes, extra=list(c.overrides), tag=c.tag)
+                    c.evaluate(r.dir, last[-1], args.robustness_episodes)
             res = eval_results(r)
             if last and f"epoch_{last[-1]}" in res:
                 x = res[f"epoch_{last[-1]}"]
@@ -339,8 +361,7 @@ def dry_run(runs: list[RunSpec], args) -> None:
               "deterministic=false")
         if args.robustness:
             for c in ROBUSTNESS.get(r.entry.env, []):
-                print(f"    robustness: python -m msvf_rl.evaluate run={r.dir} epoch=<last> "
-                      f"episodes={args.robustness_episodes} deterministic=false {' '.join(c.overrides)} tag={c.tag}")
+                print("    robustness: " + c.command(r.dir, "<last>", args.robustness_episodes))
     print(f"\n{len(runs)} runs selected: {counts['done']} done, {counts['partial']} partial, "
           f"{counts['missing']} missing" + (f"; this invocation would train at most {args.max_runs}"
                                             if args.max_runs is not None else ""))
@@ -384,7 +405,7 @@ def robustness_markdown(grid_runs: list[RunSpec]) -> str:
                 for n in ["training starts", *(c.tag for c in conds)]) + " |")
         lines.append("")
         for c in conds:
-            lines.append(f"- `{c.tag}`: {c.description}; `{' '.join(c.overrides)} tag={c.tag}`")
+            lines.append(f"- `{c.tag}`: {c.description}; `{c.flags}`")
         lines.append("")
     return "\n".join(lines)
 
@@ -545,7 +566,9 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
 
     out.append("## Robustness (beyond the thesis)\n")
     out.append("Success rate of the last evaluated snapshot of every run (`@N`) from starts outside the training region "
-               "and under a mid-episode push (`python benchmarks/reproduce.py --robustness`); "
+               "and under a mid-episode push, and with the mean action instead of a sampled one (`det`: the policy "
+               "one deploys; every other number here samples, as the thesis' evaluation does) "
+               "(`python benchmarks/reproduce.py --robustness`); "
                f"{args.robustness_episodes} episodes per condition, mean ± 95 % CI over seeds. The push is the "
                "task option `push={step, impulse}` (msvf_rl/envs/task_base.py): a change of the object's "
                "world-frame velocity (m/s, rad/s) once per episode before that control step; episodes that end "

@@ -143,6 +143,8 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
         res = json.loads((ev / f"{name}.json").read_text())
         assert res["episodes"] == 10 and res["command"].startswith("python -m msvf_rl.evaluate")
     assert json.loads((ev / "epoch_2_behind.json").read_text())["start_region"] == {"x": [-0.99, -0.8]}
+    det = json.loads((ev / "epoch_2_det.json").read_text())
+    assert det["deterministic"] is True and "deterministic=true" in det["command"] and det["episodes"] == 10
     assert json.loads((ev / "epoch_2_push.json").read_text())["push"] == {"step": 25, "impulse": [0.0, 0.5, 0.0]}
     grid = json.loads((root / "grid.json").read_text())
     assert grid["runs"]["box2d_baseline/mlp/seed_0"]["state"] == "done"
@@ -156,7 +158,8 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     assert (docs.parent / "results" / "learning_curves_baseline.png").stat().st_size > 1000
     assert "](results/learning_curves_baseline.png)" in md
     robust = next(ln for ln in md.splitlines() if ln.startswith("| baseline | mlp |") and "(n=1)" in ln)
-    assert robust.count("(n=1)") == 4  # training starts, behind, wide_angle, push
+    assert robust.count("(n=1)") == 5  # training starts, behind, wide_angle, push, det
+    assert "- `det`: the mean action (`deterministic=true`) from the training starts; `deterministic=true`" in md
     assert f"| {run} | box2d | mlp | baseline | 0 | 200 |" in md  # env steps: 2 x 4 envs x 25
     assert "- train: `python -m msvf_rl.train env=box2d policy=mlp seed=0 threads=1 eval_every=50 num_envs=4" in md
     assert "+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0] tag=push`" in md
@@ -340,7 +343,7 @@ def test_a_shorter_sitting_counts_at_the_epoch_it_reached(tiny_grid, tmp_path):
     assert "Grid state: 0 of 46 runs finished, 1 partial, 45 missing" in md
     assert "@2 [thesis 61.92 ± 3.55]" in md
     robust = next(ln for ln in md.splitlines() if ln.startswith("| baseline | mlp |") and "(n=1)" in ln)
-    assert robust.count("(n=1) @2") == 4
+    assert robust.count("(n=1) @2") == 5  # training starts, behind, wide_angle, push, det
 
 
 def test_a_restored_shorter_run_without_checkpoint_is_retrained_not_mixed(tiny_grid, tmp_path):
