@@ -109,11 +109,11 @@ class Condition:
     def evaluate(self, run_dir: Path, epoch: int, episodes: int) -> None:
         # ensure_evaluated names a deterministic result epoch_N_det: MEAN_ACTION's tag
         ensure_evaluated(run_dir, epoch, episodes, deterministic=self.deterministic, extra=list(self.overrides),
-                         tag=None if self.deterministic else self.tag)
+                         tag="" if self.deterministic else self.tag)
 
     @property
     def flags(self) -> str:
-        """What this condition adds to a stochastic ``msvf_rl.evaluate`` command."""
+        """The arguments this condition puts into a plain ``msvf_rl.evaluate`` command."""
         return "deterministic=true" if self.deterministic else " ".join([*self.overrides, f"tag={self.tag}"])
 
     def command(self, run_dir: Path, epoch: str, episodes: int) -> str:
@@ -147,8 +147,8 @@ ROBUSTNESS: dict[str, list[Condition]] = {
                   "(applied as the minimum-norm joint velocity change)"),
     ] for env in ("franka_box", "franka_ubongo")},
 }
-# Not a stress test but the policy a user deploys: the thesis samples its evaluation actions as
-# we do (5.1.3); the mean action can stall where sampling gets past the rim.
+# Not a stress test but the policy a user deploys: the thesis' tables sample their evaluation
+# actions, as ours do, and 5.2.8 checks the mean separately; it can stall where sampling gets past the rim.
 MEAN_ACTION = Condition("det", (), "the mean action (`deterministic=true`) from the training starts",
                         deterministic=True)
 for _conds in ROBUSTNESS.values():
@@ -567,7 +567,7 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     out.append("## Robustness (beyond the thesis)\n")
     out.append("Success rate of the last evaluated snapshot of every run (`@N`) from starts outside the training region "
                "and under a mid-episode push, and with the mean action instead of a sampled one (`det`: the policy "
-               "one deploys; every other number here samples, as the thesis' evaluation does) "
+               "one deploys, thesis 5.2.8; every other number here samples, as the thesis' tables do) "
                "(`python benchmarks/reproduce.py --robustness`); "
                f"{args.robustness_episodes} episodes per condition, mean ± 95 % CI over seeds. The push is the "
                "task option `push={step, impulse}` (msvf_rl/envs/task_base.py): a change of the object's "
