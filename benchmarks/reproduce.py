@@ -57,7 +57,8 @@ from msvf_rl.training.config import ENVS
 from msvf_rl.training.report import (Run, cost_markdown, find_runs, mean_ci95, ordering_markdown, plot_learning_curves,
                                      tables_markdown)
 from msvf_rl.training.run_files import atomic_write_text
-from msvf_rl.training.sweep import ensure_evaluated, ensure_trained, finished_epochs, train_command
+from msvf_rl.training.run_files import result_path
+from msvf_rl.training.sweep import ensure_evaluated, ensure_trained, evaluate_args, finished_epochs, train_command
 
 ROOT = Path("outputs/reproduce")
 DOCS = Path("docs/results.md")
@@ -106,10 +107,17 @@ class Condition:
     description: str
     deterministic: bool = False  # evaluate the mean action instead of sampling
 
+    @property
+    def _file_tag(self) -> str:
+        # a deterministic result is already named epoch_N_det by result_path
+        return "" if self.deterministic else self.tag
+
     def evaluate(self, run_dir: Path, epoch: int, episodes: int) -> None:
-        # ensure_evaluated names a deterministic result epoch_N_det: MEAN_ACTION's tag
-        ensure_evaluated(run_dir, epoch, episodes, deterministic=self.deterministic, extra=list(self.overrides),
-                         tag="" if self.deterministic else self.tag)
+        ensure_evaluated(run_dir, epoch, episodes, self.deterministic, list(self.overrides), self._file_tag)
+
+    def result_key(self, epoch: int) -> str:
+        """This condition's key in ``eval_results``."""
+        return result_path(Path("."), epoch, self.deterministic, self._file_tag).stem
 
     @property
     def flags(self) -> str:
@@ -117,8 +125,8 @@ class Condition:
         return "deterministic=true" if self.deterministic else " ".join([*self.overrides, f"tag={self.tag}"])
 
     def command(self, run_dir: Path, epoch: str, episodes: int) -> str:
-        return (f"python -m msvf_rl.evaluate run={run_dir} epoch={epoch} episodes={episodes} "
-                + ("" if self.deterministic else "deterministic=false ") + self.flags)
+        return " ".join(["python", *evaluate_args(run_dir, epoch, episodes, self.deterministic,
+                                                  list(self.overrides), self._file_tag)])
 
 
 _PI = "3.14159265"
@@ -350,15 +358,14 @@ def dry_run(runs: list[RunSpec], args) -> None:
             line += f" evaluated {n_eval}/{len(snaps)} snapshots"
             conds = ROBUSTNESS.get(r.entry.env, [])
             if conds and snaps:
-                line += f", robustness {sum(f'epoch_{snaps[-1]}_{c.tag}' in res for c in conds)}/{len(conds)}"
+                line += f", robustness {sum(c.result_key(snaps[-1]) in res for c in conds)}/{len(conds)}"
         print(line)
         if state == "missing":
             print("    train: " + _display(train_command(r.dir, [*r.overrides, f"epochs={r.epochs}"])))
         elif state == "partial":
             print(f"    train: python -m msvf_rl.train resume={r.dir} epochs={r.epochs} "
                   f"hydra.run.dir={r.dir}/.resume/<time> progress=false")
-        print(f"    eval:  python -m msvf_rl.evaluate run={r.dir} epoch=<each snapshot> episodes={args.episodes} "
-              "deterministic=false")
+        print("    eval:  " + " ".join(["python", *evaluate_args(r.dir, "<each snapshot>", args.episodes)]))
         if args.robustness:
             for c in ROBUSTNESS.get(r.entry.env, []):
                 print("    robustness: " + c.command(r.dir, "<last>", args.robustness_episodes))
@@ -395,8 +402,9 @@ def robustness_markdown(grid_runs: list[RunSpec]) -> str:
                 snaps = evaluated_snapshots(r, res)
                 if not snaps:
                     continue
-                for key, name in [("", "training starts"), *((f"_{c.tag}", c.tag) for c in conds)]:
-                    x = res.get(f"epoch_{snaps[-1]}{key}")
+                for key, name in [(f"epoch_{snaps[-1]}", "training starts"),
+                                  *((c.result_key(snaps[-1]), c.tag) for c in conds)]:
+                    x = res.get(key)
                     if x is not None:
                         vals[name].append(x["success_rate"])
                         epochs[name].add(snaps[-1])

@@ -21,7 +21,8 @@ from omegaconf import OmegaConf
 
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, fail
 from msvf_rl.training.config import ConfigError, EvaluateConfig, TrainConfig, register_configs, validate_config
-from msvf_rl.training.run_files import CheckpointError, atomic_write_text, load_checkpoint, load_run_config
+from msvf_rl.training.run_files import (CheckpointError, atomic_write_text, load_checkpoint, load_run_config,
+                                        result_path)
 
 PROG = "msvf_rl.evaluate"
 register_configs()
@@ -34,11 +35,6 @@ def snapshots(run_dir: Path) -> dict[int, Path]:
         if m:
             out[int(m.group(1))] = p
     return dict(sorted(out.items()))
-
-
-def result_path(run_dir: Path, epoch: int, deterministic: bool, tag: str = "") -> Path:
-    name = f"epoch_{epoch}" + ("_det" if deterministic else "") + (f"_{tag}" if tag else "")
-    return run_dir / "eval" / f"{name}.json"
 
 
 def evaluate_run(run_dir: Path, ecfg) -> list[dict]:

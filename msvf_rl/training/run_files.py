@@ -30,6 +30,12 @@ from omegaconf import OmegaConf
 PACKAGES = ("torch", "torchrl", "tensordict", "mujoco", "dm-control", "hydra-core", "numpy", "msvf_rl")
 
 
+def result_path(run_dir: Path, epoch: int, deterministic: bool, tag: str = "") -> Path:
+    """Where ``msvf_rl.evaluate`` writes one snapshot's result: eval/epoch_N[_det][_tag].json."""
+    name = f"epoch_{epoch}" + ("_det" if deterministic else "") + (f"_{tag}" if tag else "")
+    return Path(run_dir) / "eval" / f"{name}.json"
+
+
 class CheckpointError(RuntimeError):
     """A checkpoint that is missing, truncated or not a msvf_rl training state."""
 

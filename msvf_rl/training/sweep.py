@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from msvf_rl.training.run_files import CheckpointError, load_checkpoint
+from msvf_rl.training.run_files import CheckpointError, load_checkpoint, result_path
 
 
 def finished_epochs(run_dir: Path) -> int:
@@ -58,20 +58,23 @@ def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:
     return "started"
 
 
+def evaluate_args(run_dir: Path, epoch: int | str, episodes: int, deterministic: bool = False,
+                  extra: list[str] | None = None, tag: str = "") -> list[str]:
+    """``python`` arguments of the ``msvf_rl.evaluate`` call behind ``ensure_evaluated``."""
+    return ["-m", "msvf_rl.evaluate", f"run={run_dir}", f"epoch={epoch}", f"episodes={episodes}",
+            f"deterministic={str(deterministic).lower()}", *(extra or []), *([f"tag={tag}"] if tag else [])]
+
+
 def ensure_evaluated(run_dir: Path, epoch: int, episodes: int, deterministic: bool = False,
                      extra: list[str] | None = None, tag: str = "") -> dict:
     """Evaluation result of one snapshot (computed once, then read from its JSON file)."""
-    name = f"epoch_{epoch}" + ("_det" if deterministic else "") + (f"_{tag}" if tag else "")
-    path = Path(run_dir) / "eval" / f"{name}.json"
+    path = result_path(run_dir, epoch, deterministic, tag)
     if path.is_file():
         res = json.loads(path.read_text())
         if res.get("episodes") == episodes:
             return res
-    cmd = [sys.executable, "-m", "msvf_rl.evaluate", f"run={run_dir}", f"epoch={epoch}",
-           f"episodes={episodes}", f"deterministic={str(deterministic).lower()}", *(extra or [])]
-    if tag:
-        cmd.append(f"tag={tag}")
-    _run(cmd, Path(run_dir).parent / f"{Path(run_dir).name}.eval.log")
+    _run([sys.executable, *evaluate_args(run_dir, epoch, episodes, deterministic, extra, tag)],
+         Path(run_dir).parent / f"{Path(run_dir).name}.eval.log")
     return json.loads(path.read_text())
 
 
