@@ -11,6 +11,7 @@ seed: 12345
 clearance: null
 env: {}              # e.g. env.start_region.x=[-0.99,-0.8] for a stress test
 tag: ""
+noise_scale: 1.0      # multiplies the learned action std (deterministic=true is 0)
 hydra:
   run:
     dir: ${oc.select:run,outputs}/eval/.hydra_logs

@@ -5,12 +5,15 @@ writes ``<run_dir>/eval/epoch_<N>[_det][_<tag>].json``. Env overrides for stress
 ``clearance=0.002``, ``+env.start_region.x=[-0.99,-0.8]`` (with ``tag=behind``),
 ``env.max_steps=N`` and a mid-episode push ``+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0]``
 (velocity change of the object in m/s and rad/s before control step 25 of every episode;
-task option ``push``, msvf_rl/envs/task_base.py; with ``tag=push``).
+task option ``push``, msvf_rl/envs/task_base.py; with ``tag=push``). ``noise_scale=0.3``
+multiplies the policy's learned action std (result ``epoch_<N>_noise0.3.json``): how much
+exploration noise a policy needs, between ``deterministic=true`` (0) and the trained policy (1).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import re
 import sys
 from pathlib import Path
@@ -38,6 +41,7 @@ def snapshots(run_dir: Path) -> dict[int, Path]:
 
 
 def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
+    from msvf_rl.modules import scale_action_std
     from msvf_rl.training.evaluation import run_episodes
     from msvf_rl.training.ppo import build_env, build_models, env_info
 
@@ -59,6 +63,13 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
     if "max_steps" in overrides:
         cfg.env.max_steps = overrides["max_steps"]
     validate_config(cfg)
+    noise = float(ecfg.noise_scale)
+    if not (math.isfinite(noise) and noise > 0):
+        raise ConfigError(f"noise_scale={ecfg.noise_scale} is not valid; it must be a finite number > 0 "
+                          "(deterministic=true evaluates the mean action)")
+    if ecfg.deterministic and noise != 1.0:
+        raise ConfigError(f"noise_scale={ecfg.noise_scale} has no effect with deterministic=true; "
+                          "give one of them")
     snaps = snapshots(run_dir)
     if not snaps:
         raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
@@ -80,6 +91,8 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
     try:
         for epoch, state in states.items():
             actor.load_state_dict(state["actor"])
+            if noise != 1.0:
+                scale_action_std(actor, noise)
             env.set_seed(ecfg.seed)  # every snapshot sees the same start states
             torch.manual_seed(ecfg.seed)
             stats = run_episodes(env, actor, ecfg.episodes, ecfg.deterministic, info["max_steps"])
@@ -93,6 +106,7 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
                 "clearance": cfg.clearance,
                 "start_region": OmegaConf.to_container(cfg.env.start_region),
                 "push": push,
+                "noise_scale": noise,
                 "eval_seed": ecfg.seed,
                 # Results without this field ran one episode per env per round (same estimator,
                 # but starts after the first round depended on episode lengths).
@@ -100,9 +114,10 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
                 "tag": ecfg.tag,
                 "command": "python -m msvf_rl.evaluate " + " ".join(sys.argv[1:]),
             }
-            atomic_write_text(result_path(run_dir, epoch, ecfg.deterministic, ecfg.tag), json.dumps(res, indent=2))
+            atomic_write_text(result_path(run_dir, epoch, ecfg.deterministic, ecfg.tag, noise), json.dumps(res, indent=2))
             print(f"{PROG}: epoch {epoch}: success {res['success_rate']:.3f}, mean steps {res['mean_steps']:.2f} "
-                  f"({res['episodes']} episodes{', deterministic' if ecfg.deterministic else ''})")
+                  f"({res['episodes']} episodes{', deterministic' if ecfg.deterministic else ''}"
+                  f"{f', action std x {noise:g}' if noise != 1.0 else ''})")
             results.append(res)
     finally:
         env.close()

@@ -12,7 +12,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from msvf_rl.modules import (ImpedanceHead, LinearNominal, MLPResidual, MSVFNominal, find_msvf,
-                             make_actor, make_critic)
+                             make_actor, make_critic, scale_action_std)
 
 # (manifold, command_dim, pose_dim): full rotation and fixed-rotation (learn_rotation=False) modes
 SETUPS = [("R2xSO2", 3, 3), ("R3xSO3", 6, 7), ("R2", 2, 3), ("R3", 3, 7)]
@@ -59,6 +59,25 @@ def test_deterministic_action_is_mean_and_batch_dims():
     with set_exploration_type(ExplorationType.RANDOM):
         out = actor(td.clone())
     assert not torch.allclose(out["action"], out["loc"])
+
+
+def test_scale_action_std_narrows_the_samples_around_the_same_mean():
+    torch.manual_seed(0)
+    actor = make_actor("msvf_residual", "R2xSO2", 3, 3, residual_in_dim=3)
+    td = make_td(3, 3, batch=(4000,))
+    with set_exploration_type(ExplorationType.RANDOM):
+        before = actor(td.clone())
+        scale_action_std(actor, 0.1)
+        after = actor(td.clone())
+    torch.testing.assert_close(after["loc"], before["loc"])
+    torch.testing.assert_close(after["scale"], 0.1 * before["scale"])
+    spread = lambda out: (out["action"] - out["loc"]).std(0)  # noqa: E731
+    torch.testing.assert_close(spread(after) / spread(before), torch.full((6,), 0.1), atol=0.01, rtol=0)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=f"std factor {bad!r} is not valid; it must be a finite number > 0"):
+            scale_action_std(actor, bad)
+    with pytest.raises(ValueError, match="0 StateIndependentScale modules"):
+        scale_action_std(MLPResidual(3, 3), 0.5)
 
 
 def test_residual_reads_several_keys_and_nominal_reads_x_hat():

@@ -206,6 +206,25 @@ def test_evaluate_start_region_override_writes_tagged_json(tiny_grid):
     assert not (run / "eval" / "epoch_2_bad.json").exists()
 
 
+def test_evaluate_noise_scale_writes_its_own_result_and_rejects_bad_values(tiny_grid):
+    from msvf_rl.evaluate import evaluate_run
+
+    run = tiny_grid[0] / "runs" / "box2d_baseline" / "mlp" / "seed_0"
+    plain = json.loads((run / "eval" / "epoch_2.json").read_text())
+    ecfg = OmegaConf.merge(OmegaConf.structured(EvaluateConfig),
+                           {"run": str(run), "episodes": 4, "epoch": 2, "noise_scale": 0.5})
+    (res,) = evaluate_run(run, ecfg)
+    assert json.loads((run / "eval" / "epoch_2_noise0.5.json").read_text()) == res
+    assert res["noise_scale"] == 0.5 and res["deterministic"] is False
+    assert json.loads((run / "eval" / "epoch_2.json").read_text()) == plain  # the plain result is kept
+    for bad, match in ((0.0, "noise_scale=0.0 is not valid"), (float("nan"), "noise_scale=nan is not valid")):
+        with pytest.raises(ConfigError, match=match):
+            evaluate_run(run, OmegaConf.merge(ecfg, {"noise_scale": bad}))
+    with pytest.raises(ConfigError, match="noise_scale=0.5 has no effect with deterministic=true"):
+        evaluate_run(run, OmegaConf.merge(ecfg, {"deterministic": True}))
+    assert sorted(p.name for p in (run / "eval").glob("epoch_2_*noise*")) == ["epoch_2_noise0.5.json"]
+
+
 # ----------------------------------------------------------------------------- method ordering
 def _run(method, seed, steps_by_epoch, env="box2d"):
     from msvf_rl.training.report import Run

@@ -2,12 +2,12 @@
 
 from .nominal import ROTATION_SLICE, LinearNominal, MSVFNominal
 from .policy import (METHODS, RESIDUAL_OUTPUTS, ResidualPolicyMean, StateIndependentScale,
-                     find_msvf, make_actor, make_critic)
+                     find_msvf, make_actor, make_critic, scale_action_std)
 from .residual import ImpedanceHead, MLPResidual, check_features
 
 __all__ = [
     "ROTATION_SLICE", "LinearNominal", "MSVFNominal",
     "METHODS", "RESIDUAL_OUTPUTS", "ResidualPolicyMean", "StateIndependentScale",
-    "find_msvf", "make_actor", "make_critic",
+    "find_msvf", "make_actor", "make_critic", "scale_action_std",
     "ImpedanceHead", "MLPResidual", "check_features",
 ]

@@ -9,6 +9,7 @@ dimensions), so ``loc == nominal + residual`` holds exactly in the recorded data
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -190,6 +191,18 @@ def make_actor(
 def make_critic(in_keys: Sequence[str], in_dim: int, hidden: Sequence[int] = (64, 64)) -> ValueOperator:
     """State-value MLP (ReLU) on the concatenation of ``in_keys``, writing ``state_value``."""
     return ValueOperator(MLPResidual(in_dim, 1, hidden, zero_init=False), in_keys=list(in_keys))
+
+
+def scale_action_std(actor: nn.Module, factor: float) -> None:
+    """Multiply the learned action std of a :func:`make_actor` actor by ``factor``, in place
+    (evaluation only: how much exploration noise a trained policy needs)."""
+    if not (math.isfinite(factor) and factor > 0):
+        raise ValueError(f"std factor {factor!r} is not valid; it must be a finite number > 0")
+    scales = [m for m in actor.modules() if isinstance(m, StateIndependentScale)]
+    if len(scales) != 1:
+        raise ValueError(f"actor has {len(scales)} StateIndependentScale modules; expected one (a make_actor actor)")
+    with torch.no_grad():
+        scales[0].log_std.add_(math.log(factor))
 
 
 def find_msvf(actor: nn.Module) -> MSVFNominal | None:

@@ -106,6 +106,9 @@ class EvaluateConfig:
     clearance: Optional[float] = None
     env: Dict[str, Any] = field(default_factory=dict)  # start_region / max_steps overrides
     tag: str = ""  # suffix of the result file, for stress tests with env overrides
+    # Multiplies the policy's learned action std: how much exploration noise a policy needs
+    # (deterministic=true is the limit 0).
+    noise_scale: float = 1.0
 
 
 @dataclass

@@ -30,9 +30,11 @@ from omegaconf import OmegaConf
 PACKAGES = ("torch", "torchrl", "tensordict", "mujoco", "dm-control", "hydra-core", "numpy", "msvf_rl")
 
 
-def result_path(run_dir: Path, epoch: int, deterministic: bool, tag: str = "") -> Path:
-    """Where ``msvf_rl.evaluate`` writes one snapshot's result: eval/epoch_N[_det][_tag].json."""
-    name = f"epoch_{epoch}" + ("_det" if deterministic else "") + (f"_{tag}" if tag else "")
+def result_path(run_dir: Path, epoch: int, deterministic: bool, tag: str = "", noise_scale: float = 1.0) -> Path:
+    """Where ``msvf_rl.evaluate`` writes one snapshot's result:
+    eval/epoch_N[_det][_noise<scale>][_tag].json."""
+    name = (f"epoch_{epoch}" + ("_det" if deterministic else "")
+            + (f"_noise{noise_scale:g}" if noise_scale != 1.0 else "") + (f"_{tag}" if tag else ""))
     return Path(run_dir) / "eval" / f"{name}.json"
 
 

@@ -59,21 +59,23 @@ def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:
 
 
 def evaluate_args(run_dir: Path, epoch: int | str, episodes: int, deterministic: bool = False,
-                  extra: list[str] | None = None, tag: str = "") -> list[str]:
+                  extra: list[str] | None = None, tag: str = "", noise_scale: float = 1.0) -> list[str]:
     """``python`` arguments of the ``msvf_rl.evaluate`` call behind ``ensure_evaluated``."""
     return ["-m", "msvf_rl.evaluate", f"run={run_dir}", f"epoch={epoch}", f"episodes={episodes}",
-            f"deterministic={str(deterministic).lower()}", *(extra or []), *([f"tag={tag}"] if tag else [])]
+            f"deterministic={str(deterministic).lower()}",
+            *([f"noise_scale={noise_scale:g}"] if noise_scale != 1.0 else []),
+            *(extra or []), *([f"tag={tag}"] if tag else [])]
 
 
 def ensure_evaluated(run_dir: Path, epoch: int, episodes: int, deterministic: bool = False,
-                     extra: list[str] | None = None, tag: str = "") -> dict:
+                     extra: list[str] | None = None, tag: str = "", noise_scale: float = 1.0) -> dict:
     """Evaluation result of one snapshot (computed once, then read from its JSON file)."""
-    path = result_path(run_dir, epoch, deterministic, tag)
+    path = result_path(run_dir, epoch, deterministic, tag, noise_scale)
     if path.is_file():
         res = json.loads(path.read_text())
         if res.get("episodes") == episodes:
             return res
-    _run([sys.executable, *evaluate_args(run_dir, epoch, episodes, deterministic, extra, tag)],
+    _run([sys.executable, *evaluate_args(run_dir, epoch, episodes, deterministic, extra, tag, noise_scale)],
          Path(run_dir).parent / f"{Path(run_dir).name}.eval.log")
     return json.loads(path.read_text())
 
