@@ -8,6 +8,8 @@ writes ``<run_dir>/eval/epoch_<N>[_det][_<tag>].json``. Env overrides for stress
 task option ``push``, msvf_rl/envs/task_base.py; with ``tag=push``). ``noise_scale=0.3``
 multiplies the policy's learned action std (result ``epoch_<N>_noise0.3.json``): how much
 exploration noise a policy needs, between ``deterministic=true`` (0) and the trained policy (1).
+``noise_dims=[2] tag=z`` keeps the noise only on those action dimensions (the others take the
+mean action): which dimensions' noise matters.
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ from msvf_rl.training.run_files import (CheckpointError, atomic_write_text, load
                                         result_path)
 
 PROG = "msvf_rl.evaluate"
+# noise_dims: the dims without noise get their std times this (~1e-6 m/s: the mean action; a
+# zero std is not a valid Normal).
+MEAN_ACTION_STD_FACTOR = 1e-6
 register_configs()
 
 
@@ -70,6 +75,9 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
     if ecfg.deterministic and noise != 1.0:
         raise ConfigError(f"noise_scale={ecfg.noise_scale} has no effect with deterministic=true; "
                           "give one of them")
+    dims = None if ecfg.noise_dims is None else list(ecfg.noise_dims)
+    if dims is not None and (ecfg.deterministic or not ecfg.tag):
+        raise ConfigError(f"noise_dims={dims} needs deterministic=false and a tag=<name> for its result file")
     snaps = snapshots(run_dir)
     if not snaps:
         raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
@@ -87,12 +95,19 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
         raise ConfigError(str(exc)) from exc
     info = env_info(env)
     actor, _, _ = build_models(cfg, info)
+    factors = noise
+    if dims is not None:
+        action_dim = info["command_dim"] + info["gain_dim"]
+        if not dims or any(not 0 <= d < action_dim for d in dims):
+            env.close()
+            raise ConfigError(f"noise_dims={dims} is not valid; give action dimensions in 0..{action_dim - 1}")
+        factors = [noise if d in dims else MEAN_ACTION_STD_FACTOR for d in range(action_dim)]
     results = []
     try:
         for epoch, state in states.items():
             actor.load_state_dict(state["actor"])
-            if noise != 1.0:
-                scale_action_std(actor, noise)
+            if factors != 1.0:
+                scale_action_std(actor, factors)
             env.set_seed(ecfg.seed)  # every snapshot sees the same start states
             torch.manual_seed(ecfg.seed)
             stats = run_episodes(env, actor, ecfg.episodes, ecfg.deterministic, info["max_steps"])
@@ -107,6 +122,7 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
                 "start_region": OmegaConf.to_container(cfg.env.start_region),
                 "push": push,
                 "noise_scale": noise,
+                "noise_dims": dims,
                 "eval_seed": ecfg.seed,
                 # Results without this field ran one episode per env per round (same estimator,
                 # but starts after the first round depended on episode lengths).
@@ -117,7 +133,8 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
             atomic_write_text(result_path(run_dir, epoch, ecfg.deterministic, ecfg.tag, noise), json.dumps(res, indent=2))
             print(f"{PROG}: epoch {epoch}: success {res['success_rate']:.3f}, mean steps {res['mean_steps']:.2f} "
                   f"({res['episodes']} episodes{', deterministic' if ecfg.deterministic else ''}"
-                  f"{f', action std x {noise:g}' if noise != 1.0 else ''})")
+                  f"{f', action std x {noise:g}' if noise != 1.0 else ''}"
+                  f"{f', noise only on dims {dims}' if dims is not None else ''})")
             results.append(res)
     finally:
         env.close()

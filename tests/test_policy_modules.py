@@ -78,6 +78,13 @@ def test_scale_action_std_narrows_the_samples_around_the_same_mean():
             scale_action_std(actor, bad)
     with pytest.raises(ValueError, match="0 StateIndependentScale modules"):
         scale_action_std(MLPResidual(3, 3), 0.5)
+    per_dim = [1.0, 2.0, 1.0, 1.0, 1.0, 1e-6]
+    scale_action_std(actor, per_dim)  # one factor per action dimension
+    torch.testing.assert_close(actor(td.clone())["scale"][0], 0.1 * before["scale"][0] * torch.tensor(per_dim))
+    with pytest.raises(ValueError, match="2 std factors for 6 action dimensions; give 1 or 6"):
+        scale_action_std(actor, [1.0, 2.0])
+    with pytest.raises(ValueError, match="std factor 0.0 is not valid"):
+        scale_action_std(actor, [1.0] * 5 + [0.0])
 
 
 def test_residual_reads_several_keys_and_nominal_reads_x_hat():

@@ -222,7 +222,15 @@ def test_evaluate_noise_scale_writes_its_own_result_and_rejects_bad_values(tiny_
             evaluate_run(run, OmegaConf.merge(ecfg, {"noise_scale": bad}))
     with pytest.raises(ConfigError, match="noise_scale=0.5 has no effect with deterministic=true"):
         evaluate_run(run, OmegaConf.merge(ecfg, {"deterministic": True}))
-    assert sorted(p.name for p in (run / "eval").glob("epoch_2_*noise*")) == ["epoch_2_noise0.5.json"]
+    dims = OmegaConf.merge(ecfg, {"noise_scale": 1.0, "noise_dims": [0, 1], "tag": "xy"})
+    (res,) = evaluate_run(run, dims)
+    assert json.loads((run / "eval" / "epoch_2_xy.json").read_text())["noise_dims"] == [0, 1]
+    written = sorted((run / "eval").iterdir())
+    for bad, match in (({"tag": ""}, r"noise_dims=\[0, 1\] needs deterministic=false and a tag"),
+                       ({"noise_dims": [3]}, r"noise_dims=\[3\] is not valid; give action dimensions in 0..2")):
+        with pytest.raises(ConfigError, match=match):
+            evaluate_run(run, OmegaConf.merge(dims, bad))
+    assert sorted((run / "eval").iterdir()) == written  # rejected calls write nothing
 
 
 # ----------------------------------------------------------------------------- method ordering

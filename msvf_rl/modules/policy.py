@@ -193,16 +193,23 @@ def make_critic(in_keys: Sequence[str], in_dim: int, hidden: Sequence[int] = (64
     return ValueOperator(MLPResidual(in_dim, 1, hidden, zero_init=False), in_keys=list(in_keys))
 
 
-def scale_action_std(actor: nn.Module, factor: float) -> None:
-    """Multiply the learned action std of a :func:`make_actor` actor by ``factor``, in place
-    (evaluation only: how much exploration noise a trained policy needs)."""
-    if not (math.isfinite(factor) and factor > 0):
-        raise ValueError(f"std factor {factor!r} is not valid; it must be a finite number > 0")
+def scale_action_std(actor: nn.Module, factor: float | Sequence[float]) -> None:
+    """Multiply the learned action std of a :func:`make_actor` actor by ``factor`` (one number,
+    or one per action dimension), in place. Evaluation only: how much exploration noise a
+    trained policy needs, and in which dimensions."""
     scales = [m for m in actor.modules() if isinstance(m, StateIndependentScale)]
     if len(scales) != 1:
         raise ValueError(f"actor has {len(scales)} StateIndependentScale modules; expected one (a make_actor actor)")
+    log_std = scales[0].log_std
+    factors = [factor] if isinstance(factor, (int, float)) else list(factor)
+    if len(factors) not in (1, log_std.numel()):
+        raise ValueError(f"{len(factors)} std factors for {log_std.numel()} action dimensions; give 1 or "
+                         f"{log_std.numel()}")
+    bad = [f for f in factors if not (math.isfinite(f) and f > 0)]
+    if bad:
+        raise ValueError(f"std factor {bad[0]!r} is not valid; it must be a finite number > 0")
     with torch.no_grad():
-        scales[0].log_std.add_(math.log(factor))
+        log_std.add_(torch.tensor(factors, dtype=log_std.dtype).log())
 
 
 def find_msvf(actor: nn.Module) -> MSVFNominal | None:

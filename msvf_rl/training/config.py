@@ -109,6 +109,9 @@ class EvaluateConfig:
     # Multiplies the policy's learned action std: how much exploration noise a policy needs
     # (deterministic=true is the limit 0).
     noise_scale: float = 1.0
+    # Only these action dims keep their (scaled) noise; the others take the mean action. Needs
+    # a tag naming the result.
+    noise_dims: Optional[List[int]] = None
 
 
 @dataclass
