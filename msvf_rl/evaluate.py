@@ -1,7 +1,7 @@
 """Evaluate the snapshots of a run with the thesis protocol (section 5.1.3).
 
 ``python -m msvf_rl.evaluate run=<run_dir> episodes=1000 deterministic=false [epoch=N]``
-writes ``<run_dir>/eval/epoch_<N>[_det][_<tag>].json``. Env overrides for stress tests:
+writes ``<run_dir>/eval/epoch_<N>[_det][_noise<S>][_<tag>].json``. Env overrides for stress tests:
 ``clearance=0.002``, ``+env.start_region.x=[-0.99,-0.8]`` (with ``tag=behind``),
 ``env.max_steps=N`` and a mid-episode push ``+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0]``
 (velocity change of the object in m/s and rad/s before control step 25 of every episode;

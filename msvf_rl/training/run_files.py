@@ -8,7 +8,7 @@ Layout of ``<run_dir>``::
     metrics.csv        one row per epoch
     checkpoint.pt      full training state after the last finished epoch (atomic)
     policy/epoch_N.pt  policy snapshots every eval_every epochs
-    eval/epoch_N[_det][_tag].json   evaluation results
+    eval/epoch_N[_det][_noiseS][_tag].json   evaluation results
 """
 
 from __future__ import annotations
