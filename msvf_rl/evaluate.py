@@ -95,15 +95,14 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
         raise ConfigError(str(exc)) from exc
     info = env_info(env)
     actor, _, _ = build_models(cfg, info)
-    factors = noise
-    if dims is not None:
-        action_dim = info["command_dim"] + info["gain_dim"]
-        if not dims or any(not 0 <= d < action_dim for d in dims):
-            env.close()
-            raise ConfigError(f"noise_dims={dims} is not valid; give action dimensions in 0..{action_dim - 1}")
-        factors = [noise if d in dims else MEAN_ACTION_STD_FACTOR for d in range(action_dim)]
     results = []
     try:
+        factors = noise
+        if dims is not None:
+            action_dim = info["command_dim"] + info["gain_dim"]
+            if not dims or any(not 0 <= d < action_dim for d in dims):
+                raise ConfigError(f"noise_dims={dims} is not valid; give action dimensions in 0..{action_dim - 1}")
+            factors = [noise if d in dims else MEAN_ACTION_STD_FACTOR for d in range(action_dim)]
         for epoch, state in states.items():
             actor.load_state_dict(state["actor"])
             if factors != 1.0:
