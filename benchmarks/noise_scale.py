@@ -12,10 +12,10 @@ action (``deterministic=true``, ``epoch_N_det``) and 1 the trained policy (``epo
 those two an existing result is used whatever its episode count (reproduce.py writes them with
 1,000 episodes). ``--dims NAME=D,D`` also evaluates the trained noise kept only on those
 action dimensions, the others taking the mean action (``noise_dims=[D,D] tag=noisedims_NAME``):
-which dimensions' noise matters. The default runs are the reproduction grid's Franka box msvf_residual seeds,
-whose mean action jams (docs/benchmarks.md, "Mean action vs sampled actions"). Prints, per
-factor, each run's success / mean steps and the mean over runs with a 95% interval, then the
-command behind every result.
+which dimensions' noise matters. The default runs are the reproduction grid's Franka box
+msvf_residual seeds, whose mean action jams (docs/benchmarks.md, "Mean action vs sampled
+actions"). Prints, per factor, each run's success / mean steps and the mean over runs with a
+95% interval, then the command behind every result.
 """
 
 from __future__ import annotations

@@ -30,8 +30,8 @@ from msvf_rl.training.run_files import (CheckpointError, atomic_write_text, load
                                         result_path)
 
 PROG = "msvf_rl.evaluate"
-# noise_dims: the dims without noise get their std times this (~1e-6 m/s: the mean action; a
-# zero std is not a valid Normal).
+# noise_dims: the dims without noise get their std times this (under 1e-6 m/s: the mean action
+# in effect; a zero std is not a valid Normal).
 MEAN_ACTION_STD_FACTOR = 1e-6
 register_configs()
 
