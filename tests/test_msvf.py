@@ -173,18 +173,39 @@ def test_speed_bounded_where_softplus_collapses():
     assert speeds["softplus"] < 0.05, speeds
 
 
+def test_min_softplus_speed_has_a_floor_but_no_cap():
+    """Regressing onto a field 10x faster than the linear one drives min_softplus past the
+    exp_tanh cap e; regressing onto 0 leaves it at its floor s_min, never below."""
+    for target_gain, check in ((10.0, lambda s: s.max() > 2 * math.e), (0.0, lambda s: s.min() >= m.s_min)):
+        torch.manual_seed(3)
+        m = MSVFNominal("R2xSO2", speed="min_softplus")
+        opt = torch.optim.Adam(m.parameters(), lr=1e-2)
+        for _ in range(300):
+            x = sample_tangent("R2xSO2", 64)
+            loss = (m.field(x) + target_gain * x).square().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            s = m.latent_speed(m.diffeo(sample_tangent("R2xSO2", 512)))
+        assert check(s), (target_gain, s.min().item(), s.max().item())
+        assert s.min() >= m.s_min * (1 - 1e-6)
+    with pytest.raises(ValueError, match="s_min"):
+        MSVFNominal("R2", speed="min_softplus", s_min=1.5)
+
+
 # --- stability ---------------------------------------------------------------------------------
 
 def convergence_time_bound(m: MSVFNominal, y0_max: float, tol: float) -> float:
     """Time by which every trajectory of the exact field is within ``tol`` of the goal.
 
     Along a trajectory y = F(x) obeys y_dot = g(y), so d|y|/dt = -s |y| / sqrt(|y|^2 + rho^2)
-    <= -s_min |y| / sqrt(|y|^2 + rho^2), s_min = 1/e. Integrating, |y| reaches eps by
+    <= -s_min |y| / sqrt(|y|^2 + rho^2) (s_min = 1/e by default, for exp_tanh and min_softplus). Integrating, |y| reaches eps by
     T = (Phi(|y0|) - Phi(eps)) / s_min, Phi(u) = sqrt(u^2 + rho^2) - rho ln((rho + sqrt(u^2 + rho^2)) / u).
     |x| <= Lip(F^-1) |y| with Lip(F^-1) <= (1 - kappa)^-steps (Euler, F(0) = 0), so
     eps = tol * (1 - kappa)^steps guarantees |x| <= tol.
     """
-    rho, s_min = m.rho, math.exp(-1)
+    rho, s_min = m.rho, m.s_min  # both speed options are bounded below by s_min
     eps = tol * (1 - m.kappa) ** m.steps
 
     def phi(u):
@@ -226,8 +247,9 @@ def integrate_until_goal(m: MSVFNominal, x: torch.Tensor, tol: float = 1e-3, eta
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
+@pytest.mark.parametrize("speed", ["exp_tanh", "min_softplus"])
 @pytest.mark.parametrize("manifold", ROT_MANIFOLDS)
-def test_stability_random_inits_and_after_regression(manifold):
+def test_stability_random_inits_and_after_regression(manifold, speed):
     """5 random inits, each checked at init and after 500 Adam steps (lr 1e-2) regressing the
     field (+ fix-center loss) onto a random non-stable target field on the training region
     (positions in [-1, 1]^n, any rotation): 1,000 starts on 10x the training region in position
@@ -239,7 +261,7 @@ def test_stability_random_inits_and_after_regression(manifold):
     n = TANGENT_DIM[manifold]
     for seed in range(5):
         torch.manual_seed(100 + seed)
-        m = MSVFNominal(manifold)
+        m = MSVFNominal(manifold, speed=speed)
         target_net = torch.nn.Sequential(torch.nn.Linear(n, 32), torch.nn.Tanh(), torch.nn.Linear(32, n))
         for phase in ("init", "trained"):
             if phase == "trained":
@@ -256,7 +278,7 @@ def test_stability_random_inits_and_after_regression(manifold):
                 y0_max = m.diffeo(starts).norm(dim=-1).max().item()
             bound = convergence_time_bound(m, y0_max, tol)
             reach, worst_increase = integrate_until_goal(m, starts, tol)
-            label = f"{manifold} seed {seed} {phase}"
+            label = f"{manifold} {speed} seed {seed} {phase}"
             assert not reach.isnan().any(), f"{label}: {int(reach.isnan().sum())} trajectories did not converge"
             assert reach.max().item() <= bound, f"{label}: reach {reach.max().item():.1f} > bound {bound:.1f}"
             assert worst_increase <= 1e-5, f"{label}: |F| increased by {worst_increase:.2e} (relative)"

@@ -194,3 +194,68 @@ def test_reuse_in_plain_torchrl_ppo(method):
     assert len(out["history"]) == 2
     assert all(math.isfinite(h["loss"]) for h in out["history"])
     assert out["param_change"] > 0
+
+
+@pytest.mark.parametrize("manifold,command_dim,pose_dim", SETUPS)
+def test_command_limit_is_the_envs_clip_and_differentiable(manifold, command_dim, pose_dim):
+    """CommandLimit equals the env's numpy clip_by_norm on each part, and its gradient is
+    finite, also at the zero command."""
+    import numpy as np
+
+    from msvf_rl.control import clip_by_norm
+    from msvf_rl.modules import CommandLimit
+
+    limits = (0.2, 0.1)
+    lim = CommandLimit(manifold, limits)
+    nl = lim.n_lin
+    v = torch.randn(200, command_dim, dtype=torch.float64) * torch.logspace(-3, 1, 200, dtype=torch.float64)[:, None]
+    v[0] = 0.0
+    v.requires_grad_(True)
+    out = lim(v)
+    for row_in, row_out in zip(v.detach().numpy(), out.detach().numpy()):
+        want = [clip_by_norm(row_in[:nl], limits[0])] + ([clip_by_norm(row_in[nl:], limits[1])] if command_dim > nl else [])
+        np.testing.assert_allclose(row_out, np.concatenate(want), rtol=1e-12, atol=1e-15)
+    out.sum().backward()
+    assert torch.isfinite(v.grad).all()
+    with pytest.raises(ValueError, match="limits"):
+        CommandLimit(manifold, (0.0, 0.1))
+
+
+@pytest.mark.parametrize("method", ["linear_residual", "msvf_residual"])
+def test_limited_nominal_is_what_is_recorded_and_summed(method):
+    actor = make_actor(method, "R2xSO2", 3, 0, residual_in_dim=3, nominal_limits=(0.2, 0.1),
+                       residual_zero_init=False)
+    td = make_td(3, 3, batch=(64,))
+    td["x_hat"] = td["x_hat"] * 5  # far from the goal: the unlimited nominal exceeds the limits
+    out = actor(td)
+    nominal = out["nominal"]
+    assert (nominal[:, :2].norm(dim=-1) <= 0.2 + 1e-6).all() and (nominal[:, 2:].abs() <= 0.1 + 1e-6).all()
+    assert (nominal[:, :2].norm(dim=-1) > 0.2 - 1e-6).any()  # the limit was reached, not just obeyed
+    torch.testing.assert_close(out["loc"], nominal + out["residual"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="no nominal"):
+        make_actor("mlp", "R2xSO2", 3, 0, residual_in_dim=3, nominal_limits=(0.2, 0.1))
+
+
+def test_prior_diagnostics_tell_a_gain_from_a_field():
+    from msvf_rl.modules import prior_diagnostics
+
+    x = torch.rand(500, 3) * 2 - 1
+    lin = make_actor("linear_residual", "R2xSO2", 3, 0, residual_in_dim=3)
+    d = prior_diagnostics(lin, x, limits=(0.2, 0.1))
+    # -x_hat exceeds 0.2 / 0.1 wherever |x_pos| > 0.2 or |theta| > 0.1: most of [-1, 1]^3
+    assert set(d) == {"prior_over_limit"} and 0.8 < d["prior_over_limit"] < 1.0
+    torch.manual_seed(0)
+    msvf_actor = make_actor("msvf_residual", "R2xSO2", 3, 0, residual_in_dim=3)
+    m = find_msvf(msvf_actor)
+    with torch.no_grad():  # a pure gain: H = 0, speed constant s -> field = -s x / sqrt(|x|^2 + 1)
+        for layer in m.h_layers:
+            layer.weight.zero_()
+            layer.bias.zero_()
+        m.speed_net[-1].weight.zero_()
+        m.speed_net[-1].bias.fill_(0.5)
+    d = prior_diagnostics(msvf_actor, x, limits=(0.2, 0.1), max_points=100)
+    assert d["msvf_speed"] == pytest.approx(math.exp(math.tanh(0.5)), rel=1e-5)
+    assert d["msvf_angle_deg"] < 1e-2
+    expected_gain = (math.exp(math.tanh(0.5)) / (x[::5].norm(dim=-1) ** 2 + 1).sqrt()).median()
+    assert d["msvf_gain"] == pytest.approx(float(expected_gain), rel=1e-4)
+    assert prior_diagnostics(make_actor("mlp", "R2xSO2", 3, 0, residual_in_dim=3), x, (0.2, 0.1)) == {}

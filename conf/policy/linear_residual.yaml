@@ -4,4 +4,5 @@ residual_output: both
 lam: 1.0
 residual_zero_init: true    # training starts from the nominal policy
 log_std_init: -0.5
+nominal_limit: false       # true: scale the nominal into the velocity limits before adding the residual
 msvf: {}

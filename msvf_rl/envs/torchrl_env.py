@@ -57,6 +57,8 @@ class InsertionEnv(EnvBase):
         self.command_dim, self.gain_dim = t0.command_dim, t0.gain_dim
         self.action_dim = t0.action_dim
         self.max_steps = t0.max_steps
+        # (linear, angular) norm limits of the command, as the task clips it.
+        self.command_limits = (t0.lin_limit, t0.ang_limit)
         self.max_force = t0.max_force.copy()
         self.instability_count = 0
 

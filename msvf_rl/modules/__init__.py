@@ -1,13 +1,13 @@
 """Policy modules: nominal fields (linear, MSVF), residual MLP, impedance head, actor/critic."""
 
 from .nominal import ROTATION_SLICE, LinearNominal, MSVFNominal
-from .policy import (METHODS, RESIDUAL_OUTPUTS, ResidualPolicyMean, StateIndependentScale,
-                     find_msvf, make_actor, make_critic, scale_action_std)
+from .policy import (METHODS, RESIDUAL_OUTPUTS, CommandLimit, ResidualPolicyMean, StateIndependentScale,
+                     find_msvf, make_actor, make_critic, prior_diagnostics, scale_action_std)
 from .residual import ImpedanceHead, MLPResidual, check_features
 
 __all__ = [
     "ROTATION_SLICE", "LinearNominal", "MSVFNominal",
-    "METHODS", "RESIDUAL_OUTPUTS", "ResidualPolicyMean", "StateIndependentScale",
-    "find_msvf", "make_actor", "make_critic", "scale_action_std",
+    "METHODS", "RESIDUAL_OUTPUTS", "CommandLimit", "ResidualPolicyMean", "StateIndependentScale",
+    "find_msvf", "make_actor", "make_critic", "prior_diagnostics", "scale_action_std",
     "ImpedanceHead", "MLPResidual", "check_features",
 ]

@@ -38,7 +38,7 @@ _SOLVERS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
 # so it needs h L < ln 2.
 _KAPPA_LIMIT = {"euler": 1.0, "rk4": math.log(2.0)}
 
-_SPEEDS = ("exp_tanh", "softplus")
+_SPEEDS = ("exp_tanh", "softplus", "min_softplus")
 _CENTERS = ("construction", "penalty")
 
 
@@ -100,7 +100,10 @@ class MSVFNominal(nn.Module):
     Near the goal the pulled-back field is ``~ -(s/rho) x`` whatever ``F`` is (a conjugate of
     ``-s I`` is ``-s I``), so no MSVF can spiral right at the goal. Speed
     ``speed="exp_tanh"`` (default): ``s = exp(tanh(S(y)))`` in ``[1/e, e]``, bounded away from 0
-    so regression cannot collapse it; ``speed="softplus"`` (thesis) is unbounded below.
+    so regression cannot collapse it; ``speed="softplus"`` (thesis) is unbounded below;
+    ``speed="min_softplus"``: ``s = s_min + softplus(S(y) + b)`` with ``b`` chosen so that
+    ``s = 1`` at ``S = 0``: bounded below by ``s_min`` (default 1/e, as ``exp_tanh``) but with
+    no upper cap, so a gain PPO wants is a gain it can reach (``exp_tanh`` saturates at e).
     Along a trajectory of the field, ``d|F(x)|/dt = -s |y| / sqrt(|y|^2 + rho^2) < 0``.
 
     Jacobian ``J_F`` is propagated in forward mode alongside the solver steps
@@ -126,6 +129,7 @@ class MSVFNominal(nn.Module):
         lipschitz: bool = True,
         kappa: float = 0.5,
         speed_hidden: Sequence[int] | None = None,
+        s_min: float = math.exp(-1.0),
         negative_slope: float = 0.01,
         goal_pose: torch.Tensor | None = None,
         fix_center_w: float = 1.5,
@@ -153,6 +157,11 @@ class MSVFNominal(nn.Module):
             )
         if rho < 0:
             raise ValueError(f"rho must be >= 0, got {rho}")
+        if not 0.0 < s_min < 1.0:
+            raise ValueError(f"s_min must be in (0, 1) (the speed at S(y) = 0 is 1), got {s_min}")
+        self.s_min = float(s_min)
+        # softplus(b) = 1 - s_min, so that s = 1 at S(y) = 0 as for the other parameterisations.
+        self._s_shift = math.log(math.expm1(1.0 - self.s_min))
         self.steps, self.solver, self.rho = int(steps), solver, float(rho)
         self.speed, self.center, self.lipschitz, self.kappa = speed, center, lipschitz, kappa
         self.negative_slope = float(negative_slope)
@@ -283,9 +292,17 @@ class MSVFNominal(nn.Module):
 
     # --- latent field and pullback --------------------------------------------------------
 
-    def latent_field(self, y: torch.Tensor) -> torch.Tensor:
+    def latent_speed(self, y: torch.Tensor) -> torch.Tensor:
+        """``s(y)`` (..., 1) of the latent field (see the class docstring)."""
         raw = self.speed_net(y)
-        s = torch.exp(torch.tanh(raw)) if self.speed == "exp_tanh" else nn.functional.softplus(raw)
+        if self.speed == "exp_tanh":
+            return torch.exp(torch.tanh(raw))
+        if self.speed == "min_softplus":
+            return self.s_min + nn.functional.softplus(raw + self._s_shift)
+        return nn.functional.softplus(raw)
+
+    def latent_field(self, y: torch.Tensor) -> torch.Tensor:
+        s = self.latent_speed(y)
         norm = ((y * y).sum(-1, keepdim=True) + self.rho**2).sqrt().clamp_min(1e-12)
         return -s * y / norm
 

@@ -5,6 +5,12 @@ the command dimensions and ``tanh(r_gains)`` on the gain dimensions (lambda scal
 velocity correction, not the gains, which the env maps from [-1, 1] to [K_min, K_max]).
 Both parts are written as full action-sized vectors (``nominal`` has zeros on the gain
 dimensions), so ``loc == nominal + residual`` holds exactly in the recorded data.
+
+With ``nominal_limits=(linear, angular)`` the nominal command is first scaled into the task's
+velocity limits (:class:`CommandLimit`, the env's own norm clip made differentiable), so the
+recorded ``nominal`` is the limited one. Without it a far-away nominal can be many times the
+limit and the residual, added before the env's clip, can hardly turn it (thesis 4.4 clips the
+linear nominal the same way).
 """
 
 from __future__ import annotations
@@ -18,10 +24,11 @@ from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from msvf_rl.geometry import TANGENT_DIM
-from msvf_rl.modules.nominal import LinearNominal, MSVFNominal
+from msvf_rl.modules.nominal import ROTATION_SLICE, LinearNominal, MSVFNominal
 from msvf_rl.modules.residual import ImpedanceHead, MLPResidual
 
 __all__ = [
+    "CommandLimit",
     "METHODS",
     "RESIDUAL_OUTPUTS",
     "ResidualPolicyMean",
@@ -29,10 +36,47 @@ __all__ = [
     "make_actor",
     "make_critic",
     "find_msvf",
+    "prior_diagnostics",
 ]
 
 METHODS = ("mlp", "msvf", "linear_residual", "msvf_residual")
 RESIDUAL_OUTPUTS = ("both", "gains")
+
+
+class CommandLimit(nn.Module):
+    """Scale the linear and the angular part of a velocity command each into its norm limit,
+    direction kept: ``v * min(1, limit / |v|)``, as the env's ``control.clip_by_norm`` does,
+    but in torch and differentiable (the gradient through a clipped part is that of
+    ``limit * v / |v|``).
+
+    ``manifold`` is the command's manifold (``"R2"``/``"R3"``: linear part only).
+    """
+
+    def __init__(self, manifold: str, limits: Sequence[float]) -> None:
+        super().__init__()
+        if manifold not in TANGENT_DIM:
+            raise ValueError(f"unknown manifold {manifold!r}; valid: {sorted(TANGENT_DIM)}")
+        lin, ang = (float(v) for v in limits)
+        if not (lin > 0 and ang > 0 and math.isfinite(lin) and math.isfinite(ang)):
+            raise ValueError(f"command limits must be finite and > 0, got {tuple(limits)!r}")
+        rot = ROTATION_SLICE[manifold]
+        self.n_lin = TANGENT_DIM[manifold] if rot is None else rot.start
+        self.limits = (lin, ang)
+
+    @staticmethod
+    def _limit(v: torch.Tensor, max_norm: float) -> torch.Tensor:
+        norm = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+        # clamp_min keeps the zero vector's gradient finite; there the factor is 1 anyway.
+        return v * (max_norm / norm.clamp_min(max_norm)).clamp_max(1.0)
+
+    def forward(self, command: torch.Tensor) -> torch.Tensor:
+        lin = self._limit(command[..., : self.n_lin], self.limits[0])
+        if command.shape[-1] == self.n_lin:
+            return lin
+        return torch.cat([lin, self._limit(command[..., self.n_lin :], self.limits[1])], dim=-1)
+
+    def extra_repr(self) -> str:
+        return f"n_lin={self.n_lin}, limits={self.limits}"
 
 
 class ResidualPolicyMean(nn.Module):
@@ -50,6 +94,7 @@ class ResidualPolicyMean(nn.Module):
         gain_dim: int,
         residual_output: str = "both",
         lam: float = 1.0,
+        nominal_limit: CommandLimit | None = None,
     ) -> None:
         super().__init__()
         if nominal is None and residual is None:
@@ -58,7 +103,10 @@ class ResidualPolicyMean(nn.Module):
             raise ValueError("gains need a residual network to output them")
         if nominal is None and residual_output != "both":
             raise ValueError("without a nominal the residual must output the command ('both')")
+        if nominal_limit is not None and nominal is None:
+            raise ValueError("nominal_limit limits the nominal command; this policy has no nominal")
         self.nominal = nominal
+        self.nominal_limit = nominal_limit
         self.residual = residual
         self.command_dim, self.gain_dim = int(command_dim), int(gain_dim)
         self.lam = float(lam)
@@ -72,6 +120,8 @@ class ResidualPolicyMean(nn.Module):
         if self.nominal is not None:
             x_hat, x_res = inputs[0], inputs[1:]
             nominal = self.nominal(x_hat)
+            if self.nominal_limit is not None:
+                nominal = self.nominal_limit(nominal)
         else:
             x_res = inputs
             nominal = None
@@ -134,6 +184,7 @@ def make_actor(
     residual_zero_init: bool = True,
     log_std_init: float = -0.5,
     residual_hidden: Sequence[int] = (64, 64),
+    nominal_limits: Sequence[float] | None = None,
     spec=None,
 ) -> ProbabilisticActor:
     """Gaussian actor writing ``action``, ``action_log_prob``, ``loc``, ``scale``, ``nominal``,
@@ -144,6 +195,8 @@ def make_actor(
     (fixed-rotation mode: pass manifold "R2"/"R3" with command_dim 2/3). ``msvf_kwargs`` go to
     :class:`MSVFNominal` and are ignored by methods without an MSVF. For "mlp",
     ``residual_zero_init`` is ignored (an all-zero standalone policy is no prior).
+    ``nominal_limits=(linear, angular)``: scale the nominal command into these norm limits
+    before the residual is added (:class:`CommandLimit`; not for "mlp", which has no nominal).
     """
     _valid_combination(method, residual_output, gain_dim)
     if manifold not in TANGENT_DIM:
@@ -166,7 +219,12 @@ def make_actor(
         residual = MLPResidual(
             residual_in_dim, out, residual_hidden, zero_init=residual_zero_init and method != "mlp"
         )
-    mean = ResidualPolicyMean(nominal, residual, command_dim, gain_dim, residual_output, lam)
+    limit = None
+    if nominal_limits is not None:
+        if nominal is None:
+            raise ValueError(f"nominal_limits limits the nominal command; method {method!r} has no nominal")
+        limit = CommandLimit(manifold, nominal_limits)
+    mean = ResidualPolicyMean(nominal, residual, command_dim, gain_dim, residual_output, lam, limit)
     in_keys = ([nominal_key] if nominal is not None else []) + (
         list(residual_keys) if residual is not None else []
     )
@@ -215,3 +273,48 @@ def scale_action_std(actor: nn.Module, factor: float | Sequence[float]) -> None:
 def find_msvf(actor: nn.Module) -> MSVFNominal | None:
     """The MSVFNominal inside ``actor`` (for its ``fix_center_loss()``), or None."""
     return next((m for m in actor.modules() if isinstance(m, MSVFNominal)), None)
+
+
+def _nominal_of(actor: nn.Module) -> nn.Module | None:
+    return next((m.nominal for m in actor.modules() if isinstance(m, ResidualPolicyMean)), None)
+
+
+@torch.no_grad()
+def prior_diagnostics(actor: nn.Module, x_hat: torch.Tensor, limits: Sequence[float],
+                      max_points: int = 2000) -> dict[str, float]:
+    """What the nominal of a :func:`make_actor` actor does on the goal-frame states ``x_hat``
+    (..., n): has an MSVF become more than a gain on the linear field?
+
+    - ``prior_over_limit``: fraction of (unlimited) nominal commands whose linear or angular
+      norm exceeds ``limits`` (any nominal);
+    - MSVF only: ``msvf_speed`` median latent speed ``s(F(x))``, ``msvf_gain`` median
+      ``|field| / |x_hat|``, ``msvf_angle_deg`` median angle between the field and ``-x_hat``.
+
+    At most ``max_points`` states are used, taken at a fixed stride (no random numbers are
+    drawn, so calling this never changes a training run's random stream). Empty dict for a
+    policy without a nominal.
+    """
+    nominal = _nominal_of(actor)
+    if nominal is None:
+        return {}
+    x = x_hat.reshape(-1, x_hat.shape[-1])
+    x = x[:: max(1, -(-x.shape[0] // max_points))]
+    command = nominal(x)
+    limit = CommandLimit(nominal.manifold, limits)
+    nl = limit.n_lin
+    over = torch.linalg.vector_norm(command[:, :nl], dim=-1) > limit.limits[0] * (1 + 1e-6)
+    if command.shape[-1] > nl:
+        over |= torch.linalg.vector_norm(command[:, nl:], dim=-1) > limit.limits[1] * (1 + 1e-6)
+    out = {"prior_over_limit": float(over.float().mean())}
+    if isinstance(nominal, MSVFNominal):
+        field, y = nominal.field(x, return_latent=True)
+        xn, fn = torch.linalg.vector_norm(x, dim=-1), torch.linalg.vector_norm(field, dim=-1)
+        away = xn > 1e-6  # the direction of -x_hat is undefined at the goal
+        cos = (-(field * x).sum(-1))[away] / (fn[away] * xn[away]).clamp_min(1e-12)
+        out.update(
+            msvf_speed=float(nominal.latent_speed(y).median()),
+            msvf_gain=float((fn[away] / xn[away]).median()) if away.any() else float("nan"),
+            msvf_angle_deg=float(torch.rad2deg(torch.acos(cos.clamp(-1.0, 1.0))).median())
+            if away.any() else float("nan"),
+        )
+    return out

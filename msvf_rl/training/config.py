@@ -46,6 +46,9 @@ class PolicyConfig:
     lam: float = 1.0
     residual_zero_init: bool = True
     log_std_init: float = -0.5
+    # Scale the nominal command into the task's velocity limits before the residual is added
+    # (residual authority); false keeps the nominal unclipped (the grid's runs).
+    nominal_limit: bool = False
     # Extra keyword arguments for MSVFNominal (hidden, steps, solver, ...).
     msvf: Dict[str, Any] = field(default_factory=dict)
 
@@ -180,6 +183,9 @@ def validate_config(cfg) -> None:
             "vic=true needs a policy with a learned MLP to output the gains; "
             f"policy={cfg.policy.method!r} has none: use mlp, linear_residual or msvf_residual"
         )
+    if cfg.policy.get("nominal_limit") and cfg.policy.method == "mlp":
+        raise ConfigError("policy.nominal_limit=true limits the nominal command; policy='mlp' has no nominal: "
+                          "use msvf, linear_residual or msvf_residual")
     if cfg.policy.residual_output == "gains":
         if cfg.policy.method not in ("linear_residual", "msvf_residual"):
             raise ConfigError(

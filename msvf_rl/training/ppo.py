@@ -31,7 +31,7 @@ from torchrl.objectives.value import GAE
 
 from msvf_rl.envs import make_env
 from msvf_rl.envs.transforms import QuaternionSignDuplication
-from msvf_rl.modules import find_msvf, make_actor, make_critic
+from msvf_rl.modules import find_msvf, make_actor, make_critic, prior_diagnostics
 from msvf_rl.training.config import ConfigError
 from msvf_rl.training.evaluation import run_episodes
 from msvf_rl.training.run_files import (
@@ -102,6 +102,7 @@ def env_info(env) -> dict:
         command_dim=base.command_dim,
         gain_dim=base.gain_dim,
         max_steps=base.max_steps,
+        command_limits=tuple(base.command_limits),
         pose_dim=spec["pose"].shape[-1],
         force_dim=spec["force_normalised"].shape[-1],
         has_quaternion=spec["pose"].shape[-1] == 7,
@@ -145,6 +146,7 @@ def build_models(cfg, info: dict):
         msvf_kwargs=OmegaConf.to_container(cfg.policy.msvf, resolve=True),
         residual_zero_init=cfg.policy.residual_zero_init,
         log_std_init=cfg.policy.log_std_init,
+        nominal_limits=info["command_limits"] if cfg.policy.get("nominal_limit") else None,
     )
     critic_op = make_critic(in_keys=keys, in_dim=in_dim)
     value_norm = RunningValueNorm(shape=1) if cfg.ppo.normalize_value else None
@@ -342,6 +344,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
         t_collect = time.perf_counter() - t0
         frames += data.numel()
         ep = episode_metrics(data, info["max_steps"])
+        x_hat = data.get("x_hat") if cfg.policy.method != "mlp" else None
 
         if duplicate is not None:
             data = duplicate(data)
@@ -384,6 +387,9 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
             collect_s=t_collect,
             wall_s=elapsed,
         )
+        if x_hat is not None:
+            # Measured after the update: the prior the epoch's snapshot would hold.
+            row.update(prior_diagnostics(actor, x_hat, info["command_limits"]))
         if msvf is not None:
             with torch.no_grad():
                 row["center_error"] = float(msvf.diffeo(torch.zeros(1, msvf.dim)).norm())
