@@ -47,6 +47,10 @@ def main(cfg) -> float | None:
         else:
             run_dir = Path(HydraConfig.get().runtime.output_dir)
         validate_config(cfg)
+        if resume_state is None:
+            from msvf_rl.training.pretrain import prior_config
+
+            prior_config(cfg)  # the MSVF options of policy.nominal_init's checkpoint
     except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
     try:

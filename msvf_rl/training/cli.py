@@ -88,3 +88,21 @@ def check_run_target(prog: str, cfg) -> None:
         fail(prog, "run=<run_dir> is required (a directory written by python -m msvf_rl.train)")
     if cfg.episodes <= 0:
         fail(prog, f"episodes={cfg.episodes} is not valid; it must be > 0")
+
+
+def parse_dotlist(prog: str, argv: list[str], schema):
+    """``key=value`` arguments typed by a dataclass ``schema``, for the commands that need no Hydra
+    run directory (demos, pretrain): unknown keys and wrong types end with one error line. A
+    leading ``+`` is accepted (and ignored) as in Hydra overrides."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    for arg in argv:
+        if "=" not in arg or arg.startswith("-"):
+            fail(prog, f"argument {arg!r} is not key=value")
+    argv = [a.lstrip("+") for a in argv]
+    check_overrides(prog, argv, schema)
+    try:
+        return OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.from_dotlist(argv))
+    except (OmegaConfBaseException, ValueError) as exc:
+        fail(prog, str(exc).splitlines()[0])

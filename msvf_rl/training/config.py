@@ -49,6 +49,11 @@ class PolicyConfig:
     # Scale the nominal command into the task's velocity limits before the residual is added
     # (residual authority); false keeps the nominal unclipped (the grid's runs).
     nominal_limit: bool = False
+    # Start from a fitted nominal (python -m msvf_rl.pretrain): its checkpoint; freeze_nominal
+    # keeps it fixed during PPO. bc_init=<demos>: behaviour-clone the mlp policy first.
+    nominal_init: Optional[str] = None
+    freeze_nominal: bool = False
+    bc_init: Optional[str] = None
     # Extra keyword arguments for MSVFNominal (hidden, steps, solver, ...).
     msvf: Dict[str, Any] = field(default_factory=dict)
 

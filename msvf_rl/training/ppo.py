@@ -34,6 +34,7 @@ from msvf_rl.envs.transforms import QuaternionSignDuplication
 from msvf_rl.modules import find_msvf, make_actor, make_critic, prior_diagnostics
 from msvf_rl.training.config import ConfigError
 from msvf_rl.training.evaluation import run_episodes
+from msvf_rl.training.pretrain import init_from_prior
 from msvf_rl.training.run_files import (
     CheckpointError,
     CSVLog,
@@ -262,8 +263,12 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     if probe is not env:
         probe.close()
 
-    # 2. models
+    # 2. models (a fresh run may start from a prior fitted to demonstrations)
     actor, critic, value_norm = build_models(cfg, info)
+    if resume_state is None:
+        prior = init_from_prior(cfg, actor, info)
+        if prior:
+            atomic_write_text(run_dir / "prior_init.json", json.dumps(prior, indent=2))
     actor, critic = actor.to(device), critic.to(device)
     msvf = find_msvf(actor)
 

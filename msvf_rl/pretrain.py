@@ -1,0 +1,115 @@
+"""``python -m msvf_rl.pretrain demos=<dir|recording.mcap> [policy.msvf.<option>=...] [out=<file>]``
+
+Fits the MSVF nominal to demonstrations (``msvf_rl.training.pretrain.fit_msvf``), writes a
+nominal checkpoint with its fit error (default ``<demos>/nominal.pt``), then runs the fitted
+nominal alone in the task (``eval_episodes`` episodes, default 1,000; 0 skips) and prints its
+success and steps. Train from it with ``python -m msvf_rl.train env=<task> policy=msvf_residual
+policy.nominal_limit=true policy.nominal_init=<out> [policy.freeze_nominal=true]``.
+
+Options: ``env=<task>`` (needed for an MCAP recording; else read from the demonstrations and
+checked), ``learn_rotation`` (must match the demonstrations), ``iterations`` (2000), ``lr``,
+``seed``, ``eval_episodes``, ``num_envs``, ``threads``. ``policy.msvf`` defaults to
+``speed=min_softplus`` (a gain without a cap, so the fitted field can be as fast as the
+demonstrator near the goal); any MSVFNominal option may be given.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+from msvf_rl.training.cli import fail, parse_dotlist
+
+PROG = "msvf_rl.pretrain"
+
+
+@dataclass
+class PretrainPolicy:
+    msvf: Dict[str, Any] = field(default_factory=lambda: {"speed": "min_softplus"})
+
+
+@dataclass
+class PretrainConfig:
+    demos: Optional[str] = None
+    env: Optional[str] = None
+    learn_rotation: bool = True
+    out: Optional[str] = None
+    policy: PretrainPolicy = field(default_factory=PretrainPolicy)
+    iterations: int = 2000
+    lr: float = 3e-3
+    seed: int = 0
+    eval_episodes: int = 1000
+    num_envs: int = 100
+    threads: int = 1
+    progress: bool = True
+
+
+def main(argv: list[str]) -> None:
+    cfg = parse_dotlist(PROG, argv, PretrainConfig)
+    if not cfg.demos:
+        fail(PROG, "demos=<dir> is required (written by python -m msvf_rl.demos, or an .mcap recording)")
+    if cfg.iterations < 1 or cfg.eval_episodes < 0 or cfg.num_envs < 1:
+        fail(PROG, f"iterations={cfg.iterations} (>= 1), eval_episodes={cfg.eval_episodes} (>= 0) and "
+                   f"num_envs={cfg.num_envs} (>= 1) must be valid")
+    import torch
+    from omegaconf import OmegaConf
+
+    from msvf_rl.demos import DemoError, load_demos
+    from msvf_rl.envs import make_env
+    from msvf_rl.modules import MSVFNominal, make_actor
+    from msvf_rl.training.evaluation import run_episodes
+    from msvf_rl.training.pretrain import fit_msvf, save_nominal
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    demos_path = Path(cfg.demos)
+    try:
+        td, meta = load_demos(demos_path, task=cfg.env)
+    except DemoError as exc:
+        fail(PROG, str(exc))
+    task = meta["task"]
+    manifold = meta["manifold"]
+    if not cfg.learn_rotation:
+        fail(PROG, "learn_rotation=false: the demonstrations hold full-pose commands; fit a full-pose prior")
+    msvf_kwargs = OmegaConf.to_container(cfg.policy.msvf, resolve=True)
+    try:
+        msvf = MSVFNominal(manifold, **msvf_kwargs)
+    except (TypeError, ValueError) as exc:
+        fail(PROG, f"policy.msvf={msvf_kwargs}: {exc}")
+    out = Path(cfg.out) if cfg.out else (demos_path / "nominal.pt" if demos_path.is_dir()
+                                         else demos_path.with_suffix(".nominal.pt"))
+    # The env gives the limits (and checks the task exists) before minutes of fitting.
+    env = make_env(task, num_envs=min(cfg.num_envs, max(cfg.eval_episodes, 1)), seed=cfg.seed + 1,
+                   **meta.get("env_options", {}))
+    try:
+        limits = tuple(env.base_env.command_limits)
+        fit = fit_msvf(msvf, td["x_hat"], td["command"], limits, iterations=cfg.iterations, lr=cfg.lr,
+                       seed=cfg.seed, progress=cfg.progress)
+        n_eps = len(set(td["episode"].tolist()))
+        print(f"{PROG}: {task}: fitted to {fit['transitions']} transitions of {n_eps} demonstrations in "
+              f"{fit['fit_seconds']:.1f} s: error {fit['initial_error']:.4f} -> {fit['final_error']:.4f}, "
+              f"median cosine {fit['median_cosine']:.3f}")
+        if cfg.eval_episodes:
+            actor = make_actor("msvf", manifold, env.base_env.command_dim, 0, residual_in_dim=0,
+                               msvf_kwargs=msvf_kwargs, nominal_limits=limits)
+            next(m for m in actor.modules() if isinstance(m, MSVFNominal)).load_state_dict(msvf.state_dict())
+            if env.base_env.gain_dim:
+                fail(PROG, "the demonstrations were recorded with vic; the nominal alone outputs no gains")
+            stats = run_episodes(env, actor, cfg.eval_episodes, True, env.base_env.max_steps)
+            fit["nominal_alone"] = stats.to_dict()
+            print(f"{PROG}: the fitted nominal alone: success {stats.success_rate:.3f}, mean steps "
+                  f"{stats.mean_steps:.1f} ({stats.episodes} episodes)")
+    finally:
+        env.close()
+    save_nominal(out, msvf, task=task, msvf_kwargs=msvf_kwargs, limits=limits, fit=fit, demos=str(demos_path))
+    (out.with_suffix(".json")).write_text(json.dumps({"task": task, "manifold": manifold, "msvf": msvf_kwargs,
+                                                      "command": "python -m msvf_rl.pretrain " + " ".join(argv),
+                                                      **fit}, indent=2))
+    print(f"{PROG}: wrote {out}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

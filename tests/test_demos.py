@@ -1,0 +1,158 @@
+"""Demonstrations: scripted demonstrators insert, the on-disk format round-trips into a TorchRL
+replay buffer, MCAP recordings import, the MSVF fit lowers its error, bad input is refused."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from msvf_rl.demos import DemoError, ScriptedInsertion, demonstrator_for, load_demos, record_demos, save_demos
+from msvf_rl.envs import make_env
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def _record(task: str, episodes: int, seed: int = 0):
+    env = make_env(task, num_envs=min(episodes, 10), seed=seed)
+    try:
+        base = env.base_env
+        return record_demos(env, ScriptedInsertion(base.manifold, demonstrator_for(task), base.gain_dim), episodes)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task", ["box2d", "box3d"])
+def test_demonstrator_lines_up_then_inserts(task):
+    td, summary = _record(task, 10)
+    assert summary["success_rate"] >= 0.9, summary
+    # episode boundaries: steps count from 0 in every episode, one done per episode at its end
+    assert int(td["episode"].max()) + 1 == summary["episodes"] == 10
+    assert int(td["next", "done"].sum()) == 10
+    first = td[td["step"] == 0]
+    assert first.shape[0] == 10
+    # "line up, then slide": the insertion-axis coordinate never goes below the clearance
+    # distance while the object is still misaligned laterally by more than 2 cm
+    g = demonstrator_for(task)
+    pos = td["x_hat"][:, : (2 if task == "box2d" else 3)]
+    lateral = torch.cat([pos[:, : g.axis], pos[:, g.axis + 1:]], dim=-1).norm(dim=-1)
+    assert (pos[lateral > 0.02, g.axis] > 0.25).all()
+
+
+def test_saved_demos_load_into_a_replay_buffer_and_refuse_overwrite(tmp_path):
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    td, summary = _record("box2d", 3)
+    out = save_demos(tmp_path / "d", td, {"task": "box2d", "manifold": "R2xSO2", **summary})
+    loaded, meta = load_demos(out, task="box2d", manifold="R2xSO2")
+    torch.testing.assert_close(loaded["x_hat"], td["x_hat"])
+    assert meta["episodes"] == 3
+    rb = ReplayBuffer(storage=LazyTensorStorage(loaded.numel()))
+    rb.extend(loaded)
+    assert rb.sample(8)["next", "x_hat"].shape == (8, 3)
+    with pytest.raises(DemoError, match="not empty"):
+        save_demos(out, td, {"task": "box2d"})
+    with pytest.raises(DemoError, match="of task 'box2d', not 'box3d'"):
+        load_demos(out, task="box3d")
+    with pytest.raises(DemoError, match="manifold 'R2xSO2', not 'R2'"):
+        load_demos(out, manifold="R2")
+
+
+def test_bad_demo_sets_name_the_problem(tmp_path):
+    with pytest.raises(DemoError, match="no meta.json"):
+        load_demos(tmp_path)
+    td, summary = _record("box2d", 1)
+    out = save_demos(tmp_path / "d", td, {"task": "box2d", "manifold": "R2xSO2", **summary})
+    (out / "meta.json").write_text("{not json")
+    with pytest.raises(DemoError, match="corrupt"):
+        load_demos(out)
+    empty = save_demos(tmp_path / "e", td[:0], {"task": "box2d", "manifold": "R2xSO2"})
+    with pytest.raises(DemoError, match="no transitions"):
+        load_demos(empty)
+    (tmp_path / "x.mcap").write_bytes(b"garbage")
+    with pytest.raises(DemoError, match="cannot be read"):
+        load_demos(tmp_path / "x.mcap", task="box2d")
+    with pytest.raises(DemoError, match="give env=<task>"):
+        load_demos(tmp_path / "x.mcap")
+
+
+@pytest.mark.timeout(900)
+def test_mcap_recording_imports_as_demonstrations(tmp_path):
+    run = REPO / "docs/results/runs/box2d_baseline/msvf_residual/seed_0"
+    mcap = tmp_path / "rec.mcap"
+    proc = subprocess.run([sys.executable, "-m", "msvf_rl.record", f"run={run}", "episodes=2", f"out={mcap}",
+                           "video=false"], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    td, meta = load_demos(mcap, task="box2d")
+    assert meta["manifold"] == "R2xSO2" and meta["episodes"] == 2
+    assert td["step"][0] == 0 and int((td["step"] == 0).sum()) == 2
+    # x_hat of consecutive steps and the executed velocity agree
+    same_ep = td["episode"][1:] == td["episode"][:-1]
+    dx = (td["x_hat"][1:] - td["x_hat"][:-1])[same_ep]
+    torch.testing.assert_close(dx / meta["dt"], td["velocity"][:-1][same_ep], rtol=1e-3, atol=1e-3)
+    with pytest.raises(DemoError, match="manifold 'R2xSO2'; task 'box3d' is on 'R3xSO3'"):
+        from msvf_rl.demos import demos_from_mcap
+
+        demos_from_mcap(mcap, "box3d")
+
+
+def test_fit_lowers_the_error_and_the_prior_initialises_training(tmp_path):
+    from msvf_rl.modules import MSVFNominal, find_msvf, make_actor
+    from msvf_rl.training.config import ConfigError, TrainConfig
+    from msvf_rl.training.pretrain import fit_msvf, init_from_prior, prior_config, save_nominal
+
+    td, summary = _record("box2d", 3)
+    torch.manual_seed(0)
+    msvf = MSVFNominal("R2xSO2", speed="min_softplus")
+    fit = fit_msvf(msvf, td["x_hat"], td["command"], (0.2, 0.1), iterations=100, progress=False)
+    assert fit["final_error"] < 0.9 * fit["initial_error"], fit
+    ckpt = tmp_path / "nominal.pt"
+    save_nominal(ckpt, msvf, task="box2d", msvf_kwargs={"speed": "min_softplus"}, limits=(0.2, 0.1), fit=fit,
+                 demos="x")
+    cfg = OmegaConf.structured(TrainConfig)
+    cfg.policy.method = "msvf_residual"
+    cfg.policy.nominal_init = str(ckpt)
+    with pytest.raises(ConfigError, match="nominal_limit=true"):
+        prior_config(cfg)
+    cfg.policy.nominal_limit = True
+    cfg.policy.freeze_nominal = True
+    prior_config(cfg)
+    assert dict(cfg.policy.msvf) == {"speed": "min_softplus"}
+    actor = make_actor("msvf_residual", "R2xSO2", 3, 0, residual_in_dim=3, msvf_kwargs=dict(cfg.policy.msvf),
+                       nominal_limits=(0.2, 0.1))
+    info = {"manifold": "R2xSO2", "command_limits": (0.2, 0.1)}
+    init_from_prior(cfg, actor, info)
+    m = find_msvf(actor)
+    for k, v in msvf.state_dict().items():
+        torch.testing.assert_close(m.state_dict()[k], v)
+    assert not any(p.requires_grad for p in m.parameters())
+    with pytest.raises(ConfigError, match="manifold 'R2xSO2'"):
+        init_from_prior(cfg, actor, {"manifold": "R3xSO3", "command_limits": (0.7, 0.7)})
+    cfg.policy.msvf = {"speed": "exp_tanh"}
+    with pytest.raises(ConfigError, match="differ from those the nominal checkpoint"):
+        prior_config(cfg)
+
+
+@pytest.mark.timeout(600)
+def test_demos_cli_writes_nothing_on_bad_input(tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "msvf_rl.demos", *args], cwd=tmp_path, env=ENV,
+                              capture_output=True, text=True, timeout=300)
+
+    bad = run("env=box9", f"out={tmp_path / 'a'}")
+    assert bad.returncode == 2 and "env='box9' is not valid" in bad.stderr
+    typo = run("env=box2d", "episods=3", f"out={tmp_path / 'a'}")
+    assert typo.returncode == 2 and "unknown option 'episods'" in typo.stderr
+    strict = run("env=box2d", "episodes=2", "min_success=1.01", f"out={tmp_path / 'a'}")
+    assert strict.returncode == 2 and "below min_success" in strict.stderr
+    assert not (tmp_path / "a").exists() and sorted(p.name for p in tmp_path.iterdir()) == []
+    ok = run("env=box2d", "episodes=2", f"out={tmp_path / 'a'}")
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert json.loads((tmp_path / "a" / "meta.json").read_text())["episodes"] == 2
