@@ -102,6 +102,9 @@ def prior_config(cfg) -> None:
             raise ConfigError(f"policy.nominal_init is an MSVF checkpoint; policy={pol.method!r} has no MSVF: "
                               "use msvf or msvf_residual (policy.bc_init=<demos> initialises the mlp)")
         state = load_nominal(Path(pol.nominal_init))
+        if state.get("task") not in (None, cfg.env.name):
+            raise ConfigError(f"nominal checkpoint {pol.nominal_init!r} was fitted on task {state['task']!r}, "
+                              f"not env={cfg.env.name!r}")
         given = dict(pol.msvf)
         conflict = {k: (v, state["msvf_kwargs"][k]) for k, v in given.items()
                     if k in state["msvf_kwargs"] and state["msvf_kwargs"][k] != v}
