@@ -16,7 +16,8 @@ num_envs: 100
 epochs: 300
 eval_every: 50
 eval_episodes: 100
-resume: null         # resume=<run_dir> continues an interrupted run
+resume: null         # resume=<run_dir> continues an interrupted run, in that directory
+threads: 1           # torch intra-op threads of this process (workers: 1 each); 0 = torch's default
 
 hydra:
   run:

@@ -2,6 +2,7 @@
 # and msvf_rl.plot_gains, which ignore `video`).
 defaults:
   - record_schema
+  - override hydra/job_logging: stdout  # no log file: these commands write only their results
   - _self_
 run: null
 episodes: 3
@@ -10,9 +11,12 @@ deterministic: true  # the policy mean (false: sample actions)
 seed: 0
 out: null            # null = <run>/recordings/epoch_<N>.mcap (plots: <run>/plots/...)
 video: true
+threads: 1           # torch intra-op threads (0 = torch's default)
+# Hydra creates its run dir before the command starts: "." (which exists) and no .hydra/
+# subdir, so a command, failing or not, creates nothing but its results.
 hydra:
   run:
-    dir: ${oc.select:run,outputs}/recordings/.hydra_logs
+    dir: .
   output_subdir: null
   job:
     chdir: false

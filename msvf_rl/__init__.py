@@ -1,6 +1,7 @@
 """msvf-rl: residual reinforcement learning with learnable stable priors (MSVF) on TorchRL."""
 
 import ctypes.util
+import logging
 import os
 import sys
 import warnings
@@ -31,3 +32,9 @@ def configure_headless_gl() -> str | None:
 
 
 configure_headless_gl()
+# Hydra's job logging shows every library logger's INFO lines; these open every run and say
+# nothing a user can act on (PyOpenGL without its optional accelerator module; dm_control via
+# absl: the GL backend chosen above and MuJoCo's version). Their warnings and errors still show.
+for _name in ("OpenGL.acceleratesupport", "absl"):
+    logging.getLogger(_name).setLevel(logging.WARNING)
+

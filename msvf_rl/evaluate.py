@@ -1,7 +1,7 @@
 """Evaluate the snapshots of a run with the thesis protocol (section 5.1.3).
 
 ``python -m msvf_rl.evaluate run=<run_dir> episodes=1000 deterministic=false [epoch=N]``
-writes ``<run_dir>/eval/epoch_<N>[_det][_noise<S>][_<tag>].json``. Env overrides for stress tests:
+writes ``<run_dir>/eval/epoch_<N>[_det][_noise<S>][_<tag>].json`` (``epoch=last``: the latest snapshot). Env overrides for stress tests:
 ``clearance=0.002``, ``+env.start_region.x=[-0.99,-0.8]`` (with ``tag=behind``),
 ``env.max_steps=N`` and a mid-episode push ``+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0]``
 (velocity change of the object in m/s and rad/s before control step 25 of every episode;
@@ -26,8 +26,8 @@ from omegaconf import OmegaConf
 
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, fail
 from msvf_rl.training.config import ConfigError, EvaluateConfig, TrainConfig, register_configs, validate_config
-from msvf_rl.training.run_files import (CheckpointError, atomic_write_text, load_checkpoint, load_run_config,
-                                        result_path)
+from msvf_rl.training.run_files import (CheckpointError, DiskFullError, atomic_write_text, load_checkpoint,
+                                        load_run_config, result_path)
 
 PROG = "msvf_rl.evaluate"
 # noise_dims: the dims without noise get their std times this (under 1e-6 m/s: the mean action
@@ -43,6 +43,20 @@ def snapshots(run_dir: Path) -> dict[int, Path]:
         if m:
             out[int(m.group(1))] = p
     return dict(sorted(out.items()))
+
+
+def select_epoch(epoch, snaps: dict[int, Path], run_dir: Path) -> int:
+    """``epoch=N`` or ``epoch=last`` (the latest snapshot, whatever the run's length)."""
+    if str(epoch) == "last":
+        return max(snaps)
+    try:
+        n = int(str(epoch))
+    except ValueError:
+        raise ConfigError(f"epoch={epoch} is not valid; give a snapshot epoch (available: {list(snaps)}) "
+                          "or epoch=last") from None
+    if n not in snaps:
+        raise CheckpointError(f"epoch={n} has no snapshot in {run_dir}; available: {list(snaps)} (or epoch=last)")
+    return n
 
 
 def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
@@ -82,9 +96,8 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
     if not snaps:
         raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
     if ecfg.epoch is not None:
-        if ecfg.epoch not in snaps:
-            raise CheckpointError(f"epoch={ecfg.epoch} has no snapshot in {run_dir}; available: {list(snaps)}")
-        snaps = {ecfg.epoch: snaps[ecfg.epoch]}
+        epoch = select_epoch(ecfg.epoch, snaps, run_dir)
+        snaps = {epoch: snaps[epoch]}
     # Load every snapshot first: a corrupt file fails before any result is written.
     states = {e: load_checkpoint(p, required=("format", "actor")) for e, p in snaps.items()}
 
@@ -143,10 +156,14 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
 @hydra.main(config_path=CONF_DIR, config_name="evaluate", version_base="1.3")
 def main(ecfg) -> None:
     check_run_target(PROG, ecfg)
+    if ecfg.threads > 0:  # 0: torch's default (TrainConfig.threads)
+        torch.set_num_threads(ecfg.threads)
     try:
         evaluate_run(Path(ecfg.run), ecfg)
     except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
+    except DiskFullError as exc:
+        fail(PROG, exc.strerror, code=1)
 
 
 if __name__ == "__main__":

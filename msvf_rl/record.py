@@ -26,7 +26,7 @@ import sys
 from pathlib import Path
 
 import hydra
-import torch  # noqa: F401  (before mujoco and dm_control: STACK_NOTES)
+import torch  # before mujoco and dm_control: STACK_NOTES
 
 from msvf_rl.recording.video import configure_headless_gl
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, fail
@@ -118,6 +118,8 @@ def plot_gains_run(run_dir: Path, rcfg, prog: str = "msvf_rl.plot_gains") -> Pat
 def run_command(prog: str, action, rcfg) -> None:
     """Shared body of the record / plot entry points: checks, then one error line on failure."""
     check_run_target(prog, rcfg)
+    if rcfg.threads > 0:  # 0: torch's default (TrainConfig.threads)
+        torch.set_num_threads(rcfg.threads)
     try:
         action(Path(rcfg.run), rcfg, prog)
     except (ConfigError, CheckpointError) as exc:

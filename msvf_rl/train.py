@@ -2,7 +2,7 @@
 
 Sweeps: ``python -m msvf_rl.train -m seed='range(3)' policy=mlp,msvf_residual``
 (``hydra/launcher=joblib`` for parallel local runs, ``hydra/launcher=slurm`` on a cluster).
-Resume: ``python -m msvf_rl.train resume=<run_dir>``.
+Resume: ``python -m msvf_rl.train resume=<run_dir>`` (writes into that run directory).
 """
 
 from __future__ import annotations
@@ -15,49 +15,106 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
-from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail
+from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail, quote_override
 from msvf_rl.training.config import ConfigError, TrainConfig, register_configs, validate_config
-from msvf_rl.training.run_files import CheckpointError, load_run_config
+from msvf_rl.training.run_files import CheckpointError, DiskFullError, load_checkpoint, load_run_config
 
 PROG = "msvf_rl.train"
 register_configs()
+
+
+def resumed_config(cfg, overridden: set[str]):
+    """The configuration a ``resume=<run_dir>`` run continues with: the run's own, except its
+    epoch budget, which may grow (``epochs=`` on the command line)."""
+    run_dir = Path(cfg.resume)
+    saved = load_run_config(run_dir)
+    if not (run_dir / "checkpoint.pt").is_file():
+        raise CheckpointError(f"{str(run_dir)!r} holds no checkpoint.pt to resume from "
+                              "(the run ended before its first epoch finished)")
+    epochs = cfg.epochs if "epochs" in overridden else saved.epochs
+    out = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
+    out.epochs = epochs
+    out.resume = str(run_dir)
+    return out
+
+
+def _override_keys(argv: list[str]) -> set[str]:
+    return {a.split("=", 1)[0].lstrip("+~") for a in argv if "=" in a and not a.startswith("-")}
+
+
+def precheck(argv: list[str]) -> list[str]:
+    """Everything that can be checked before Hydra creates the run directory, in seconds
+    (no env, no torch unless device=cuda): a bad value ends here with one line and leaves no
+    folder behind. Returns extra overrides: a resume writes into the run it resumes (its Hydra
+    log appended to <run>/train.log, its .hydra/ left as the original run wrote it) instead
+    of a new, empty outputs/<time>_... folder."""
+    check_overrides(PROG, argv, TrainConfig, groups=("env", "policy", "ppo", "experiment"))
+    cfg = check_composition(PROG, argv, "config")
+    if cfg is None:  # a sweep (-m): each job checks its own configuration
+        return []
+    try:
+        if cfg.resume:
+            cfg = resumed_config(cfg, _override_keys(argv))
+        validate_config(cfg)
+    except (ConfigError, CheckpointError) as exc:
+        fail(PROG, str(exc))
+    if cfg.resume and "hydra.run.dir" not in _override_keys(argv):
+        return [quote_override("hydra.run.dir", cfg.resume), "hydra.output_subdir=null"]
+    return []
+
+
+def _interrupted(run_dir: Path):
+    """Ctrl-C: one line saying what is on disk and how to continue, instead of a traceback."""
+    ckpt = run_dir / "checkpoint.pt"
+    if ckpt.is_file():
+        try:
+            held = f"epoch {load_checkpoint(ckpt, required=('epoch',))['epoch']}"
+        except CheckpointError:
+            held = "the last finished epoch"
+        msg = f"interrupted; {ckpt} holds {held}: continue with python -m {PROG} resume={run_dir}"
+    else:
+        msg = f"interrupted before the first epoch finished; {run_dir} holds no checkpoint to resume"
+    print(f"\n{PROG}: {msg}", file=sys.stderr, flush=True)
+    raise SystemExit(130)
 
 
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
 def main(cfg) -> float | None:
     # ParallelEnv workers and joblib (loky) workers must not fork a process holding torch threads.
     multiprocessing.set_start_method("spawn", force=True)
-    from msvf_rl.training.ppo import load_resume_state, train  # heavy imports after arg checks
-
     try:
         resume_state = None
         if cfg.resume:
-            run_dir = Path(cfg.resume)
-            saved = load_run_config(run_dir)
-            resume_state = load_resume_state(run_dir)
-            # The run continues with its own configuration; only its epoch budget may grow.
             overridden = {o.split("=", 1)[0] for o in HydraConfig.get().overrides.task}
-            epochs = cfg.epochs if "epochs" in overridden else saved.epochs
-            cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
-            cfg.epochs = epochs
-            cfg.resume = str(run_dir)
-            if resume_state["epoch"] >= cfg.epochs:
-                print(f"{PROG}: {run_dir} already finished {resume_state['epoch']} epochs", file=sys.stderr)
-                return None
+            cfg = resumed_config(cfg, overridden)
+            run_dir = Path(cfg.resume)
         else:
             run_dir = Path(HydraConfig.get().runtime.output_dir)
         validate_config(cfg)
     except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
+    tb = f"; tensorboard --logdir {run_dir / 'tensorboard'}" if cfg.tensorboard else ""
+    print(f"{PROG}: {'resuming' if cfg.resume else 'training'} {cfg.env.name}/{cfg.policy.method} seed {cfg.seed}, "
+          f"{cfg.epochs} epochs, threads={cfg.threads}, in {run_dir}{tb}", flush=True)
     try:
+        from msvf_rl.training.ppo import load_resume_state, train  # heavy imports after the checks
+
+        if cfg.resume:
+            resume_state = load_resume_state(run_dir)
+            if resume_state["epoch"] >= cfg.epochs:
+                print(f"{PROG}: {run_dir} already finished {resume_state['epoch']} epochs", file=sys.stderr)
+                return None
         row = train(cfg, run_dir, resume_state=resume_state)
-    except ConfigError as exc:
+    except KeyboardInterrupt:
+        _interrupted(run_dir)
+    except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
+    except DiskFullError as exc:
+        fail(PROG, f"{exc.strerror}; free some space, then continue with python -m {PROG} resume={run_dir}", code=1)
     print(f"{PROG}: run directory {run_dir}")
     return row.get("eval_success") if row else None
 
 
 if __name__ == "__main__":
-    check_overrides(PROG, sys.argv[1:], TrainConfig, groups=("env", "policy", "ppo", "experiment"))
-    check_composition(PROG, sys.argv[1:], "config")
+    sys.argv += precheck(sys.argv[1:])
     main()

@@ -78,13 +78,24 @@ def check_composition(prog: str, argv: list[str], config_name: str):
         fail(prog, " ".join(lines).replace(": ", ": ", 1))
 
 
+def quote_override(key: str, value: str) -> str:
+    """``key='value'`` in Hydra's override grammar: a path may hold characters (spaces, =, ,)
+    that Hydra would otherwise parse; inside quotes only the quote itself needs escaping."""
+    return f"{key}='" + str(value).replace("'", "\\'") + "'"
+
+
 def check_run_target(prog: str, cfg) -> None:
     """``run=`` and ``episodes=`` of the commands that read a training run (evaluate, record,
-    plots). Called before Hydra starts too: their Hydra log dir lives under ``run``, so a
-    missing ``run=`` must stop them before Hydra creates ``None/...`` in the working dir."""
+    plots). Called before Hydra starts, so a missing or wrong ``run=`` ends with one line
+    before anything is created."""
     if cfg is None:
         return
     if not cfg.run:
         fail(prog, "run=<run_dir> is required (a directory written by python -m msvf_rl.train)")
+    if not (Path(cfg.run) / "config.yaml").is_file():
+        what = "does not exist" if not Path(cfg.run).exists() else "is not a run directory (no config.yaml)"
+        fail(prog, f"run={cfg.run} {what}; give a directory written by python -m msvf_rl.train")
     if cfg.episodes <= 0:
         fail(prog, f"episodes={cfg.episodes} is not valid; it must be > 0")
+    if cfg.threads < 0:
+        fail(prog, f"threads={cfg.threads} is not valid; it must be >= 0 (0 = torch's default)")

@@ -92,7 +92,11 @@ class TrainConfig:
     # 1000 episodes is `python -m msvf_rl.evaluate`).
     eval_episodes: int = 100
     resume: Optional[str] = None
-    threads: int = 0  # torch intra-op threads; 0 = leave torch's default
+    # torch intra-op threads of this process (env.workers processes get one each). One per
+    # process: the batches are small, and torch's default (one per core) oversubscribes the
+    # cores as soon as anything else runs on them (issue 28: a first epoch of 78 s on two busy
+    # cores, against 3.9 s per epoch quiet with threads=1). 0 = torch's default.
+    threads: int = 1
     tensorboard: bool = True
     wandb: bool = False
     progress: bool = True
@@ -103,7 +107,9 @@ class EvaluateConfig:
     run: Optional[str] = None
     episodes: int = 1000
     deterministic: bool = False
-    epoch: Optional[int] = None
+    # null = every snapshot; N = the snapshot of epoch N; "last" = the latest (a string field,
+    # so that both spellings parse: epoch=300 arrives as "300").
+    epoch: Optional[str] = None
     num_envs: int = 100
     seed: int = 12345
     clearance: Optional[float] = None
@@ -115,6 +121,7 @@ class EvaluateConfig:
     # Only these action dims keep their (scaled) noise; the others take the mean action. Needs
     # a tag naming the result.
     noise_dims: Optional[List[int]] = None
+    threads: int = 1  # torch intra-op threads, as TrainConfig.threads
 
 
 @dataclass
@@ -126,6 +133,7 @@ class RecordConfig:
     seed: int = 0
     out: Optional[str] = None
     video: bool = True
+    threads: int = 1  # torch intra-op threads, as TrainConfig.threads
 
 
 def register_configs() -> None:
@@ -155,10 +163,16 @@ def validate_config(cfg) -> None:
     _choice("policy", cfg.policy.method, METHODS)
     _choice("policy.residual_output", cfg.policy.residual_output, RESIDUAL_OUTPUTS)
     _choice("device", cfg.device, DEVICES)
+    if cfg.device == "cuda":
+        import torch  # here, not at the top: the other checks run before torch is imported
+
+        if not torch.cuda.is_available():
+            raise ConfigError("device=cuda but torch.cuda.is_available() is False; use device=cpu or device=auto")
     _positive("epochs", cfg.epochs)
     _positive("eval_every", cfg.eval_every)
     _positive("eval_episodes", cfg.eval_episodes, allow_zero=True)
     _positive("num_envs", cfg.num_envs)
+    _positive("threads", cfg.threads, allow_zero=True)
     _positive("env.workers", cfg.env.workers)
     _positive("ppo.horizon", cfg.ppo.horizon)
     _positive("ppo.mini_epochs", cfg.ppo.mini_epochs)

@@ -7,6 +7,7 @@ tables 5.1/5.2.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import asdict, dataclass, field
 
@@ -39,14 +40,18 @@ def _flat(td: TensorDictBase, key) -> torch.Tensor:
 
 
 @torch.no_grad()
-def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int) -> EpisodeStats:
+def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int,
+                 progress: str | None = None) -> EpisodeStats:
     """Run ``episodes`` episodes of ``policy`` on the batched ``env`` of n envs.
 
     Env i runs episodes i, i + n, i + 2n, ... back to back (the env resets itself when an
     episode ends), so a failing episode holds up only its own env instead of the whole batch,
     and the start states an env draws depend only on the seed, not on how long the episodes
     were: every policy evaluated after the same ``env.set_seed`` sees the same starts. Results
-    are listed in episode order (k-th round, env i = episode k n + i)."""
+    are listed in episode order (k-th round, env i = episode k n + i).
+
+    ``progress``: the description of a bar over the finished episodes (None: no bar), so a
+    long evaluation (minutes on a Franka task) shows that it moves."""
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: need at least 1")
     n = math.prod(env.batch_size)
@@ -57,7 +62,12 @@ def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int
     success = torch.zeros((int(quota.max()), n), dtype=torch.bool)
     unstable = 0
     explore = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    with set_exploration_type(explore):
+    bar = None
+    if progress is not None:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=episodes, desc=progress, unit="episode", leave=False)
+    with set_exploration_type(explore), (bar if bar is not None else contextlib.nullcontext()):  # closes the bar
         td = env.reset()
         # Each env's episodes end within max_steps + 1 steps each: a bound against a done flag
         # that never comes.
@@ -75,6 +85,8 @@ def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int
                 if ("next", "unstable") in td.keys(True):
                     unstable += int((_flat(td, ("next", "unstable")).cpu() & counted).sum())
                 done_count += counted.long()
+                if bar is not None:
+                    bar.update(int(counted.sum()))
             t_episode[done] = 0
             if bool((done_count >= quota).all()):
                 break

@@ -201,18 +201,54 @@ def episode_metrics(data, max_steps: int) -> dict:
     return dict(episodes=int(done.sum()), success=float(succ.float().mean()), steps=float(steps.mean()), unstable=unstable)
 
 
-def quick_evaluate(cfg, actor, info, seed: int, episodes: int) -> dict:
+def quick_evaluate(cfg, actor, info, seed: int, episodes: int, epoch: int | None = None) -> dict:
     """Stochastic evaluation on a separate env; RNG-isolated so it never changes the training
-    stream (a resumed run stays identical whether or not it evaluated)."""
+    stream (a resumed run stays identical whether or not it evaluated). With ``cfg.progress``
+    it shows its own bar: on a Franka task it can take longer than the training epochs."""
     n = min(cfg.num_envs, episodes)
     env = build_env(cfg, num_envs=n, seed=seed)
+    desc = "evaluation" if epoch is None else f"evaluation @{epoch}"
     try:
         with torch.random.fork_rng():
             torch.manual_seed(seed)
-            stats = run_episodes(env, actor, episodes, deterministic=False, max_steps=info["max_steps"])
+            stats = run_episodes(env, actor, episodes, deterministic=False, max_steps=info["max_steps"],
+                                 progress=desc if cfg.progress else None)
     finally:
         env.close()
     return stats.to_dict()
+
+
+# ----------------------------------------------------------------------------- metrics.csv
+# ClipPPOLoss's outputs averaged over the epoch's updates, in the order it returns them.
+PPO_LOSS_COLUMNS = ("loss_objective", "clip_fraction", "kl_approx", "entropy", "loss_entropy", "loss_critic")
+EVAL_COLUMNS = ("eval_success", "eval_steps")  # filled at snapshot epochs only
+
+
+def metrics_columns(cfg) -> list[str]:
+    """The columns of metrics.csv, fixed by the configuration before the first row, so every
+    row of a run (evaluated or not, resumed or not) has the same, complete header. A row with
+    a key not listed here is an error of this function (CSVLog refuses it), never a lost column."""
+    method = cfg.policy.method
+    has_msvf = method in ("msvf", "msvf_residual")
+    cols = ["epoch", "frames", "success", "steps", "episodes", "unstable", "reward", *PPO_LOSS_COLUMNS]
+    if has_msvf and cfg.ppo.fix_center_coef > 0:
+        cols.append("loss_fix_center")
+    cols += ["log_std", "fps", "collect_s", "wall_s"]
+    if method != "mlp":  # policies with a nominal (modules.prior_diagnostics)
+        cols.append("prior_over_limit")
+        if has_msvf:
+            cols += ["msvf_speed", "msvf_gain", "msvf_angle_deg"]
+    if has_msvf:
+        cols.append("center_error")
+    return cols + list(EVAL_COLUMNS)
+
+
+def _progress_postfix(ep: dict, fps: float) -> str:
+    """The bar's figures of the epoch's finished episodes; an epoch in which no episode ended
+    (the first epochs of a horizon shorter than an episode) has none, and says so."""
+    if ep["episodes"] == 0:
+        return f"fps={fps:.0f}, success=- (no episode ended this epoch)"
+    return f"fps={fps:.0f}, success={ep['success']:.2f}, steps={ep['steps']:.1f}"
 
 
 # ----------------------------------------------------------------------------- training
@@ -222,10 +258,9 @@ def _mean_log_std(actor) -> float:
 
 
 def _select_device(name: str) -> torch.device:
+    """The torch device of ``device=`` (validate_config has checked that cuda is there)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("device=cuda but torch.cuda.is_available() is False; use device=cpu or device=auto")
     return torch.device(name)
 
 
@@ -236,7 +271,9 @@ def _loggers(cfg, run_dir: Path):
             from torch.utils.tensorboard import SummaryWriter
 
             tb = SummaryWriter(log_dir=str(run_dir / "tensorboard"))
-        except ImportError:
+        except ImportError:  # a dependency since issue 28; an older environment may lack it
+            warnings.warn("tensorboard is not installed: this run writes no tensorboard/ logs "
+                          "(pip install tensorboard, or tensorboard=false to silence this)", stacklevel=2)
             tb = None
     wandb_run = None
     if cfg.wandb:
@@ -250,7 +287,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     """Train with PPO. ``resume_state`` is a loaded checkpoint of this run (see train.py).
     ``stop_after_epochs`` ends the call early (tests use it to simulate an interruption)."""
     run_dir = Path(run_dir)
-    if cfg.threads > 0:
+    if cfg.threads > 0:  # 0: torch's default (TrainConfig.threads)
         torch.set_num_threads(cfg.threads)
     device = _select_device(cfg.device)
     torch.manual_seed(cfg.seed)
@@ -323,7 +360,7 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
         torch.set_rng_state(resume_state["torch_rng"])
 
     # 7. loggers
-    csv_log = CSVLog(run_dir / "metrics.csv", resume_epoch=start_epoch if resume_state else None)
+    csv_log = CSVLog(run_dir / "metrics.csv", metrics_columns(cfg), resume_epoch=start_epoch if resume_state else None)
     if resume_state is None:
         write_run_metadata(run_dir, cfg)
     tb, wandb_run = _loggers(cfg, run_dir)
@@ -337,109 +374,113 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     row = {}
     collector_iter = iter(collector)
     end_epoch = cfg.epochs if stop_after_epochs is None else min(cfg.epochs, start_epoch + stop_after_epochs)
-    for epoch in range(start_epoch, end_epoch):
-        t0 = time.perf_counter()
-        data = next(collector_iter)
-        data = data.reshape(-1, data.shape[-1])  # [envs, time], also for ParallelEnv's [W, n, T]
-        t_collect = time.perf_counter() - t0
-        frames += data.numel()
-        ep = episode_metrics(data, info["max_steps"])
-        x_hat = data.get("x_hat") if cfg.policy.method != "mlp" else None
+    # try/finally: an interrupted run (Ctrl-C) still ends its bar and flushes its logs; the
+    # checkpoint of the last finished epoch is on disk already (train.py says how to resume).
+    try:
+        for epoch in range(start_epoch, end_epoch):
+            t0 = time.perf_counter()
+            data = next(collector_iter)
+            data = data.reshape(-1, data.shape[-1])  # [envs, time], also for ParallelEnv's [W, n, T]
+            t_collect = time.perf_counter() - t0
+            frames += data.numel()
+            ep = episode_metrics(data, info["max_steps"])
+            x_hat = data.get("x_hat") if cfg.policy.method != "mlp" else None
 
-        if duplicate is not None:
-            data = duplicate(data)
-            recompute_log_prob(actor, data, log_prob_key)
-        with torch.no_grad():
-            gae(data)
-        if value_norm is not None:
-            value_norm.update(data.get("value_target").reshape(-1, 1))
-
-        flat = data.reshape(-1)
-        sums: dict[str, float] = {}
-        n_updates = 0
-        for _ in range(cfg.ppo.mini_epochs):
-            for idx in torch.randperm(flat.numel(), device=flat.device).split(cfg.ppo.minibatch_size):
-                losses = loss_module(flat[idx])
-                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-                optim.zero_grad()
-                total.backward()
-                nn.utils.clip_grad_norm_(actor_params, cfg.ppo.max_grad_norm)
-                nn.utils.clip_grad_norm_(critic_params, cfg.ppo.max_grad_norm)
-                optim.step()
-                for k, v in losses.items():
-                    if k.startswith("loss_") or k in ("entropy", "kl_approx", "clip_fraction"):
-                        sums[k] = sums.get(k, 0.0) + float(v.detach())
-                n_updates += 1
-        collector.update_policy_weights_()
-        elapsed += time.perf_counter() - t0
-
-        row = dict(
-            epoch=epoch + 1,
-            frames=frames,
-            success=ep["success"],
-            steps=ep["steps"],
-            episodes=ep["episodes"],
-            unstable=ep["unstable"],
-            reward=float(data.get(("next", "reward")).mean()),
-            **{k: v / n_updates for k, v in sums.items()},
-            log_std=_mean_log_std(actor),
-            fps=data.numel() / max(time.perf_counter() - t0, 1e-9),
-            collect_s=t_collect,
-            wall_s=elapsed,
-        )
-        if x_hat is not None:
-            # Measured after the update: the prior the epoch's snapshot would hold.
-            row.update(prior_diagnostics(actor, x_hat, info["command_limits"]))
-        if msvf is not None:
+            if duplicate is not None:
+                data = duplicate(data)
+                recompute_log_prob(actor, data, log_prob_key)
             with torch.no_grad():
-                row["center_error"] = float(msvf.diffeo(torch.zeros(1, msvf.dim)).norm())
+                gae(data)
+            if value_norm is not None:
+                value_norm.update(data.get("value_target").reshape(-1, 1))
 
-        # Checkpoint before anything else can fail, so a kill loses at most this epoch.
-        snapshot = (epoch + 1) % cfg.eval_every == 0 or epoch + 1 == cfg.epochs
-        if snapshot:
-            atomic_torch_save(
-                {"format": CHECKPOINT_FORMAT, "epoch": epoch + 1, "actor": actor.state_dict(), "info": info},
-                run_dir / "policy" / f"epoch_{epoch + 1}.pt",
+            flat = data.reshape(-1)
+            sums: dict[str, float] = {}
+            n_updates = 0
+            for _ in range(cfg.ppo.mini_epochs):
+                for idx in torch.randperm(flat.numel(), device=flat.device).split(cfg.ppo.minibatch_size):
+                    losses = loss_module(flat[idx])
+                    total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+                    optim.zero_grad()
+                    total.backward()
+                    nn.utils.clip_grad_norm_(actor_params, cfg.ppo.max_grad_norm)
+                    nn.utils.clip_grad_norm_(critic_params, cfg.ppo.max_grad_norm)
+                    optim.step()
+                    for k, v in losses.items():
+                        if k.startswith("loss_") or k in ("entropy", "kl_approx", "clip_fraction"):
+                            sums[k] = sums.get(k, 0.0) + float(v.detach())
+                    n_updates += 1
+            collector.update_policy_weights_()
+            elapsed += time.perf_counter() - t0
+
+            row = dict(
+                epoch=epoch + 1,
+                frames=frames,
+                success=ep["success"],
+                steps=ep["steps"],
+                episodes=ep["episodes"],
+                unstable=ep["unstable"],
+                reward=float(data.get(("next", "reward")).mean()),
+                **{k: v / n_updates for k, v in sums.items()},
+                log_std=_mean_log_std(actor),
+                fps=data.numel() / max(time.perf_counter() - t0, 1e-9),
+                collect_s=t_collect,
+                wall_s=elapsed,
             )
-            if cfg.eval_episodes > 0:
-                ev = quick_evaluate(cfg, actor, info, seed=cfg.seed + 1_000_003, episodes=cfg.eval_episodes)
-                row["eval_success"], row["eval_steps"] = ev["success_rate"], ev["mean_steps"]
-                atomic_write_text(
-                    run_dir / "eval" / f"train_epoch_{epoch + 1}.json", json.dumps({"epoch": epoch + 1, **ev}, indent=2)
-                )
-        csv_log.write(row)
-        atomic_torch_save(
-            {
-                "format": CHECKPOINT_FORMAT,
-                "epoch": epoch + 1,
-                "frames": frames,
-                "elapsed": elapsed,
-                "actor": actor.state_dict(),
-                "critic": critic.state_dict(),
-                "optim": optim.state_dict(),
-                "env_runtime": runtime_state(env),
-                "carrier": collector._carrier.clone(),
-                "torch_rng": torch.get_rng_state(),
-                "info": info,
-            },
-            run_dir / "checkpoint.pt",
-        )
-        if tb is not None:
-            for k, v in row.items():
-                if isinstance(v, (int, float)) and math.isfinite(v):
-                    tb.add_scalar(k, v, epoch + 1)
-        if wandb_run is not None:
-            wandb_run.log(row, step=epoch + 1)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(fps=f"{row['fps']:.0f}", success=f"{ep['success']:.2f}", steps=f"{ep['steps']:.1f}")
+            if x_hat is not None:
+                # Measured after the update: the prior the epoch's snapshot would hold.
+                row.update(prior_diagnostics(actor, x_hat, info["command_limits"]))
+            if msvf is not None:
+                with torch.no_grad():
+                    row["center_error"] = float(msvf.diffeo(torch.zeros(1, msvf.dim)).norm())
 
-    if bar is not None:
-        bar.close()
-    if tb is not None:
-        tb.close()
-    if wandb_run is not None:
-        wandb_run.finish()
+            # Checkpoint before anything else can fail, so a kill loses at most this epoch.
+            snapshot = (epoch + 1) % cfg.eval_every == 0 or epoch + 1 == cfg.epochs
+            if snapshot:
+                atomic_torch_save(
+                    {"format": CHECKPOINT_FORMAT, "epoch": epoch + 1, "actor": actor.state_dict(), "info": info},
+                    run_dir / "policy" / f"epoch_{epoch + 1}.pt",
+                )
+                if cfg.eval_episodes > 0:
+                    ev = quick_evaluate(cfg, actor, info, seed=cfg.seed + 1_000_003, episodes=cfg.eval_episodes,
+                                        epoch=epoch + 1)
+                    row["eval_success"], row["eval_steps"] = ev["success_rate"], ev["mean_steps"]
+                    atomic_write_text(
+                        run_dir / "eval" / f"train_epoch_{epoch + 1}.json", json.dumps({"epoch": epoch + 1, **ev}, indent=2)
+                    )
+            csv_log.write(row)
+            atomic_torch_save(
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    "epoch": epoch + 1,
+                    "frames": frames,
+                    "elapsed": elapsed,
+                    "actor": actor.state_dict(),
+                    "critic": critic.state_dict(),
+                    "optim": optim.state_dict(),
+                    "env_runtime": runtime_state(env),
+                    "carrier": collector._carrier.clone(),
+                    "torch_rng": torch.get_rng_state(),
+                    "info": info,
+                },
+                run_dir / "checkpoint.pt",
+            )
+            if tb is not None:
+                for k, v in row.items():
+                    if isinstance(v, (int, float)) and math.isfinite(v):
+                        tb.add_scalar(k, v, epoch + 1)
+            if wandb_run is not None:
+                wandb_run.log(row, step=epoch + 1)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(_progress_postfix(ep, row["fps"]))
+    finally:
+        if bar is not None:
+            bar.close()
+        if tb is not None:
+            tb.close()
+        if wandb_run is not None:
+            wandb_run.finish()
     collector.shutdown()
     env.close(raise_if_closed=False)  # the collector may have closed it already
     return row

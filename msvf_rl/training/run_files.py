@@ -14,6 +14,7 @@ Layout of ``<run_dir>``::
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import json
 import os
@@ -42,21 +43,55 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, truncated or not a msvf_rl training state."""
 
 
+class DiskFullError(OSError):
+    """A run file could not be written for lack of space; the previous version is intact."""
+
+
+def _current_umask() -> int:
+    # os.umask is the only portable way to read the mask, and it sets one: put it back at once.
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+# mkstemp creates its files with mode 0600; a run file should be as readable as any file the
+# user writes (lab mates reading a shared run). Read once, at import, before any thread runs.
+_FILE_MODE = 0o666 & ~_current_umask()
+
+
+def _is_disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` or an exception it was raised from is "no space left" (or "quota
+    exceeded"). torch.save reports a failed write as ``RuntimeError: [enforce fail at
+    inline_container.cc]`` raised while handling the OSError, so the chain is searched."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def atomic_write_bytes(path: Path, write) -> None:
     """Write through a temporary file in the same directory and rename it into place, so a
-    kill at any moment leaves either the old file or the new one, never a torn one."""
+    kill at any moment leaves either the old file or the new one, never a torn one. A full
+    disk raises DiskFullError naming the file (the old file is left as it was)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
+        os.chmod(tmp, _FILE_MODE)
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if _is_disk_full(exc):
+            raise DiskFullError(errno.ENOSPC, f"disk full while writing {path} (its previous version, if any, "
+                                "is intact)") from exc
         raise
 
 
@@ -125,35 +160,38 @@ def load_run_config(run_dir: Path):
 
 
 class CSVLog:
-    """Per-epoch metrics. On resume, rows of epochs that the checkpoint does not contain
-    (written after it, then lost with the kill) are dropped so the file matches the state."""
+    """Per-epoch metrics under a header fixed before the first row (``ppo.metrics_columns``):
+    a column a row does not fill (the evaluation columns outside snapshot epochs) is an empty
+    cell, never a column dropped from the file.
 
-    def __init__(self, path: Path, resume_epoch: int | None = None):
+    An existing file (a resumed run) keeps its rows, except those of epochs after
+    ``resume_epoch``: written after the checkpoint, then lost with the kill, so the file
+    matches the state. Its header becomes ``fields`` plus any old column not in it (a file
+    written by an earlier version may lack columns; no old data is dropped), rewritten
+    atomically."""
+
+    def __init__(self, path: Path, fields: list[str], resume_epoch: int | None = None):
         self.path = Path(path)
-        self.fields: list[str] | None = None
-        if resume_epoch is not None and self.path.is_file():
+        self.fields = list(fields)
+        rows = []
+        if self.path.is_file():
             with open(self.path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["epoch"]) <= resume_epoch]
-            if rows:
-                self.fields = list(rows[0].keys())
-            text = ""
-            if rows:
-                buf = io.StringIO()
-                w = csv.DictWriter(buf, fieldnames=self.fields)
-                w.writeheader()
-                w.writerows(rows)
-                text = buf.getvalue()
-            atomic_write_text(self.path, text)
+                reader = csv.DictReader(f)
+                rows = [r for r in reader if resume_epoch is None or int(r["epoch"]) <= resume_epoch]
+                self.fields += [c for c in reader.fieldnames or [] if c not in self.fields]
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=self.fields, restval="")
+        w.writeheader()
+        w.writerows(rows)
+        atomic_write_text(self.path, buf.getvalue())
 
     def write(self, row: dict[str, Any]) -> None:
-        new = self.fields is None
-        if new:
-            self.fields = list(row.keys())
+        extra = [k for k in row if k not in self.fields]
+        if extra:
+            raise ValueError(f"metrics row has keys {extra} that are not columns of {self.path} "
+                             f"({', '.join(self.fields)}); add them to ppo.metrics_columns")
         with open(self.path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
-            if new and f.tell() == 0:
-                w.writeheader()
-            w.writerow(row)
+            csv.DictWriter(f, fieldnames=self.fields, restval="").writerow(row)
 
 
 def read_metrics(run_dir: Path) -> list[dict[str, float]]:
