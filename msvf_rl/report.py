@@ -1,8 +1,10 @@
 """Tables and learning curves over seed sweeps.
 
-``python -m msvf_rl.report multirun/ outputs/ --out docs/report [--epoch 300]`` writes
+``python -m msvf_rl.report outputs/ [multirun/] --out report [--epoch 300]`` writes
 ``<out>/tables.md`` (thesis tables 5.1/5.2 form, mean ± 95 % CI over seeds, thesis values in
 brackets; the methods ranked per task beside the thesis' ranking) and ``<out>/learning_curves_<block>.png``.
+A seed trained twice counts once (the latest run; the others are listed), and evaluations with
+different episode counts are not averaged (the cell says so).
 """
 
 from __future__ import annotations
@@ -11,7 +13,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from msvf_rl.training.report import cost_markdown, find_runs, ordering_markdown, plot_learning_curves, tables_markdown
+from msvf_rl.training.report import (cost_markdown, duplicates_markdown, find_runs, ordering_markdown,
+                                     plot_learning_curves, tables_markdown)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,6 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     ordering = ordering_markdown(runs, (args.epoch,))
     if ordering:
         md += "\n## Method ordering (mean steps to insert; thesis table 5.1 beside)\n\n" + ordering
+    duplicates = duplicates_markdown(runs)
+    if duplicates:
+        md += "\n## Runs not counted\n\nSeeds trained more than once count once (the latest run):\n\n" + duplicates
+        print(f"msvf_rl.report: seeds trained more than once count once (the latest run):\n{duplicates}",
+              end="", file=sys.stderr)
     md += "\n## Cost\n\n" + cost_markdown(runs) + "\n"
     (args.out / "tables.md").write_text(md)
     pngs = plot_learning_curves(runs, args.out)

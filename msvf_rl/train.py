@@ -23,17 +23,25 @@ PROG = "msvf_rl.train"
 register_configs()
 
 
+# What a resumed run may change on the command line: its epoch budget (it may grow) and how it
+# runs on this machine; everything else is the run's own configuration.
+RESUME_OVERRIDES = ("epochs", "threads", "progress")
+
+
 def resumed_config(cfg, overridden: set[str]):
-    """The configuration a ``resume=<run_dir>`` run continues with: the run's own, except its
-    epoch budget, which may grow (``epochs=`` on the command line)."""
+    """The configuration a ``resume=<run_dir>`` run continues with: the run's own, except the
+    RESUME_OVERRIDES given on the command line."""
     run_dir = Path(cfg.resume)
+    if not run_dir.is_dir():
+        raise CheckpointError(f"resume={run_dir} does not exist; give a run directory written by python -m {PROG}")
     saved = load_run_config(run_dir)
     if not (run_dir / "checkpoint.pt").is_file():
         raise CheckpointError(f"{str(run_dir)!r} holds no checkpoint.pt to resume from "
                               "(the run ended before its first epoch finished)")
-    epochs = cfg.epochs if "epochs" in overridden else saved.epochs
     out = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
-    out.epochs = epochs
+    for key in RESUME_OVERRIDES:
+        if key in overridden:
+            out[key] = cfg[key]
     out.resume = str(run_dir)
     return out
 

@@ -54,7 +54,7 @@ def goal_frame_log(pose: torch.Tensor, manifold: str, goal_pose: torch.Tensor | 
         q_goal = goal_pose[..., 3:]
         if validate:
             check_quat(q_goal, "goal_pose quaternion")
-        q = quat_multiply(q_goal * q_goal.new_tensor([1, -1, -1, -1]), q)
+        q = quat_multiply(q_goal * q_goal.new_tensor([1, -1, -1, -1]), q, validate=False)  # checked above
     r = quat_to_rotvec(q, validate=False)
     return torch.cat(torch.broadcast_tensors(x[..., :3], r), dim=-1)
 

@@ -22,7 +22,9 @@ ORTHO_TOL = 1e-3
 """Largest accepted max-abs entry of R^T R - I: loose enough for float32 data from a simulator."""
 
 QUAT_MIN_NORM = 1e-6
-"""Quaternions shorter than this are rejected as zero; longer ones are normalised."""
+"""Quaternions shorter than this are rejected as zero; longer ones are normalised, silently and
+by design (not warned about): a simulator's float32 quaternions drift off the unit sphere, and
+any non-zero q is a rotation (q / |q|). See docs/ARCHITECTURE.md, geometry."""
 
 
 def check_shape(x: torch.Tensor, trailing: tuple[int, ...], name: str) -> None:
@@ -90,9 +92,14 @@ def matrix_to_quat(R: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
     return torch.where(q[..., :1] < 0, -q, q)
 
 
-def quat_multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+def quat_multiply(p: torch.Tensor, q: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
     """Hamilton product of (..., 4) quaternions (w, x, y, z), broadcasting:
-    quat_to_matrix(p * q) = quat_to_matrix(p) @ quat_to_matrix(q)."""
+    quat_to_matrix(p * q) = quat_to_matrix(p) @ quat_to_matrix(q). The exact product, not
+    normalised (|p * q| = |p| |q|): the maps that read a quaternion as a rotation normalise it.
+    ``validate`` rejects a wrong shape, NaN/inf and zero quaternions, like check_quat."""
+    if validate:
+        check_quat(p, "quat_multiply p")
+        check_quat(q, "quat_multiply q")
     xyzw = roma.quat_wxyz_to_xyzw
     return roma.quat_xyzw_to_wxyz(roma.quat_product(xyzw(p), xyzw(q)))
 

@@ -2,7 +2,9 @@
 
 A run is grouped by (block, env, method); ``block`` is the thesis table block the run belongs
 to: baseline, fixed_rotation (learn_rotation=false), vic, force_obs, gains_only, with the
-clearance appended when it is not the default (e.g. ``vic_c0.002``).
+clearance appended when it is not the default (e.g. ``vic_c0.002``). A cell's n counts seeds:
+of several runs of one (env, method, block, seed) only the latest counts (``find_runs``), and
+evaluations of different episode counts are never averaged into one cell.
 """
 
 from __future__ import annotations
@@ -50,6 +52,12 @@ class Run:
     curve: dict[int, dict] = field(default_factory=dict)  # epoch -> result used for curves
     wall_s: float | None = None
     frames: int | None = None
+    duplicates: list[Path] = field(default_factory=list)  # older runs of the same key, not counted
+
+    @property
+    def key(self) -> tuple[str, str, str, int]:
+        """What makes runs the same experiment: two runs of one key are one seed, not n = 2."""
+        return (self.env, self.method, self.block, self.seed)
 
 
 def block_of(cfg) -> str:
@@ -98,7 +106,37 @@ def find_runs(dirs: list[Path]) -> list[Run]:
                     run.curve = {int(r["epoch"]): {"success_rate": r["success"], "mean_steps": r["steps"]}
                                  for r in metrics if not math.isnan(r.get("success", float("nan")))}
             runs.append(run)
-    return runs
+    return unique_runs(runs)
+
+
+def _written_at(run: Run) -> float:
+    """When a run last wrote its metrics (a resumed run counts from its resumption)."""
+    for name in ("metrics.csv", "config.yaml"):
+        if (Path(run.path) / name).is_file():
+            return (Path(run.path) / name).stat().st_mtime
+    return 0.0
+
+
+def unique_runs(runs: list[Run]) -> list[Run]:
+    """One run per (env, method, block, seed): the latest written; the others are listed in its
+    ``duplicates`` (a seed trained twice, e.g. the quick start then a sweep, is one sample)."""
+    by_key: dict[tuple, list[Run]] = defaultdict(list)
+    for r in runs:
+        by_key[r.key].append(r)
+    out = []
+    for rs in by_key.values():
+        rs = sorted(rs, key=_written_at)
+        latest = rs[-1]
+        latest.duplicates = [r.path for r in rs[:-1]]
+        out.append(latest)
+    return sorted(out, key=lambda r: (r.key, str(r.path)))
+
+
+def duplicates_markdown(runs: list[Run]) -> str:
+    """The runs that ``unique_runs`` left out, one line per kept run; empty if none."""
+    lines = [f"- {r.env}/{r.method}/{r.block} seed {r.seed}: counted {r.path}; not counted (older): "
+             + ", ".join(map(str, r.duplicates)) for r in runs if r.duplicates]
+    return "\n".join(lines) + "\n" if lines else ""
 
 
 def thesis_tables() -> dict:
@@ -119,8 +157,16 @@ def _last_common_epoch(rs: list[Run]) -> int | None:
     return max(common) if common else None
 
 
-def _values(rs: list[Run], epoch: int | None, key: str) -> list[float]:
-    return [(r.evals or r.curve)[epoch][key] for r in rs if epoch is not None and epoch in (r.evals or r.curve)]
+def _values(rs: list[Run], epoch: int | None, key: str) -> tuple[list[float], list]:
+    """The runs' ``key`` at ``epoch`` and the distinct episode counts behind them (None where a
+    result does not say, e.g. training-batch success from metrics.csv)."""
+    res = [(r.evals or r.curve)[epoch] for r in rs if epoch is not None and epoch in (r.evals or r.curve)]
+    counts = sorted({x.get("episodes") for x in res}, key=lambda c: (c is None, c or 0))
+    return [x[key] for x in res], counts
+
+
+def _mixed(counts: list) -> str:
+    return "mixed episode counts " + "/".join("?" if c is None else str(c) for c in counts)
 
 
 def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool = True) -> str:
@@ -145,8 +191,11 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                 for e in envs:
                     rs = groups.get((block, e, m), [])
                     ep = _last_common_epoch(rs) if epoch is None else epoch
-                    vals = _values(rs, ep, key)
-                    cell = _cell(vals, fmt) + (f" @{ep}" if ep is not None and vals else "")
+                    vals, counts = _values(rs, ep, key)
+                    if len(counts) > 1:  # a 5-episode evaluation is no sample of a 100-episode one
+                        cell = f"not averaged: {_mixed(counts)} (n={len(vals)}) @{ep}"
+                    else:
+                        cell = _cell(vals, fmt) + (f" @{ep}" if ep is not None and vals else "")
                     if thesis is not None:
                         ref = thesis[metric].get(block, {}).get(m)
                         if ref is not None and ref[ENVS.index(e)] is not None:
@@ -179,10 +228,12 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
         last_common = _last_common_epoch([r for rs in by_method.values() for r in rs])
         # dict.fromkeys: when the last common epoch is also a listed one, rank it once.
         for ep in dict.fromkeys(last_common if e is None else e for e in epochs):
-            stats = {}
+            stats, mixed = {}, []
             for m, rs in by_method.items():
-                vals = _values(rs, ep, "mean_steps")
-                if vals:
+                vals, counts = _values(rs, ep, "mean_steps")
+                if len(counts) > 1:
+                    mixed.append(f"{m}: {_mixed(counts)}, not ranked")
+                elif vals:
                     stats[m] = (*mean_ci95(vals), len(vals))
             if len(stats) < 2:
                 continue
@@ -198,7 +249,8 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
             th = " < ".join(f"{m} {ref[m]:.1f}" for m in theirs) if len(theirs) >= 2 else "-"
             same = ("-" if len(theirs) < 2 else
                     "yes" if [m for m in ours if m in ref] == theirs else "no")
-            lines.append(f"| {block} | {env} | {ep} | {' '.join(parts)} | {th} | {same} |")
+            note = f" ({'; '.join(mixed)})" if mixed else ""
+            lines.append(f"| {block} | {env} | {ep} | {' '.join(parts)}{note} | {th} | {same} |")
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
