@@ -81,6 +81,12 @@ def test_quat_multiply():
     wxyz = lambda r: torch.as_tensor(r.as_quat()[:, [3, 0, 1, 2]])  # noqa: E731
     assert quat_err(quat_multiply(wxyz(a), wxyz(b)), (a * b).as_quat()) < 1e-12
     assert quat_multiply(wxyz(a)[:1], wxyz(b).reshape(4, 25, 4)).shape == (4, 25, 4)
+    # Non-unit input: the exact Hamilton product (|p q| = |p| |q|), the same rotation.
+    p, q = 2.0 * wxyz(a), 0.5 * wxyz(b)
+    pq = quat_multiply(p, q)
+    torch.testing.assert_close(torch.linalg.vector_norm(pq, dim=-1), torch.ones(100, dtype=pq.dtype))
+    torch.testing.assert_close(quat_to_matrix(quat_multiply(3.0 * wxyz(a), wxyz(b))),
+                               quat_to_matrix(wxyz(a)) @ quat_to_matrix(wxyz(b)))
 
 
 def test_so3_log_axis_near_pi():
@@ -313,6 +319,14 @@ def test_bad_input():
         bad("rotation vector contains NaN or inf", fn, torch.tensor([0.0, inf, 1]))
     for fn in (wrap_angle, so2_exp):
         bad("angle contains NaN or inf", fn, torch.tensor([0.0, nan]))
+
+    one = torch.tensor([1.0, 0, 0, 0])
+    bad(r"quat_multiply p: expected shape \(\.\.\., 4\), got \(2, 3\)", quat_multiply, torch.ones(2, 3), one)
+    bad(r"quat_multiply q: expected shape \(\.\.\., 4\), got \(4,\s?5\)", quat_multiply, one, torch.ones(4, 5))
+    bad(r"quat_multiply q .* NaN or inf at batch index \(1,\)", quat_multiply, one,
+        torch.tensor([[1.0, 0, 0, 0], [nan, 0, 0, 0]]))
+    bad(r"quat_multiply p .* zero norm", quat_multiply, torch.zeros(4), one)
+    bad("floating-point", quat_multiply, torch.ones(4, dtype=torch.long), one)
 
     bad(r"unknown manifold 'SE3'; valid names: R2, R2xSO2, R3, R3xSO3", goal_frame_log,
         torch.zeros(3), "SE3")

@@ -393,3 +393,60 @@ def test_a_restored_shorter_run_without_checkpoint_is_retrained_not_mixed(tiny_g
     mirrored = arch / "box2d_baseline" / "mlp" / "seed_0"
     assert sorted(p.name for p in (mirrored / "eval").glob("epoch_*.json")) == ["epoch_3.json"]
     assert sorted(p.name for p in (mirrored / "policy").iterdir()) == ["epoch_3.pt"]
+
+
+# ----------------------------------------------------------------------------- report grouping
+def _report_run(root, name, method, seed, epoch, steps, episodes, mtime):
+    """A run directory as the report reads it: config.yaml, one evaluation, metrics.csv."""
+    from omegaconf import OmegaConf
+
+    from msvf_rl.training.config import TrainConfig
+
+    run = root / name
+    (run / "eval").mkdir(parents=True)
+    cfg = OmegaConf.structured(TrainConfig)
+    cfg.policy.method, cfg.seed = method, seed
+    OmegaConf.save(cfg, run / "config.yaml")
+    (run / "eval" / f"epoch_{epoch}.json").write_text(json.dumps(
+        {"epoch": epoch, "episodes": episodes, "success_rate": 1.0, "mean_steps": steps}))
+    (run / "metrics.csv").write_text(f"epoch,frames,wall_s\n{epoch},{epoch * 10_000},60.0\n")
+    for p in (run / "config.yaml", run / "metrics.csv"):
+        os.utime(p, (mtime, mtime))
+    return run
+
+
+def test_report_counts_a_seed_trained_twice_once(tmp_path):
+    from msvf_rl.report import main
+    from msvf_rl.training.report import find_runs, tables_markdown
+
+    old = _report_run(tmp_path, "quickstart", "msvf_residual", 0, 300, 90.0, 100, mtime=1_000)
+    new = _report_run(tmp_path, "sweep_s0", "msvf_residual", 0, 300, 60.0, 100, mtime=2_000)
+    _report_run(tmp_path, "sweep_s1", "msvf_residual", 1, 300, 70.0, 100, mtime=2_000)
+    runs = find_runs([tmp_path])
+    assert sorted((r.seed, r.path.name) for r in runs) == [(0, "sweep_s0"), (1, "sweep_s1")]
+    assert next(r for r in runs if r.seed == 0).duplicates == [old]
+    # n = 2 seeds, the mean of the latest seed-0 run (60) and seed 1 (70), not of three runs.
+    assert "| msvf_residual | 65.00 ± " in tables_markdown(runs, with_thesis=False)
+    assert "(n=2) @300" in tables_markdown(runs, with_thesis=False)
+    out = tmp_path / "report"
+    assert main([str(tmp_path), "--out", str(out), "--no-thesis"]) == 0
+    md = (out / "tables.md").read_text()
+    assert "## Runs not counted" in md and f"counted {new}; not counted (older): {old}" in md
+
+
+def test_report_does_not_average_mixed_episode_counts(tmp_path):
+    from msvf_rl.training.report import find_runs, ordering_markdown, tables_markdown
+
+    _report_run(tmp_path, "s0", "msvf_residual", 0, 300, 60.0, 5, mtime=1_000)
+    _report_run(tmp_path, "s1", "msvf_residual", 1, 300, 70.0, 100, mtime=1_000)
+    for s in (0, 1, 2):
+        _report_run(tmp_path, f"mlp{s}", "mlp", s, 300, 80.0 + s, 100, mtime=1_000)
+    _report_run(tmp_path, "lin0", "linear_residual", 0, 300, 90.0, 100, mtime=1_000)
+    runs = find_runs([tmp_path])
+    md = tables_markdown(runs, with_thesis=False)
+    row = next(ln for ln in md.splitlines() if ln.startswith("| msvf_residual"))
+    assert "not averaged: mixed episode counts 5/100 (n=2) @300" in row and "65.00" not in row
+    assert "| mlp | 81.00 ± " in md  # the others are unaffected
+    order = next(ln for ln in ordering_markdown(runs, epochs=(None,)).splitlines() if ln.startswith("| baseline"))
+    assert "mlp 81.0 (n=3) < linear_residual 90.0 (n=1)" in order
+    assert "msvf_residual: mixed episode counts 5/100, not ranked" in order

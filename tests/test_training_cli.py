@@ -4,6 +4,7 @@ never touches what is already on disk; a killed run resumes to the same result."
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
@@ -25,12 +26,20 @@ SMALL = [
     "eval_episodes=4",
     "progress=false",
     "tensorboard=false",
-    "threads=1",
 ]
+# Checks that end before any env or directory exists take seconds (~4 s quiet); this bound only
+# catches a check that waits for the envs to be built (42-59 s once), with room for a loaded machine.
+FAST_FAIL_S = 40
+
+
+def cli_env() -> dict:
+    # PYTHONPATH: the commands run this checkout's code, also from another working directory.
+    path = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0", "PYTHONPATH": path}
 
 
 def run_cli(module: str, *args: str, timeout: float = 300, check_rc: int | None = None, cwd=REPO):
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
+    env = cli_env()
     proc = subprocess.run(
         [sys.executable, "-m", module, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
     )
@@ -63,7 +72,29 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
     line = error_line(proc)
     for s in must_contain:
         assert s in line, line
-    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+    assert not (tmp_path / "run").exists()  # checked before Hydra creates the run dir
+
+
+@pytest.mark.parametrize(
+    "override, must_contain",
+    [
+        ("num_envs=0", "num_envs=0 is not valid; it must be > 0"),
+        ("epochs=-1", "epochs=-1 is not valid; it must be > 0"),
+        ("clearance=1", "clearance=1.0 is not valid; it must be in (0, 0.05) metres"),
+        ("threads=-2", "threads=-2 is not valid; it must be >= 0"),
+        ("device=cuda", "device=cuda but torch.cuda.is_available() is False"),
+        ("resume=missing_run", "resume=missing_run does not exist"),
+    ],
+)
+def test_bad_value_fails_fast_and_creates_no_directory(override, must_contain, tmp_path):
+    if override == "device=cuda" and torch.cuda.is_available():
+        pytest.skip("a CUDA device is available")
+    t0 = time.monotonic()
+    proc = run_cli("msvf_rl.train", override, cwd=tmp_path, timeout=300)  # default outputs/<time>_... run dir
+    elapsed = time.monotonic() - t0
+    assert must_contain in error_line(proc)
+    assert list(tmp_path.iterdir()) == []
+    assert elapsed < FAST_FAIL_S, f"{override} took {elapsed:.0f} s to fail"
 
 
 def _digest(d: Path) -> dict[str, str]:
@@ -76,6 +107,16 @@ def test_command_without_run_dir_fails_and_writes_nothing(module, tmp_path):
     line = error_line(run_cli(module, "episodes=2", cwd=tmp_path))
     assert "run=<run_dir> is required" in line
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("module", ["msvf_rl.evaluate", "msvf_rl.record"])
+def test_command_on_a_missing_run_creates_nothing(module, tmp_path):
+    # It once printed the right error after creating <run>/eval/.hydra_logs/...
+    cwd, run = tmp_path / "cwd", tmp_path / "nonexistent" / "run"
+    cwd.mkdir()
+    line = error_line(run_cli(module, f"run={run}", cwd=cwd, timeout=120))
+    assert f"run={run} does not exist" in line
+    assert [p.name for p in tmp_path.iterdir()] == ["cwd"] and list(cwd.iterdir()) == []
 
 
 def test_resume_from_missing_or_corrupt_checkpoint_fails_and_keeps_files(tmp_path):
@@ -92,6 +133,20 @@ def test_resume_from_missing_or_corrupt_checkpoint_fails_and_keeps_files(tmp_pat
     line = error_line(proc)
     assert "checkpoint.pt" in line and "corrupt" in line
     assert _digest(run) == before
+
+
+def wait_for_checkpoint(proc, run_dir: Path, epoch: int, timeout: float = 600) -> None:
+    """Until ``run_dir``'s checkpoint holds ``epoch`` (an event, however loaded the machine;
+    the timeout only stops a run that hangs)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if (run_dir / "checkpoint.pt").exists() and torch.load(run_dir / "checkpoint.pt", weights_only=False)["epoch"] >= epoch:
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"training ended before its checkpoint of epoch {epoch}: {proc.stderr.read()[-2000:]}")
+        time.sleep(0.05)
+    proc.kill()
+    pytest.fail(f"no checkpoint of epoch {epoch} within {timeout} s")
 
 
 def _final_state(run_dir: Path) -> dict:
@@ -115,19 +170,12 @@ def test_killed_run_resumes_to_the_uninterrupted_result(workers, tmp_path):
     small = [*SMALL, f"env.workers={workers}"]
     run_cli("msvf_rl.train", *small, f"epochs={epochs}", f"hydra.run.dir={ref}", check_rc=0)
 
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "msvf_rl.train", *small, f"epochs={epochs}", f"hydra.run.dir={cut}"],
-        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        cwd=REPO, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )
-    deadline = time.time() + 240
     # Kill in the middle of the third epoch: after the checkpoint of epoch 2 is on disk.
-    while time.time() < deadline:
-        if (cut / "checkpoint.pt").exists() and torch.load(cut / "checkpoint.pt", weights_only=False)["epoch"] >= 2:
-            break
-        if proc.poll() is not None:
-            pytest.fail(f"training ended before it could be killed: {proc.stderr.read()[-2000:]}")
-        time.sleep(0.05)
+    wait_for_checkpoint(proc, cut, epoch=2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     killed_at = _final_state(cut)["epoch"]
@@ -146,10 +194,69 @@ def test_seed_sweep_runs_every_job(launcher, tmp_path):
     from omegaconf import OmegaConf
 
     tiny = ["epochs=1", "num_envs=2", "ppo.horizon=10", "ppo.minibatch_size=20", "eval_episodes=0",
-            "progress=false", "tensorboard=false", "threads=1"]
+            "progress=false", "tensorboard=false"]
     run_cli("msvf_rl.train", "-m", f"hydra/launcher={launcher}", "seed=0,1", *tiny,
             f"hydra.sweep.dir={tmp_path}", check_rc=0)
     for seed in (0, 1):
         run = tmp_path / f"box2d_msvf_residual_vicFalse_s{seed}"
         assert OmegaConf.load(run / "config.yaml").seed == seed
         assert torch.load(run / "checkpoint.pt", weights_only=False)["epoch"] == 1
+
+
+def _csv(path: Path):
+    import csv
+
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        return reader.fieldnames, list(reader)
+
+
+def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
+    """A run and its resume from the same working directory: one run dir, nothing else (no
+    outputs/<time>_... of the resume), the start banner names it, metrics.csv has one complete
+    header with the evaluation columns, empty outside snapshot epochs."""
+    from msvf_rl.training.ppo import EVAL_COLUMNS
+
+    run = tmp_path / "run"
+    first = run_cli("msvf_rl.train", *SMALL, "epochs=1", f"hydra.run.dir={run}", cwd=tmp_path, check_rc=0)
+    banner = first.stdout.splitlines()[0]
+    assert banner.startswith("msvf_rl.train: training box2d/msvf_residual seed 0, 1 epochs, threads=1, in ")
+    assert banner.endswith(str(run))
+    for noise in ("OpenGL.acceleratesupport", "[absl]", "MUJOCO_GL="):
+        assert noise not in first.stdout + first.stderr
+    hydra_before = _digest(run / ".hydra")
+
+    resumed = run_cli("msvf_rl.train", f"resume={run}", "epochs=4", cwd=tmp_path, check_rc=0)
+    assert f"msvf_rl.train: resuming box2d/msvf_residual seed 0, 4 epochs, threads=1, in {run}" in resumed.stdout
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]
+    assert _digest(run / ".hydra") == hydra_before  # the original run's Hydra record is kept
+    header, rows = _csv(run / "metrics.csv")
+    assert list(header[-2:]) == list(EVAL_COLUMNS)
+    assert [r["epoch"] for r in rows] == ["1", "2", "3", "4"]
+    # Evaluated: the last epoch of each call (1, 4) and every eval_every=2; the others empty.
+    assert [r["eval_success"] != "" for r in rows] == [True, True, False, True]
+    assert [r["eval_steps"] != "" for r in rows] == [True, True, False, True]
+    assert float(rows[1]["eval_success"]) == json.loads((run / "eval" / "train_epoch_2.json").read_text())["success_rate"]
+
+
+def test_ctrl_c_ends_with_one_line_and_an_intact_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "msvf_rl.train", *SMALL, "epochs=1000", "eval_episodes=0", f"hydra.run.dir={run}"],
+        cwd=tmp_path, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        wait_for_checkpoint(proc, run, epoch=1)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err  # not a traceback
+    epoch = _final_state(run)["epoch"]
+    assert lines[0] == (f"msvf_rl.train: interrupted; {run / 'checkpoint.pt'} holds epoch {epoch}: "
+                        f"continue with python -m msvf_rl.train resume={run}")
+    _, rows = _csv(run / "metrics.csv")
+    assert int(rows[-1]["epoch"]) >= epoch  # the checkpoint matches (or trails) the metrics

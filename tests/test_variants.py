@@ -10,6 +10,7 @@ exercises ``msvf_rl.training.ppo.train`` end to end.
 
 from __future__ import annotations
 
+import csv
 import itertools
 import json
 import math
@@ -27,7 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from msvf_rl.modules.policy import ResidualPolicyMean
 from msvf_rl.training.cli import CONF_DIR
 from msvf_rl.training.config import ConfigError, EvaluateConfig, register_configs, validate_config
-from msvf_rl.training.ppo import build_env, build_models, env_info, policy_keys, train
+from msvf_rl.training.ppo import build_env, build_models, env_info, metrics_columns, policy_keys, train
 
 register_configs()
 
@@ -59,7 +60,6 @@ TINY = [
     "eval_every=1",
     "progress=false",
     "tensorboard=false",
-    "threads=1",
 ]
 EXPERIMENTS = ("baseline", "fixed_rotation", "vic", "force_obs", "gains_only", "ubongo", "reduced_clearance")
 
@@ -355,6 +355,14 @@ def test_variant_trains(task, variant, method, tmp_path):
     log_std = [v for k, v in ckpt["actor"].items() if k.endswith("log_std")]
     assert log_std[0].shape == (C + G,)
     assert (tmp_path / "policy" / "epoch_2.pt").is_file()
+    # metrics.csv: the header fixed by the configuration, every column but the evaluation's
+    # (eval_episodes=0) filled in every row: no key of a row is missing from the header.
+    with open(tmp_path / "metrics.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    assert reader.fieldnames == metrics_columns(cfg) and len(rows) == 2
+    for r in rows:
+        assert [k for k, v in r.items() if v == ""] == ["eval_success", "eval_steps"], r
     saved = OmegaConf.load(tmp_path / "config.yaml")
     assert (saved.vic, saved.learn_rotation, saved.force_obs, saved.policy.residual_output) == (
         cfg.vic, cfg.learn_rotation, cfg.force_obs, cfg.policy.residual_output)

@@ -48,15 +48,18 @@ class DiskFullError(OSError):
 
 
 def _current_umask() -> int:
-    # os.umask is the only portable way to read the mask, and it sets one: put it back at once.
+    """The process's umask. Linux shows it in /proc (read-only, so safe beside threads that
+    create files); elsewhere os.umask is the only way to read it, and it sets one: put back."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
-
-
-# mkstemp creates its files with mode 0600; a run file should be as readable as any file the
-# user writes (lab mates reading a shared run). Read once, at import, before any thread runs.
-_FILE_MODE = 0o666 & ~_current_umask()
 
 
 def _is_disk_full(exc: BaseException) -> bool:
@@ -80,7 +83,9 @@ def atomic_write_bytes(path: Path, write) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
-        os.chmod(tmp, _FILE_MODE)
+        # mkstemp creates its files with mode 0600; a run file should be as readable as any
+        # file the user writes (lab mates reading a shared run).
+        os.chmod(tmp, 0o666 & ~_current_umask())
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
