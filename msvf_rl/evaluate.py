@@ -122,7 +122,10 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
                 scale_action_std(actor, factors)
             env.set_seed(ecfg.seed)  # every snapshot sees the same start states
             torch.manual_seed(ecfg.seed)
-            stats = run_episodes(env, actor, ecfg.episodes, ecfg.deterministic, info["max_steps"])
+            # A bar on a terminal only: scripts that capture the output (benchmarks/reproduce.py)
+            # get the one result line per snapshot.
+            stats = run_episodes(env, actor, ecfg.episodes, ecfg.deterministic, info["max_steps"],
+                                 progress=f"{PROG} epoch {epoch}" if sys.stderr.isatty() else None)
             res = {
                 "epoch": epoch,
                 **stats.to_dict(),

@@ -185,7 +185,7 @@ def _load_example():
     return module
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(900)  # ~10 s quiet; far above for a loaded machine
 @pytest.mark.parametrize("method", ["msvf_residual", "mlp"])
 def test_reuse_in_plain_torchrl_ppo(method):
     """TorchRL's PendulumEnv + Collector + GAE + ClipPPOLoss with our actor and critic."""

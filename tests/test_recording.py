@@ -214,7 +214,7 @@ def test_record_command_writes_mcap_and_video(tmp_path):
 
     run = make_run_dir(tmp_path / "run", vic=False, steps=4)
     proc = cli("msvf_rl.record", f"run={run}", "episodes=1")
-    out, err = proc.communicate(timeout=120)
+    out, err = proc.communicate(timeout=600)  # ~15 s quiet; far above for a loaded machine
     assert proc.returncode == 0, err
     mcap, video = run / "recordings" / "epoch_0.mcap", run / "recordings" / "epoch_0.mp4"
     assert str(mcap) in out and str(video) in out
@@ -234,9 +234,16 @@ def test_sigint_leaves_a_readable_recording(tmp_path):
         # Hydra logs to stdout too; wait for the line printed when the recording starts.
         started = any("msvf_rl.record: recording" in line for line in iter(proc.stdout.readline, ""))
         assert started, f"the recording did not start (exit status {proc.poll()})"
-        time.sleep(1.5)
+        # Interrupt once messages are on disk: the file stays empty (header and schemas sit in
+        # the write buffer) until the first chunk of hundreds of steps is written. An event, not
+        # a fixed sleep, so a loaded machine only takes longer (about 11 s after the start quiet).
+        deadline = time.monotonic() + 600
+        while not (out.is_file() and out.stat().st_size > 0):
+            assert proc.poll() is None, f"the recording ended early (exit status {proc.returncode})"
+            assert time.monotonic() < deadline, "no MCAP chunk written within 600 s"
+            time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=300)  # it stops after the current step
     finally:
         if proc.poll() is None:
             proc.kill()

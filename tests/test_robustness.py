@@ -123,7 +123,7 @@ def tiny_grid(tmp_path_factory):
     proc = subprocess.run(
         [sys.executable, "benchmarks/reproduce.py", "--root", str(root), "--docs", str(docs), *TINY, "--max-runs", "1",
          "--robustness"],
-        cwd=REPO, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        cwd=REPO, capture_output=True, text=True, timeout=1800, env={**os.environ, "OMP_NUM_THREADS": "1"})  # ~100 s quiet
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return root, docs
 

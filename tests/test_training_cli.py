@@ -38,7 +38,7 @@ def cli_env() -> dict:
     return {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0", "PYTHONPATH": path}
 
 
-def run_cli(module: str, *args: str, timeout: float = 300, check_rc: int | None = None, cwd=REPO):
+def run_cli(module: str, *args: str, timeout: float = 900, check_rc: int | None = None, cwd=REPO):
     env = cli_env()
     proc = subprocess.run(
         [sys.executable, "-m", module, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
@@ -260,3 +260,17 @@ def test_ctrl_c_ends_with_one_line_and_an_intact_checkpoint(tmp_path):
                         f"continue with python -m msvf_rl.train resume={run}")
     _, rows = _csv(run / "metrics.csv")
     assert int(rows[-1]["epoch"]) >= epoch  # the checkpoint matches (or trails) the metrics
+
+
+def test_evaluate_epoch_last_and_n(tmp_path):
+    from msvf_rl.evaluate import select_epoch
+    from msvf_rl.training.config import ConfigError
+    from msvf_rl.training.run_files import CheckpointError
+
+    snaps = {50: tmp_path / "epoch_50.pt", 100: tmp_path / "epoch_100.pt"}
+    assert select_epoch("last", snaps, tmp_path) == 100
+    assert select_epoch("50", snaps, tmp_path) == 50
+    with pytest.raises(CheckpointError, match=r"epoch=300 has no snapshot .* available: \[50, 100\] \(or epoch=last\)"):
+        select_epoch("300", snaps, tmp_path)
+    with pytest.raises(ConfigError, match="epoch=latest is not valid; give a snapshot epoch .* or epoch=last"):
+        select_epoch("latest", snaps, tmp_path)

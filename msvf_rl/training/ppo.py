@@ -32,7 +32,6 @@ from torchrl.objectives.value import GAE
 from msvf_rl.envs import make_env
 from msvf_rl.envs.transforms import QuaternionSignDuplication
 from msvf_rl.modules import find_msvf, make_actor, make_critic, prior_diagnostics
-from msvf_rl.training.config import ConfigError
 from msvf_rl.training.evaluation import run_episodes
 from msvf_rl.training.run_files import (
     CheckpointError,
