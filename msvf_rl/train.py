@@ -14,6 +14,7 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail, quote_override
 from msvf_rl.training.config import ConfigError, TrainConfig, register_configs, validate_config
@@ -38,7 +39,14 @@ def resumed_config(cfg, overridden: set[str]):
     if not (run_dir / "checkpoint.pt").is_file():
         raise CheckpointError(f"{str(run_dir)!r} holds no checkpoint.pt to resume from "
                               "(the run ended before its first epoch finished)")
-    out = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
+    # Loaded here too (not only by the training), so a corrupt checkpoint fails before Hydra
+    # creates anything; torch is imported already (run_files).
+    load_checkpoint(run_dir / "checkpoint.pt", required=("format", "epoch", "actor"))
+    try:
+        out = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
+    except OmegaConfBaseException as exc:
+        raise CheckpointError(f"{run_dir / 'config.yaml'} is not a msvf_rl training configuration "
+                              f"({str(exc).splitlines()[0]})") from None
     for key in RESUME_OVERRIDES:
         if key in overridden:
             out[key] = cfg[key]
@@ -63,6 +71,10 @@ def precheck(argv: list[str]) -> list[str]:
     try:
         if cfg.resume:
             cfg = resumed_config(cfg, _override_keys(argv))
+            fixed = sorted(k for k in _override_keys(argv) - {"resume", *RESUME_OVERRIDES} if k.split(".")[0] != "hydra")
+            if fixed:  # once ignored without a word
+                raise ConfigError(f"resume= continues {cfg.resume} with its own configuration: {', '.join(fixed)} "
+                                  f"cannot change (only {', '.join(RESUME_OVERRIDES)} may be given)")
         validate_config(cfg)
     except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))

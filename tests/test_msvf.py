@@ -245,11 +245,11 @@ def integrate_until_goal(m: MSVFNominal, x: torch.Tensor, tol: float = 1e-3, eta
     return reach, worst_increase
 
 
-STABILITY_SEEDS = 3  # 5 once: ~90 s per case quiet, over 600 s on a loaded machine
+STABILITY_SEEDS = 3  # 5 once: ~90 s per case quiet, 622 s at load 4 (over its timeout)
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1800)  # ~55 s per case quiet; far above, for a loaded machine
+@pytest.mark.timeout(1800)  # 95-160 s per case measured at load 5; far above that
 @pytest.mark.parametrize("speed", ["exp_tanh", "min_softplus"])
 @pytest.mark.parametrize("manifold", ROT_MANIFOLDS)
 def test_stability_random_inits_and_after_regression(manifold, speed):

@@ -225,6 +225,9 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
     for noise in ("OpenGL.acceleratesupport", "[absl]", "MUJOCO_GL="):
         assert noise not in first.stdout + first.stderr
     hydra_before = _digest(run / ".hydra")
+    refused = run_cli("msvf_rl.train", f"resume={run}", "env=box3d", "ppo.lr_actor=1e-3", cwd=tmp_path, timeout=300)
+    assert (f"resume= continues {run} with its own configuration: env, ppo.lr_actor cannot change "
+            "(only epochs, threads, progress may be given)") in error_line(refused)
 
     resumed = run_cli("msvf_rl.train", f"resume={run}", "epochs=4", cwd=tmp_path, check_rc=0)
     assert f"msvf_rl.train: resuming box2d/msvf_residual seed 0, 4 epochs, threads=1, in {run}" in resumed.stdout
