@@ -5,10 +5,13 @@ Layout of ``<run_dir>``::
     config.yaml        resolved TrainConfig
     versions.json      python and package versions
     git.json           commit and dirty flag of the msvf_rl source tree
-    metrics.csv        one row per epoch
+    metrics.csv        one row per epoch, columns fixed by the config (ppo.metrics_columns)
     checkpoint.pt      full training state after the last finished epoch (atomic)
     policy/epoch_N.pt  policy snapshots every eval_every epochs
     eval/epoch_N[_det][_noiseS][_tag].json   evaluation results
+
+Files are written atomically (``atomic_write_bytes``) with the permissions the user's umask
+gives, and a full disk is reported as ``DiskFullError`` naming the file.
 """
 
 from __future__ import annotations
