@@ -277,3 +277,33 @@ def test_evaluate_epoch_last_and_n(tmp_path):
         select_epoch("300", snaps, tmp_path)
     with pytest.raises(ConfigError, match="epoch=latest is not valid; give a snapshot epoch .* or epoch=last"):
         select_epoch("latest", snaps, tmp_path)
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_disk_full_is_one_line_and_the_last_checkpoint_survives(tmp_path):
+    """The second checkpoint write lands on a full disk (/dev/full), through the real writer."""
+    run = tmp_path / "run"
+    child = """
+import os, runpy, sys, tempfile
+real, writes = tempfile.mkstemp, []
+def mkstemp(prefix="", dir=None, **kw):
+    fd, path = real(prefix=prefix, dir=dir, **kw)
+    if prefix == ".checkpoint.pt.":
+        writes.append(path)
+        if len(writes) >= 2:
+            os.close(fd)
+            fd = os.open("/dev/full", os.O_WRONLY)
+    return fd, path
+tempfile.mkstemp = mkstemp
+sys.argv = ["msvf_rl.train", *sys.argv[1:]]
+runpy.run_module("msvf_rl.train", run_name="__main__", alter_sys=True)
+"""
+    proc = subprocess.run([sys.executable, "-c", child, *SMALL, "epochs=3", "eval_episodes=0", f"hydra.run.dir={run}"],
+                          cwd=tmp_path, env=cli_env(), capture_output=True, text=True, timeout=900)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 1 and len(lines) == 1, proc.stderr
+    assert lines[0] == (f"msvf_rl.train: error: disk full while writing {run / 'checkpoint.pt'} (its previous "
+                        f"version, if any, is intact); free some space, then continue with "
+                        f"python -m msvf_rl.train resume={run}")
+    assert _final_state(run)["epoch"] == 1
+    assert not [p for p in run.iterdir() if p.name.startswith(".checkpoint.pt.")]  # no temp file left
