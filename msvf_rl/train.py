@@ -29,9 +29,11 @@ register_configs()
 RESUME_OVERRIDES = ("epochs", "threads", "progress")
 
 
-def resumed_config(cfg, overridden: set[str]):
+def resumed_config(cfg, overridden: set[str], load_checkpoint_too: bool = False):
     """The configuration a ``resume=<run_dir>`` run continues with: the run's own, except the
-    RESUME_OVERRIDES given on the command line."""
+    RESUME_OVERRIDES given on the command line. ``load_checkpoint_too``: also load the
+    checkpoint (the training loads it again), so that a corrupt one fails before Hydra creates
+    anything."""
     run_dir = Path(cfg.resume)
     if not run_dir.is_dir():
         raise CheckpointError(f"resume={run_dir} does not exist; give a run directory written by python -m {PROG}")
@@ -39,9 +41,8 @@ def resumed_config(cfg, overridden: set[str]):
     if not (run_dir / "checkpoint.pt").is_file():
         raise CheckpointError(f"{str(run_dir)!r} holds no checkpoint.pt to resume from "
                               "(the run ended before its first epoch finished)")
-    # Loaded here too (not only by the training), so a corrupt checkpoint fails before Hydra
-    # creates anything; torch is imported already (run_files).
-    load_checkpoint(run_dir / "checkpoint.pt", required=("format", "epoch", "actor"))
+    if load_checkpoint_too:
+        load_checkpoint(run_dir / "checkpoint.pt", required=("format", "epoch", "actor"))
     try:
         out = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
     except OmegaConfBaseException as exc:
@@ -59,8 +60,8 @@ def _override_keys(argv: list[str]) -> set[str]:
 
 
 def precheck(argv: list[str]) -> list[str]:
-    """Everything that can be checked before Hydra creates the run directory, in seconds
-    (no env, no torch unless device=cuda): a bad value ends here with one line and leaves no
+    """Everything that can be checked before Hydra creates the run directory, in seconds (no
+    env is built, torchrl is not imported): a bad value ends here with one line and leaves no
     folder behind. Returns extra overrides: a resume writes into the run it resumes (its Hydra
     log appended to <run>/train.log, its .hydra/ left as the original run wrote it) instead
     of a new, empty outputs/<time>_... folder."""
@@ -70,7 +71,7 @@ def precheck(argv: list[str]) -> list[str]:
         return []
     try:
         if cfg.resume:
-            cfg = resumed_config(cfg, _override_keys(argv))
+            cfg = resumed_config(cfg, _override_keys(argv), load_checkpoint_too=True)
             fixed = sorted(k for k in _override_keys(argv) - {"resume", *RESUME_OVERRIDES} if k.split(".")[0] != "hydra")
             if fixed:  # once ignored without a word
                 raise ConfigError(f"resume= continues {cfg.resume} with its own configuration: {', '.join(fixed)} "
