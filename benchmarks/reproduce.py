@@ -64,6 +64,8 @@ ROOT = Path("outputs/reproduce")
 DOCS = Path("docs/results.md")
 ARCHIVE = Path("docs/results/runs")  # the archive of ROOT (committed: the grid's durable state)
 EPISODES = 1000
+# Written by benchmarks/prior_ablation.py and docs of the demonstrations work; appended to DOCS.
+EXTRA_SECTIONS = (Path("docs/results/prior_ablation.md"), Path("docs/results/priors_from_demos.md"))
 # Training options of every run (the thesis settings are the defaults of python -m msvf_rl.train:
 # 100 envs x 100 steps per epoch, conf/ppo/thesis.yaml); snapshots every 50 epochs.
 COMMON = ("threads=1", "eval_every=50")
@@ -587,6 +589,10 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     out.append(cost_markdown(found) if found else "No run started yet.")
     out.append("")
 
+    # Sections other benchmarks keep (the prior ablation, priors from demonstrations), verbatim.
+    for extra in EXTRA_SECTIONS:
+        if extra.is_file():
+            out += [extra.read_text().rstrip(), ""]
     out.append("## Commands\n")
     out.append("Training: `python -m msvf_rl.train` with the overrides below (the resolved configuration is the "
                "run's `config.yaml`); an interrupted run was continued with the `resume=` command listed after it. "

@@ -2,7 +2,7 @@
 
 Sweeps: ``python -m msvf_rl.train -m seed='range(3)' policy=mlp,msvf_residual``
 (``hydra/launcher=joblib`` for parallel local runs, ``hydra/launcher=slurm`` on a cluster).
-Resume: ``python -m msvf_rl.train resume=<run_dir>``.
+Resume: ``python -m msvf_rl.train resume=<run_dir>`` (writes into that run directory).
 """
 
 from __future__ import annotations
@@ -14,54 +14,136 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail
+from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail, quote_override
 from msvf_rl.training.config import ConfigError, TrainConfig, register_configs, validate_config
-from msvf_rl.training.run_files import CheckpointError, load_run_config
+from msvf_rl.training.run_files import CheckpointError, DiskFullError, load_checkpoint, load_run_config
 
 PROG = "msvf_rl.train"
 register_configs()
+
+
+# What a resumed run may change on the command line: its epoch budget (it may grow) and how it
+# runs on this machine; everything else is the run's own configuration.
+RESUME_OVERRIDES = ("epochs", "threads", "progress")
+
+
+def resumed_config(cfg, overridden: set[str], load_checkpoint_too: bool = False):
+    """The configuration a ``resume=<run_dir>`` run continues with: the run's own, except the
+    RESUME_OVERRIDES given on the command line. ``load_checkpoint_too``: also load the
+    checkpoint (the training loads it again), so that a corrupt one fails before Hydra creates
+    anything."""
+    run_dir = Path(cfg.resume)
+    if not run_dir.is_dir():
+        raise CheckpointError(f"resume={run_dir} does not exist; give a run directory written by python -m {PROG}")
+    saved = load_run_config(run_dir)
+    if not (run_dir / "checkpoint.pt").is_file():
+        raise CheckpointError(f"{str(run_dir)!r} holds no checkpoint.pt to resume from "
+                              "(the run ended before its first epoch finished)")
+    if load_checkpoint_too:
+        load_checkpoint(run_dir / "checkpoint.pt", required=("format", "epoch", "actor"))
+    try:
+        out = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
+    except OmegaConfBaseException as exc:
+        raise CheckpointError(f"{run_dir / 'config.yaml'} is not a msvf_rl training configuration "
+                              f"({str(exc).splitlines()[0]})") from None
+    for key in RESUME_OVERRIDES:
+        if key in overridden:
+            out[key] = cfg[key]
+    out.resume = str(run_dir)
+    return out
+
+
+def _override_keys(argv: list[str]) -> set[str]:
+    return {a.split("=", 1)[0].lstrip("+~") for a in argv if "=" in a and not a.startswith("-")}
+
+
+def precheck(argv: list[str]) -> list[str]:
+    """Everything that can be checked before Hydra creates the run directory, in seconds (no
+    env is built, torchrl is not imported): a bad value ends here with one line and leaves no
+    folder behind. Returns extra overrides: a resume writes into the run it resumes (its Hydra
+    log appended to <run>/train.log, its .hydra/ left as the original run wrote it) instead
+    of a new, empty outputs/<time>_... folder."""
+    check_overrides(PROG, argv, TrainConfig, groups=("env", "policy", "ppo", "experiment"))
+    cfg = check_composition(PROG, argv, "config")
+    if cfg is None:  # a sweep (-m): each job checks its own configuration
+        return []
+    try:
+        if cfg.resume:
+            cfg = resumed_config(cfg, _override_keys(argv), load_checkpoint_too=True)
+            fixed = sorted(k for k in _override_keys(argv) - {"resume", *RESUME_OVERRIDES} if k.split(".")[0] != "hydra")
+            if fixed:  # once ignored without a word
+                raise ConfigError(f"resume= continues {cfg.resume} with its own configuration: {', '.join(fixed)} "
+                                  f"cannot change (only {', '.join(RESUME_OVERRIDES)} may be given)")
+        validate_config(cfg)
+        if not cfg.resume and any(cfg.policy.get(k) for k in ("nominal_init", "freeze_nominal", "bc_init")):
+            from msvf_rl.training.pretrain import prior_config
+
+            prior_config(cfg)  # a wrong or mismatched prior checkpoint ends here too
+    except (ConfigError, CheckpointError) as exc:
+        fail(PROG, str(exc))
+    if cfg.resume and "hydra.run.dir" not in _override_keys(argv):
+        return [quote_override("hydra.run.dir", cfg.resume), "hydra.output_subdir=null"]
+    return []
+
+
+def _interrupted(run_dir: Path):
+    """Ctrl-C: one line saying what is on disk and how to continue, instead of a traceback."""
+    ckpt = run_dir / "checkpoint.pt"
+    if ckpt.is_file():
+        try:
+            held = f"epoch {load_checkpoint(ckpt, required=('epoch',))['epoch']}"
+        except CheckpointError:
+            held = "the last finished epoch"
+        msg = f"interrupted; {ckpt} holds {held}: continue with python -m {PROG} resume={run_dir}"
+    else:
+        msg = f"interrupted before the first epoch finished; {run_dir} holds no checkpoint to resume"
+    print(f"\n{PROG}: {msg}", file=sys.stderr, flush=True)
+    raise SystemExit(130)
 
 
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
 def main(cfg) -> float | None:
     # ParallelEnv workers and joblib (loky) workers must not fork a process holding torch threads.
     multiprocessing.set_start_method("spawn", force=True)
-    from msvf_rl.training.ppo import load_resume_state, train  # heavy imports after arg checks
-
     try:
         resume_state = None
         if cfg.resume:
-            run_dir = Path(cfg.resume)
-            saved = load_run_config(run_dir)
-            resume_state = load_resume_state(run_dir)
-            # The run continues with its own configuration; only its epoch budget may grow.
             overridden = {o.split("=", 1)[0] for o in HydraConfig.get().overrides.task}
-            epochs = cfg.epochs if "epochs" in overridden else saved.epochs
-            cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
-            cfg.epochs = epochs
-            cfg.resume = str(run_dir)
-            if resume_state["epoch"] >= cfg.epochs:
-                print(f"{PROG}: {run_dir} already finished {resume_state['epoch']} epochs", file=sys.stderr)
-                return None
+            cfg = resumed_config(cfg, overridden)
+            run_dir = Path(cfg.resume)
         else:
             run_dir = Path(HydraConfig.get().runtime.output_dir)
         validate_config(cfg)
-        if resume_state is None:
+        if not cfg.resume:  # a resumed run's config already holds its prior's MSVF options
             from msvf_rl.training.pretrain import prior_config
 
             prior_config(cfg)  # the MSVF options of policy.nominal_init's checkpoint
     except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
+    tb = f"; tensorboard --logdir {run_dir / 'tensorboard'}" if cfg.tensorboard else ""
+    print(f"{PROG}: {'resuming' if cfg.resume else 'training'} {cfg.env.name}/{cfg.policy.method} seed {cfg.seed}, "
+          f"{cfg.epochs} epochs, threads={cfg.threads}, in {run_dir}{tb}", flush=True)
     try:
+        from msvf_rl.training.ppo import load_resume_state, train  # heavy imports after the checks
+
+        if cfg.resume:
+            resume_state = load_resume_state(run_dir)
+            if resume_state["epoch"] >= cfg.epochs:
+                print(f"{PROG}: {run_dir} already finished {resume_state['epoch']} epochs", file=sys.stderr)
+                return None
         row = train(cfg, run_dir, resume_state=resume_state)
-    except ConfigError as exc:
+    except KeyboardInterrupt:
+        _interrupted(run_dir)
+    except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
+    except DiskFullError as exc:
+        fail(PROG, f"{exc.strerror}; free some space, then continue with python -m {PROG} resume={run_dir}", code=1)
     print(f"{PROG}: run directory {run_dir}")
     return row.get("eval_success") if row else None
 
 
 if __name__ == "__main__":
-    check_overrides(PROG, sys.argv[1:], TrainConfig, groups=("env", "policy", "ppo", "experiment"))
-    check_composition(PROG, sys.argv[1:], "config")
+    sys.argv += precheck(sys.argv[1:])
     main()
