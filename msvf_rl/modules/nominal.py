@@ -14,10 +14,11 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from msvf_rl.geometry import TANGENT_DIM, goal_tangent_to_world
-from msvf_rl.modules.residual import check_features
+from msvf_rl.geometry import POSE_DIM, TANGENT_DIM, goal_tangent_to_world
+from msvf_rl.geometry.rotations import check_finite, check_quat, check_shape
+from msvf_rl.modules.residual import check_features, is_traced
 
-__all__ = ["LinearNominal", "MSVFNominal", "ROTATION_SLICE"]
+__all__ = ["LinearNominal", "MSVFNominal", "ROTATION_SLICE", "PULLBACK_SOLVERS", "solve_unrolled"]
 
 # Where the rotation coordinates sit in x_hat (None: no rotation part).
 ROTATION_SLICE: dict[str, slice | None] = {
@@ -39,13 +40,62 @@ _SOLVERS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
 _KAPPA_LIMIT = {"euler": 1.0, "rk4": math.log(2.0)}
 
 _SPEEDS = ("exp_tanh", "softplus", "min_softplus")
+# How MSVFNominal solves J_F z = g: "lu" (torch.linalg.solve, the training default) or
+# "unrolled" (solve_unrolled: plain tensor ops only, for torch.export / ONNX).
+PULLBACK_SOLVERS = ("lu", "unrolled")
 _CENTERS = ("construction", "penalty")
+
+
+def solve_unrolled(a: torch.Tensor, b: torch.Tensor):
+    """``a x = b`` for a batch of small square systems, ``a`` (B, n, n), ``b`` (B, n), by
+    Gauss-Jordan elimination with partial pivoting written out over the n columns (n <= 6
+    here): only argmax, gather, where and arithmetic, so torch.export and every ONNX runtime
+    take it (``linalg.solve``/``slogdet`` have no ONNX op) and it has no data-dependent
+    branch. Returns ``(x, sign, logabsdet)`` of ``a`` as ``torch.linalg.slogdet`` (the pivot
+    product and the row swaps), so a guard needs no second factorisation. A singular row gives
+    sign 0 and a non-finite x, which the caller replaces (:meth:`MSVFNominal._pullback`).
+    """
+    n = a.shape[-1]
+    m = torch.cat([a, b.unsqueeze(-1)], dim=-1)  # augmented (B, n, n + 1)
+    rows = torch.arange(n, device=a.device)
+    sign = torch.ones(a.shape[:-2], dtype=a.dtype, device=a.device)
+    logabsdet = torch.zeros_like(sign)
+    for k in range(n):
+        p = m[:, k:, k].abs().argmax(-1) + k  # pivot row, (B,)
+        row_p = m.gather(1, p[:, None, None].expand(-1, 1, n + 1))  # (B, 1, n + 1)
+        row_k = m[:, k : k + 1, :]
+        is_k = (rows == k)[None, :, None]
+        is_p = (rows[None, :] == p[:, None])[:, :, None]
+        # where (not arithmetic) so that the swap is exact
+        m = torch.where(is_k, row_p, torch.where(is_p, row_k, m))
+        sign = torch.where(p != k, -sign, sign)
+        piv = m[:, k, k]
+        sign = sign * torch.sign(piv)
+        logabsdet = logabsdet + torch.log(piv.abs())
+        row = m[:, k : k + 1, :] / piv[:, None, None]
+        m = torch.where(is_k, row, m - m[:, :, k : k + 1] * row)
+    return m[:, :, n], sign, logabsdet
 
 
 def _check_manifold(manifold: str) -> int:
     if manifold not in TANGENT_DIM:
         raise ValueError(f"unknown manifold {manifold!r}; valid: {sorted(TANGENT_DIM)}")
     return TANGENT_DIM[manifold]
+
+
+def _check_goal_pose(goal_pose: torch.Tensor | None, manifold: str) -> None:
+    """Validated once here, so that forward need not check it per call."""
+    if goal_pose is not None:
+        check_shape(goal_pose, (POSE_DIM[manifold],), f"goal_pose on {manifold}")
+        check_finite(goal_pose, f"goal_pose on {manifold}")
+        if manifold == "R3xSO3":
+            check_quat(goal_pose[..., 3:], "goal_pose quaternion")
+
+
+def _to_world(x_hat, x_hat_dot, manifold, goal_pose):
+    # The inputs were checked (check_features) or are traced: no value check in here, which
+    # would be a data-dependent branch under vmap/compile/export.
+    return goal_tangent_to_world(x_hat, x_hat_dot, manifold, goal_pose, validate=False)
 
 
 class LinearNominal(nn.Module):
@@ -55,14 +105,17 @@ class LinearNominal(nn.Module):
         super().__init__()
         self.manifold = manifold
         self.dim = _check_manifold(manifold)
+        _check_goal_pose(goal_pose, manifold)
         self.goal_pose = goal_pose
 
-    def field(self, x_hat: torch.Tensor) -> torch.Tensor:
-        check_features(x_hat, self.dim, f"LinearNominal({self.manifold}) x_hat")
+    def field(self, x_hat: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
+        check_features(x_hat, self.dim, f"LinearNominal({self.manifold}) x_hat", validate)
         return -x_hat
 
-    def forward(self, x_hat: torch.Tensor) -> torch.Tensor:
-        return goal_tangent_to_world(x_hat, self.field(x_hat), self.manifold, self.goal_pose)
+    def forward(self, x_hat: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
+        """World-frame command. ``validate=False`` skips the NaN/inf check of ``x_hat``
+        (the caller checked it; skipped anyway under vmap/compile/export)."""
+        return _to_world(x_hat, self.field(x_hat, validate=validate), self.manifold, self.goal_pose)
 
 
 class MSVFNominal(nn.Module):
@@ -108,7 +161,9 @@ class MSVFNominal(nn.Module):
 
     Jacobian ``J_F`` is propagated in forward mode alongside the solver steps
     (``J <- J + h J_f(y) J`` for Euler) through the MLP's layers, as matmuls folded over the batch
-    (not autograd.functional / jacfwd); it is differentiable with ordinary autograd. Pullback: ``J_F z = g`` by ``torch.linalg.solve``. Guard:
+    (not autograd.functional / jacfwd); it is differentiable with ordinary autograd. Pullback:
+    ``J_F z = g`` by ``torch.linalg.solve`` (``pullback_solver="lu"``, default) or by
+    :func:`solve_unrolled` (``"unrolled"``: plain tensor ops, for torch.export and ONNX). Guard:
     rows whose ``det J_F <= 0`` or whose condition-number bound
     ``2 (|J|_F^2 / n)^{n/2} / |det J|`` (Guggenheimer-Edelman-Johnson, an upper bound on the
     2-norm condition number, costs one LU) exceeds ``cond_max`` are solved by damped least
@@ -137,10 +192,17 @@ class MSVFNominal(nn.Module):
         fix_center_alpha: float = 1e-5,
         cond_max: float = 1e6,
         damping: float = 1e-3,
+        pullback_solver: str = "lu",
     ) -> None:
         super().__init__()
         self.manifold = manifold
         self.dim = n = _check_manifold(manifold)
+        _check_goal_pose(goal_pose, manifold)
+        if pullback_solver not in PULLBACK_SOLVERS:
+            raise ValueError(f"unknown pullback_solver {pullback_solver!r}; valid: {list(PULLBACK_SOLVERS)}")
+        self.pullback_solver = pullback_solver
+        # Set by bake_weights(): the layers then hold W / max(1, sigma_max(W)) themselves.
+        self.weights_baked = False
         if solver not in _SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; valid: {sorted(_SOLVERS)}")
         if speed not in _SPEEDS:
@@ -190,10 +252,22 @@ class MSVFNominal(nn.Module):
         out = []
         for layer in self.h_layers:
             w = layer.weight
-            if self.lipschitz:
+            if self.lipschitz and not self.weights_baked:
                 w = w / torch.linalg.matrix_norm(w, 2).clamp_min(1.0)
             out.append((w, layer.bias))
         return out
+
+    @torch.no_grad()
+    def bake_weights(self) -> MSVFNominal:
+        """For inference and export only: write the spectrally normalised weights
+        ``W / max(1, sigma_max(W))`` into the layers once, so a call evaluates no SVD (ONNX has
+        no op for it). In place (use a copy: the baked module must not be trained or saved as
+        a training checkpoint, its weights are no longer the raw parameters). Returns self."""
+        if not self.weights_baked:
+            for layer, (w, _) in zip(self.h_layers, self._weights()):
+                layer.weight.copy_(w)
+            self.weights_baked = True
+        return self
 
     def _H(self, y, t, weights, tangent=None):
         """H(y, t) and, given ``tangent`` T (B, m, n) whose rows are directions in y-space,
@@ -277,8 +351,8 @@ class MSVFNominal(nn.Module):
                 jt = torch.add(jt, djt, alpha=h)
         return (y, jt.transpose(-1, -2)) if jacobian else y
 
-    def _batch(self, x_hat: torch.Tensor, what: str) -> torch.Tensor:
-        check_features(x_hat, self.dim, f"MSVFNominal({self.manifold}) {what}")
+    def _batch(self, x_hat: torch.Tensor, what: str, validate: bool = True) -> torch.Tensor:
+        check_features(x_hat, self.dim, f"MSVFNominal({self.manifold}) {what}", validate)
         return x_hat.reshape(-1, self.dim)
 
     def diffeo(self, x_hat: torch.Tensor, jacobian: bool = False):
@@ -306,35 +380,69 @@ class MSVFNominal(nn.Module):
         norm = ((y * y).sum(-1, keepdim=True) + self.rho**2).sqrt().clamp_min(1e-12)
         return -s * y / norm
 
-    def _pullback(self, jac: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    def _guard(self, jac, sign, logabsdet):
+        """Rows to solve by damped least squares (see the class docstring)."""
         n = self.dim
+        fro2 = (jac * jac).sum((-2, -1))
+        log_cond = math.log(2.0) + 0.5 * n * torch.log(fro2 / n) - logabsdet
+        return (sign <= 0) | ~(log_cond <= self.log_cond_max), fro2
+
+    def _damped_system(self, jac, g, fro2):
+        """``(J^T J + lam^2 I, J^T g)`` with ``lam = damping |J|_F / sqrt(n)``."""
+        n = self.dim
+        eye = torch.eye(n, dtype=jac.dtype, device=jac.device)
+        jt = jac.transpose(-1, -2)
+        lam2 = (self.damping**2) * fro2 / n
+        return jt @ jac + lam2[..., None, None] * eye, (jt @ g.unsqueeze(-1)).squeeze(-1)
+
+    def _pullback(self, jac: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """Solve ``J_F z = g`` row-wise, guarded (class docstring). Eager with the "lu" solver:
+        the fallback runs only when a row needs it and ``fallback_count`` counts such rows.
+        Under vmap/compile/export, or with ``pullback_solver="unrolled"``, both solutions are
+        computed for every row and ``torch.where`` picks one (no data-dependent branch, same
+        values; ``fallback_count`` is not updated there)."""
+        n = self.dim
+        if self.pullback_solver == "unrolled":
+            # One elimination for both systems (stacked on the batch dimension): the damped
+            # system only depends on J, not on the exact solve.
+            fro2 = (jac * jac).sum((-2, -1))
+            a_d, b_d = self._damped_system(jac, g, fro2)
+            z, sign, logabsdet = solve_unrolled(torch.cat([jac, a_d]), torch.cat([g, b_d]))
+            z, zd = z.split(jac.shape[0])
+            bad, _ = self._guard(jac, sign[: jac.shape[0]], logabsdet[: jac.shape[0]])
+            return torch.where(bad[:, None], zd, z)
+        eye = torch.eye(n, dtype=jac.dtype, device=jac.device)
         with torch.no_grad():
             sign, logabsdet = torch.linalg.slogdet(jac)
-            fro2 = (jac * jac).sum((-2, -1))
-            log_cond = math.log(2.0) + 0.5 * n * torch.log(fro2 / n) - logabsdet
-            bad = (sign <= 0) | ~(log_cond <= self.log_cond_max)
+            bad, fro2 = self._guard(jac, sign, logabsdet)
+        if is_traced(jac, g):
+            # Bad rows get the identity here so the exact solve (and its backward) stays finite.
+            z = torch.linalg.solve(torch.where(bad[:, None, None], eye, jac), g)
+            a_d, b_d = self._damped_system(jac, g, (jac * jac).sum((-2, -1)))
+            return torch.where(bad[:, None], torch.linalg.solve(a_d, b_d), z)
         if not bool(bad.any()):
             return torch.linalg.solve(jac, g)
-        eye = torch.eye(n, dtype=jac.dtype, device=jac.device)
-        # Bad rows get the identity here so the exact solve (and its backward) stays finite.
         z = torch.linalg.solve(torch.where(bad[:, None, None], eye, jac), g)
         jb, gb = jac[bad], g[bad]
-        lam2 = (self.damping**2) * (jb * jb).sum((-2, -1)) / n
-        jt = jb.transpose(-1, -2)
-        zb = torch.linalg.solve(jt @ jb + lam2[:, None, None] * eye, (jt @ gb.unsqueeze(-1)).squeeze(-1))
+        a_d, b_d = self._damped_system(jb, gb, (jb * jb).sum((-2, -1)))
+        zb = torch.linalg.solve(a_d, b_d)
         self.fallback_count += int(bad.sum())
         return z.index_put((bad.nonzero().squeeze(-1),), zb)
 
-    def field(self, x_hat: torch.Tensor, return_latent: bool = False):
+    def field(self, x_hat: torch.Tensor, return_latent: bool = False, *, validate: bool = True):
         """Velocity in goal-frame tangent coordinates (before the adjoint), shape (..., n);
-        with ``return_latent`` also ``F(x_hat)``, which the evaluation already computed."""
-        x = self._batch(x_hat, "x_hat")
+        with ``return_latent`` also ``F(x_hat)``, which the evaluation already computed.
+        ``validate=False`` skips the NaN/inf check of ``x_hat`` (see :meth:`forward`)."""
+        x = self._batch(x_hat, "x_hat", validate)
         y, jac = self.flow(x, jacobian=True)
         z = self._pullback(jac, self.latent_field(y)).reshape(x_hat.shape)
         return (z, y.reshape(x_hat.shape)) if return_latent else z
 
-    def forward(self, x_hat: torch.Tensor) -> torch.Tensor:
-        return goal_tangent_to_world(x_hat, self.field(x_hat), self.manifold, self.goal_pose)
+    def forward(self, x_hat: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
+        """World-frame command. ``x_hat`` is checked for NaN/inf here, at the boundary, in
+        eager calls with ``validate=True``; nothing below branches on data, so the module runs
+        under torch.vmap, torch.compile(fullgraph=True) and torch.export."""
+        return _to_world(x_hat, self.field(x_hat, validate=validate), self.manifold, self.goal_pose)
 
     def fix_center_loss(self) -> torch.Tensor:
         """``w |F(x_H)|^2 + v log(|F(x_H)|^2 + alpha)`` at the goal ``x_H = 0`` (thesis 4.2.2).

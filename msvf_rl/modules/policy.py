@@ -25,7 +25,7 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from msvf_rl.geometry import TANGENT_DIM
 from msvf_rl.modules.nominal import ROTATION_SLICE, LinearNominal, MSVFNominal
-from msvf_rl.modules.residual import ImpedanceHead, MLPResidual
+from msvf_rl.modules.residual import ImpedanceHead, MLPResidual, check_features
 
 __all__ = [
     "CommandLimit",
@@ -84,6 +84,13 @@ class ResidualPolicyMean(nn.Module):
 
     ``nominal`` is None for the pure MLP policy (then the inputs are only ``x_res``);
     ``residual`` is None for the pure nominal policy (then the only input is ``x_hat``).
+
+    Validation happens here, at the boundary: every input's feature count always, and (with
+    ``validate=True``, the default, in eager calls) NaN/inf rows, as a ``ValueError`` naming
+    the input. The nominal and residual are then called with ``validate=False``, so nothing
+    inside branches on data and the module runs under ``torch.vmap`` (e.g. over stacked
+    parameters), ``torch.compile(fullgraph=True)`` and ``torch.export``, where value checks
+    are skipped (see ``msvf_rl.modules.residual.is_traced``).
     """
 
     def __init__(
@@ -108,6 +115,9 @@ class ResidualPolicyMean(nn.Module):
         self.nominal = nominal
         self.nominal_limit = nominal_limit
         self.residual = residual
+        # False: skip the NaN/inf checks in eager calls too (shape checks stay).
+        self.validate = True
+        self.input_names: list[str] | None = None
         self.command_dim, self.gain_dim = int(command_dim), int(gain_dim)
         self.lam = float(lam)
         self.head = ImpedanceHead(self.command_dim if residual_output == "both" else 0, self.gain_dim)
@@ -116,10 +126,33 @@ class ResidualPolicyMean(nn.Module):
                 f"residual outputs {residual.out_features} values, the head expects {self.head.raw_dim}"
             )
 
+    def _check_inputs(self, inputs: tuple[torch.Tensor, ...]) -> None:
+        # input_names: the TensorDict keys make_actor wires in, so that an error names the key.
+        names = self.input_names or [f"input {i}" for i in range(len(inputs))]
+        n_nominal = int(self.nominal is not None)
+        if (self.residual is None and len(inputs) != 1) or len(inputs) < n_nominal + (self.residual is not None):
+            raise ValueError(f"{type(self).__name__}: got {len(inputs)} input tensors; expected "
+                             + ("x_hat only" if self.residual is None else
+                                "x_hat, then the residual inputs" if n_nominal else "the residual inputs"))
+        if n_nominal:
+            check_features(inputs[0], self.nominal.dim,
+                           f"{type(self.nominal).__name__}({self.nominal.manifold}) {names[0]}", self.validate)
+        if self.residual is not None:
+            width = sum(x.shape[-1] if x.ndim else 0 for x in inputs[n_nominal:])
+            if width != self.residual.in_features:
+                shape = (*inputs[n_nominal].shape[:-1], width)
+                parts = ", ".join(f"{names[i]} {tuple(inputs[i].shape)}" for i in range(n_nominal, len(inputs)))
+                raise ValueError(f"{type(self.residual).__name__}: expected {self.residual.in_features} features in "
+                                 f"the last dimension, got shape {shape} (concatenated from {parts})")
+            for i in range(n_nominal, len(inputs)):
+                check_features(inputs[i], inputs[i].shape[-1], f"{type(self.residual).__name__} {names[i]}",
+                               self.validate)
+
     def forward(self, *inputs: torch.Tensor):
+        self._check_inputs(inputs)
         if self.nominal is not None:
             x_hat, x_res = inputs[0], inputs[1:]
-            nominal = self.nominal(x_hat)
+            nominal = self.nominal(x_hat, validate=False)
             if self.nominal_limit is not None:
                 nominal = self.nominal_limit(nominal)
         else:
@@ -127,7 +160,7 @@ class ResidualPolicyMean(nn.Module):
             nominal = None
         if self.residual is None:
             return nominal, nominal, torch.zeros_like(nominal)
-        command, gains = self.head(self.residual(*x_res))
+        command, gains = self.head(self.residual(*x_res, validate=False))
         if nominal is None:
             nominal = gains.new_zeros(*gains.shape[:-1], self.command_dim)
         if command.shape[-1]:
@@ -228,6 +261,7 @@ def make_actor(
     in_keys = ([nominal_key] if nominal is not None else []) + (
         list(residual_keys) if residual is not None else []
     )
+    mean.input_names = [str(k) for k in in_keys]
     module = TensorDictSequential(
         TensorDictModule(mean, in_keys=in_keys, out_keys=["loc", "nominal", "residual"]),
         TensorDictModule(

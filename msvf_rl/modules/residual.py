@@ -12,36 +12,37 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["check_features", "MLPResidual", "ImpedanceHead"]
+__all__ = ["check_features", "is_traced", "MLPResidual", "ImpedanceHead"]
 
 
 _is_wrapped = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", lambda x: False)
 
 
-def _under_transform(x: torch.Tensor) -> bool:
-    """True under vmap/grad transforms or torch.compile, which cannot branch on tensor data
-    (TorchRL's GAE vmaps the value network); such calls skip the NaN check, the data having
-    been checked when the actor produced it."""
-    return torch.compiler.is_compiling() or _is_wrapped(x)
+def is_traced(*xs: torch.Tensor) -> bool:
+    """True under vmap/grad transforms, torch.compile or torch.export, which cannot branch on
+    tensor data (TorchRL's GAE vmaps the value network; ensembles vmap the actor over stacked
+    parameters). Value checks are skipped there: eager calls at the module boundary did them."""
+    return torch.compiler.is_compiling() or any(_is_wrapped(x) for x in xs)
 
 
-def check_features(x: torch.Tensor, expected: int, what: str) -> None:
-    """Raise ``ValueError`` if ``x`` has the wrong last dimension or contains NaN rows (the NaN
-    check is skipped under torch.func transforms and torch.compile, see ``_under_transform``).
+def check_features(x: torch.Tensor, expected: int, what: str, validate: bool = True) -> None:
+    """Raise ``ValueError`` if ``x`` has the wrong last dimension or, with ``validate`` and
+    outside traced code (:func:`is_traced`), contains NaN or inf rows.
 
     A NaN observation would otherwise propagate into a NaN action that the physics turns
-    into a blow-up far from its cause, so it is rejected at the policy input.
+    into a blow-up far from its cause, so it is rejected at the policy input. The shape check
+    is static and always runs (also under vmap/compile/export).
     """
     if x.ndim == 0 or x.shape[-1] != expected:
         raise ValueError(
             f"{what}: expected {expected} features in the last dimension, got shape {tuple(x.shape)}"
         )
-    if _under_transform(x):
+    if not validate or is_traced(x):
         return
-    nan_rows = torch.isnan(x).any(dim=-1)
-    if bool(nan_rows.any()):
+    bad_rows = ~torch.isfinite(x).all(dim=-1)
+    if bool(bad_rows.any()):
         raise ValueError(
-            f"{what}: {int(nan_rows.sum())} of {nan_rows.numel()} input rows contain NaN"
+            f"{what}: {int(bad_rows.sum())} of {bad_rows.numel()} input rows contain NaN or inf"
         )
 
 
@@ -80,9 +81,10 @@ class MLPResidual(nn.Module):
         layers.append(last)
         self.net = nn.Sequential(*layers)
 
-    def forward(self, *xs: torch.Tensor) -> torch.Tensor:
+    def forward(self, *xs: torch.Tensor, validate: bool = True) -> torch.Tensor:
+        """``validate=False``: skip the NaN/inf check (the caller checked its inputs)."""
         x = xs[0] if len(xs) == 1 else torch.cat(xs, dim=-1)
-        check_features(x, self.in_features, type(self).__name__)
+        check_features(x, self.in_features, type(self).__name__, validate)
         return self.net(x)
 
 
