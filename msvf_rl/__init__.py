@@ -31,3 +31,20 @@ def configure_headless_gl() -> str | None:
 
 
 configure_headless_gl()
+
+# The Python API (msvf_rl/api.py; README "Python API"), imported on first use so that
+# ``import msvf_rl`` stays light (no torchrl/Hydra until needed).
+_API = ("compose_config", "build_env", "build_actor", "load_policy")
+__all__ = ["__version__", "configure_headless_gl", *_API, "export_policy"]
+
+
+def __getattr__(name):
+    if name == "export_policy":
+        from msvf_rl.export import export_policy
+
+        return export_policy
+    if name in _API:
+        from msvf_rl import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'msvf_rl' has no attribute {name!r}")

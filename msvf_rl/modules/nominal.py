@@ -408,9 +408,9 @@ class MSVFNominal(nn.Module):
             fro2 = (jac * jac).sum((-2, -1))
             a_d, b_d = self._damped_system(jac, g, fro2)
             z, sign, logabsdet = solve_unrolled(torch.cat([jac, a_d]), torch.cat([g, b_d]))
-            z, zd = z.split(jac.shape[0])
-            bad, _ = self._guard(jac, sign[: jac.shape[0]], logabsdet[: jac.shape[0]])
-            return torch.where(bad[:, None], zd, z)
+            b = jac.shape[0]  # slices, not split(b): split guards the chunk count on the batch size
+            bad, _ = self._guard(jac, sign[:b], logabsdet[:b])
+            return torch.where(bad[:, None], z[b:], z[:b])
         eye = torch.eye(n, dtype=jac.dtype, device=jac.device)
         with torch.no_grad():
             sign, logabsdet = torch.linalg.slogdet(jac)
