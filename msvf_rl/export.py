@@ -106,7 +106,7 @@ def deterministic_policy(actor: nn.Module, *, for_export: bool = False) -> Deter
             if isinstance(m, MSVFNominal):
                 m.bake_weights()
                 m.pullback_solver = "unrolled"
-    return DeterministicPolicy(mean, input_keys(actor))
+    return DeterministicPolicy(mean, input_keys(actor)).eval()
 
 
 # ----------------------------------------------------------------------------- observations
