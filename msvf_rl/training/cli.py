@@ -9,7 +9,11 @@ from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import get_type_hints
 
-CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+# A wheel ships conf/ as the package msvf_rl.conf (pyproject.toml); a source checkout (and an
+# editable install) has it at the repository root.
+_PACKAGED_CONF = Path(__file__).resolve().parents[1] / "conf"
+CONF_DIR = str(_PACKAGED_CONF if (_PACKAGED_CONF / "config.yaml").is_file()
+               else Path(__file__).resolve().parents[2] / "conf")
 
 
 def fail(prog: str, message: str, code: int = 2):

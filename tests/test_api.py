@@ -1,0 +1,82 @@
+"""The Python API (msvf_rl.compose_config / build_env / build_actor / load_policy) and packaging."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import msvf_rl
+from msvf_rl.training.cli import CONF_DIR
+
+REPO = Path(__file__).resolve().parents[1]
+BOX2D = REPO / "docs/results/runs/box2d_baseline/msvf_residual/seed_0"
+
+
+def test_pyproject_lists_every_package_and_ships_conf():
+    if sys.version_info < (3, 11):
+        pytest.skip("tomllib")
+    import tomllib
+
+    from setuptools import find_packages
+
+    conf = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    found = set(find_packages(str(REPO), include=["msvf_rl*"]))
+    assert set(conf["packages"]) == found | {"msvf_rl.conf"}
+    assert conf["package-dir"] == {"msvf_rl.conf": "conf"}
+    assert (Path(CONF_DIR) / "config.yaml").is_file()
+
+
+def test_compose_config_from_python():
+    cfg = msvf_rl.compose_config(["env=box3d", "vic=true", "policy.lam=0.5"])
+    assert cfg.env.name == "box3d" and cfg.vic and cfg.policy.lam == 0.5
+    assert cfg.policy.method == "msvf_residual"
+    # composing twice in one process works (Hydra's global state is handled inside)
+    assert msvf_rl.compose_config().env.name == "box2d"
+    with pytest.raises(Exception, match="policy.lamda"):
+        msvf_rl.compose_config(["policy.lamda=0.5"])
+
+
+def test_build_env_and_actor_from_config_and_keywords():
+    cfg = msvf_rl.compose_config(["vic=true", "num_envs=2"])
+    env = msvf_rl.build_env(cfg)
+    try:
+        models = msvf_rl.build_actor(cfg, env)
+        td = env.rollout(3, models.actor)
+        assert td.batch_size == torch.Size([2, 3])
+        assert {"action", "loc", "nominal", "residual"} <= set(td.keys())
+        assert models.input_keys == ["x_hat", "pose"]
+        first = td[:, 0]
+        mean = models.deterministic(*(first[k] for k in models.input_keys))
+        torch.testing.assert_close(mean, first["loc"])
+        assert models.critic(first.clone())["state_value"].shape == (2, 1)
+    finally:
+        env.close()
+    env = msvf_rl.build_env(task="box2d", num_envs=1, vic=False)
+    try:
+        models = msvf_rl.build_actor(env=env, method="linear_residual")
+        assert models.actor(env.reset())["action"].shape == (1, 3)
+    finally:
+        env.close()
+    with pytest.raises(TypeError, match="config or task"):
+        msvf_rl.build_env()
+
+
+def test_load_policy_matches_evaluate_build():
+    loaded = msvf_rl.load_policy(BOX2D)
+    assert loaded.epoch == 300 and loaded.cfg.env.name == "box2d"
+    assert loaded.input_keys == ["x_hat", "pose"]
+    x_hat = torch.tensor([[0.1, -0.05, 0.3]])
+    pose = torch.tensor([[0.1, -0.05, 0.3]])
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        want = loaded.actor(TensorDict(x_hat=x_hat, pose=pose, batch_size=[1]))["action"]
+    torch.testing.assert_close(loaded.deterministic(x_hat, pose), want)
+    from msvf_rl.training.run_files import CheckpointError
+
+    with pytest.raises(CheckpointError, match=r"epoch=7 has no snapshot .*available: \[300\]"):
+        msvf_rl.load_policy(BOX2D, epoch=7)
