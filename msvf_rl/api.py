@@ -106,8 +106,10 @@ def build_actor(cfg=None, env=None, *, info: dict | None = None, **policy_kwargs
     dict :func:`msvf_rl.training.ppo.env_info` returns, as saved in every checkpoint).
 
     With ``cfg`` (a training config): exactly the models ``msvf_rl.train`` builds. Without:
-    :func:`msvf_rl.modules.make_actor` keywords (``method``, ``msvf_kwargs``, ``lam``, ...;
-    task-dependent ones come from the env) and the default critic on ``pose``.
+    :func:`msvf_rl.modules.make_actor` keywords (``method`` (default "msvf_residual"),
+    ``msvf_kwargs``, ``lam``, ``spec``, ...; the task-dependent ones come from the env or info)
+    and the default critic on the residual's keys (``env.policy_keys``: ``pose``, plus
+    ``force_normalised`` for an env made with ``force_obs=True``).
     """
     from msvf_rl.export import deterministic_policy
     from msvf_rl.modules import make_actor, make_critic
@@ -123,7 +125,8 @@ def build_actor(cfg=None, env=None, *, info: dict | None = None, **policy_kwargs
 
         actor, critic, value_norm = build_models(cfg, info)
     else:
-        kw = dict(method="msvf_residual", residual_keys=("pose",))
+        # the env's force_obs decides what the residual reads, as in training
+        kw = dict(method="msvf_residual", residual_keys=tuple(getattr(env, "policy_keys", ("pose",))))
         kw.update(policy_kwargs)
         keys = tuple(kw["residual_keys"])
         in_dim = sum(info["pose_dim"] if k == "pose" else info["force_dim"] for k in keys)

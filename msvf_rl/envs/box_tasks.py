@@ -185,3 +185,8 @@ def make_box2d(**kwargs) -> BoxInsertion:
 
 def make_box3d(**kwargs) -> BoxInsertion:
     return BoxInsertion(3, **kwargs)
+
+
+# make_env reads the valid options from the class (msvf_rl.envs.registry.task_options).
+make_box2d.task_class = BoxInsertion
+make_box3d.task_class = BoxInsertion

@@ -299,3 +299,8 @@ def franka_box(**kwargs) -> FrankaInsertionTask:
 
 def franka_ubongo(**kwargs) -> FrankaInsertionTask:
     return FrankaInsertionTask("ubongo", **kwargs)
+
+
+# make_env reads the valid options from the class (msvf_rl.envs.registry.task_options).
+franka_box.task_class = FrankaInsertionTask
+franka_ubongo.task_class = FrankaInsertionTask

@@ -10,6 +10,7 @@ when its task is built (the Franka tasks are registered this way).
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Callable
 
 from dm_control import composer
@@ -23,7 +24,9 @@ _FACTORIES: dict[str, Callable | str] = {
 
 
 def register_task(name: str, factory: Callable | str, *, overwrite: bool = False) -> None:
-    """Add a task factory (a callable, or a lazy ``"module:function"`` string)."""
+    """Add a task factory (a callable, or a lazy ``"module:function"`` string). A factory
+    taking ``**kwargs`` can name the class whose keyword-only options it forwards as its
+    ``task_class`` attribute, so that ``make_env`` rejects unknown options by name."""
     if name in _FACTORIES and not overwrite:
         raise ValueError(f"task {name!r} is already registered")
     _FACTORIES[name] = factory
@@ -48,6 +51,18 @@ def _resolve(task: str) -> Callable:
     return f
 
 
+def task_options(task: str) -> list[str] | None:
+    """The keyword options the task's factory accepts, or None when it cannot tell (a factory
+    taking ``**kwargs`` without a ``task_class`` attribute naming the class it builds)."""
+    f = _resolve(task)
+    target = getattr(f, "task_class", f)
+    params = inspect.signature(target).parameters.values()
+    if target is f and any(p.kind is p.VAR_KEYWORD for p in params):
+        return None
+    return sorted(p.name for p in params if p.kind is p.KEYWORD_ONLY
+                  or (p.kind is p.POSITIONAL_OR_KEYWORD and p.default is not p.empty and target is f))
+
+
 def make_task(task: str, **options):
     """Build the composer task (``InsertionTask``) registered under ``task``."""
     return _resolve(task)(**options)
@@ -68,10 +83,23 @@ def make_composer_env(task: str, seed=None, **options) -> composer.Environment:
         raise_exception_on_physics_error=False)
 
 
+_MAKE_ENV_OPTIONS = ("device", "vic", "learn_rotation", "clearance", "start_region", "max_steps", "push",
+                     "force_obs", "transforms")
+
+
 def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
              learn_rotation=True, clearance=0.005, start_region=None, max_steps=None,
-             push=None, transforms=True, **task_kwargs):
+             push=None, force_obs=False, transforms=True, **task_kwargs):
     """``TransformedEnv(InsertionEnv, Compose(GoalFrameLogMap, ForceNormalisation))``.
+
+    Every option of ``python -m msvf_rl.train`` that concerns the env is a keyword here:
+    ``vic``, ``learn_rotation``, ``clearance``, ``start_region`` (``{"x": [lo, hi], ...}``),
+    ``max_steps``, ``push``, ``force_obs`` and, for the Franka tasks, ``full_osc`` (a task
+    option, see :func:`task_options`). ``force_obs=True`` does not change the observation
+    (``force_normalised`` is always there) but sets ``env.policy_keys`` to
+    ``("pose", "force_normalised")``, the keys the residual and critic then read (as
+    training with ``force_obs=true``; :func:`msvf_rl.build_actor` uses it). An unknown keyword
+    is a ``ValueError`` naming it and the valid ones.
 
     ``push={"step": k, "impulse": dv}``: a velocity change dv (m/s, rad/s; world-frame
     (v, omega), task dims) of the object before control step k of every episode
@@ -85,11 +113,19 @@ def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
     from msvf_rl.envs.torchrl_env import InsertionEnv
     from msvf_rl.envs.transforms import ForceNormalisation, GoalFrameLogMap
 
+    if task_kwargs:
+        valid = task_options(task)  # None: the factory cannot tell, it raises itself
+        unknown = sorted(set(task_kwargs) - set(valid)) if valid is not None else []
+        if unknown:
+            allowed = sorted(set(_MAKE_ENV_OPTIONS) | set(valid))
+            raise ValueError(f"make_env({task!r}): unknown option {unknown[0]!r}"
+                             f"{f' (and {unknown[1:]})' if len(unknown) > 1 else ''}; valid: {allowed}")
     if push is not None:
         task_kwargs["push"] = push
     env = InsertionEnv(task, num_envs=num_envs, seed=seed, device=device, vic=vic,
                        learn_rotation=learn_rotation, clearance=clearance,
-                       start_region=start_region, max_steps=max_steps, **task_kwargs)
+                       start_region=start_region, max_steps=max_steps, force_obs=force_obs,
+                       **task_kwargs)
     if not transforms:
         return env
     return TransformedEnv(env, Compose(

@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from msvf_rl.envs.registry import make_composer_env
@@ -34,7 +34,10 @@ class InsertionEnv(EnvBase):
 
     Attributes: ``manifold`` (the policy's tangent manifold: the full one, or "R2"/"R3" with
     ``learn_rotation=False``), ``full_manifold``, ``command_dim``, ``gain_dim``,
-    ``max_steps``, ``max_force`` (for ``ForceNormalisation``), ``instability_count``.
+    ``max_steps``, ``max_force`` (for ``ForceNormalisation``), ``instability_count``,
+    ``command_limits``, ``policy_keys`` (see ``force_obs``), ``per_env_action_spec``.
+    ``action_spec`` is ``Bounded`` (see :meth:`action_bounds`); a step or reset after
+    ``close()`` raises ``RuntimeError``.
     Seeding: ``set_seed(s)`` gives env i the i-th child of ``numpy.random.SeedSequence(s)``,
     so different seeds never share per-env streams.
     """
@@ -42,13 +45,16 @@ class InsertionEnv(EnvBase):
     batch_locked = True
 
     def __init__(self, task: str, num_envs: int, seed: int | None = 0, device="cpu",
-                 **options):
+                 force_obs: bool = False, **options):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs!r}")
         N = int(num_envs)
         super().__init__(device=device, batch_size=torch.Size([N]))
         self.task_name = task
         self.options = dict(options)
+        # Which observation keys a policy's residual and the critic read (training's force_obs).
+        self.force_obs = bool(force_obs)
+        self.policy_keys = ("pose", "force_normalised") if self.force_obs else ("pose",)
         self._envs = [make_composer_env(task, **options) for _ in range(N)]
         t0 = self._envs[0].task
         self.full_manifold = t0.manifold_full
@@ -79,11 +85,37 @@ class InsertionEnv(EnvBase):
             pose=Unbounded(shape=(N, P), dtype=f32, device=dev),
             force=Unbounded(shape=(N, F), dtype=f32, device=dev),
             success=flag(), unstable=flag(), shape=(N,), device=dev)
-        self.action_spec = Unbounded(shape=(N, self.action_dim), dtype=f32, device=dev)
+        low, high = self.action_bounds()
+        self.action_spec = Bounded(low.expand(N, -1), high.expand(N, -1), shape=(N, self.action_dim),
+                                   dtype=f32, device=dev)
         self.reward_spec = Unbounded(shape=(N, 1), dtype=f32, device=dev)
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(),
                                    shape=(N,), device=dev)
         self._set_seed(seed)
+
+    def action_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-env box ``(low, high)`` of the action spec, each (action_dim,) float32.
+
+        What the env does to an action: the command's linear part is scaled into the norm
+        ball ``|v| <= command_limits[0]``, its angular part into ``|w| <= command_limits[1]``
+        (``clip_by_norm``, direction kept); gains are clipped to [-1, 1]. A norm ball is no
+        box, so the spec holds the smallest box containing it (``[-limit, limit]`` per
+        coordinate): every action the env executes is inside, but not every action inside
+        is executed unchanged (e.g. ``(lin, lin, lin)`` is scaled by 1/sqrt(3)).
+        """
+        lin, ang = self.command_limits
+        n_lin = {"R2xSO2": 2, "R3xSO3": 3}[self.full_manifold]
+        n_ang = self.command_dim - n_lin  # 0 with learn_rotation=False
+        high = torch.tensor([lin] * n_lin + [ang] * n_ang + [1.0] * self.gain_dim, dtype=torch.float32)
+        return -high, high
+
+    @property
+    def per_env_action_spec(self) -> Bounded:
+        """The action spec of one env, shape (action_dim,): what a loss that derives sizes
+        from the spec (SACLoss' target entropy ``-action_dim``, TD3Loss' bounds) needs; the
+        env's ``action_spec`` is batch-locked to (num_envs, action_dim)."""
+        low, high = self.action_bounds()
+        return Bounded(low, high, shape=(self.action_dim,), dtype=torch.float32, device=self.device)
 
     @property
     def num_envs(self) -> int:
@@ -96,12 +128,19 @@ class InsertionEnv(EnvBase):
 
     # ------------------------------------------------------------------ TorchRL API
     def _set_seed(self, seed: int | None) -> None:
+        self._check_open("set_seed")
         self._seeded_with = seed  # names this env's part of a ParallelEnv's saved state
         children = np.random.SeedSequence(seed).spawn(len(self._envs))
         for env, ss in zip(self._envs, children):
             env.random_state.seed(ss.generate_state(4))
 
+    def _check_open(self, what: str) -> None:
+        if not self._envs:
+            raise RuntimeError(f"{what} on a closed {type(self).__name__} ({self.task_name!r}): "
+                               "close() released its MuJoCo environments; build a new env")
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._check_open("reset")
         mask = None
         if tensordict is not None:
             mask = tensordict.get("_reset", default=None)
@@ -122,6 +161,7 @@ class InsertionEnv(EnvBase):
         return self._output(with_reward=False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._check_open("step")
         actions = self._check_action(tensordict.get("action"))
         for i, env in enumerate(self._envs):
             unstable = control_step(env, actions[i])

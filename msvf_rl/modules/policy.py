@@ -35,6 +35,7 @@ __all__ = [
     "StateIndependentScale",
     "make_actor",
     "make_critic",
+    "per_env_spec",
     "find_msvf",
     "prior_diagnostics",
 ]
@@ -230,8 +231,16 @@ def make_actor(
     ``residual_zero_init`` is ignored (an all-zero standalone policy is no prior).
     ``nominal_limits=(linear, angular)``: scale the nominal command into these norm limits
     before the residual is added (:class:`CommandLimit`; not for "mlp", which has no nominal).
+
+    ``spec``: the action spec, for TorchRL losses that read it: ``SACLoss``' automatic target
+    entropy (``-action_dim``) and ``TD3Loss``' bounds. Give the env's ``action_spec``,
+    ``full_action_spec`` or ``per_env_action_spec``: leading batch dimensions are dropped (a
+    batch-locked spec of N envs would make SAC's target entropy ``-N * action_dim``). The
+    actor is built with ``safe=False``, so the spec never clamps a sampled action (PPO samples
+    the unbounded Normal; the env clips); ``msvf_rl.train`` passes no spec.
     """
     _valid_combination(method, residual_output, gain_dim)
+    spec = per_env_spec(spec, command_dim + gain_dim)
     if manifold not in TANGENT_DIM:
         raise ValueError(f"unknown manifold {manifold!r}; valid: {sorted(TANGENT_DIM)}")
     if command_dim != TANGENT_DIM[manifold]:
@@ -277,7 +286,26 @@ def make_actor(
         distribution_class=IndependentNormal,
         return_log_prob=True,
         spec=spec,
+        safe=False,  # never project samples onto the spec (see the docstring)
     )
+
+
+def per_env_spec(spec, action_dim: int):
+    """The action spec of one env from a (possibly batch-locked or Composite) action spec."""
+    if spec is None:
+        return None
+    from torchrl.data import Composite
+
+    if isinstance(spec, Composite):
+        if "action" not in spec.keys():
+            raise ValueError(f"spec is a Composite without an 'action' entry (keys: {list(spec.keys())})")
+        spec = spec["action"]
+    if spec.ndim < 1 or spec.shape[-1] != action_dim:
+        raise ValueError(f"spec has shape {tuple(spec.shape)}; the actor's actions have {action_dim} "
+                         "dimensions (command_dim + gain_dim)")
+    while spec.ndim > 1:
+        spec = spec[0]
+    return spec
 
 
 def make_critic(in_keys: Sequence[str], in_dim: int, hidden: Sequence[int] = (64, 64)) -> ValueOperator:
