@@ -80,3 +80,26 @@ def test_load_policy_matches_evaluate_build():
 
     with pytest.raises(CheckpointError, match=r"epoch=7 has no snapshot .*available: \[300\]"):
         msvf_rl.load_policy(BOX2D, epoch=7)
+
+
+def test_nominal_and_residual_as_tensordict_modules():
+    from tensordict import TensorDict
+
+    from msvf_rl.modules import LinearNominal, find_msvf, nominal_module, residual_module
+
+    x_hat = torch.tensor([[3.0, 0.0, 0.1], [0.01, 0.02, -0.1]])
+    td = TensorDict(x_hat=x_hat, pose=torch.zeros(2, 3), batch_size=[2])
+    lin = nominal_module("linear", "R2xSO2", nominal_limits=(0.5, 1.0))
+    assert lin.in_keys == ["x_hat"] and lin.out_keys == ["nominal"]
+    out = lin(td.clone())["nominal"]
+    torch.testing.assert_close(out[0], torch.tensor([-0.5, 0.0, -0.1]))  # linear part limited to 0.5
+    torch.testing.assert_close(out[1], LinearNominal("R2xSO2")(x_hat[1:])[0])
+    msvf = nominal_module("msvf", "R2xSO2", in_key="x_hat", out_key="prior", steps=4)
+    assert find_msvf(msvf) is not None and msvf(td.clone())["prior"].shape == (2, 3)
+    res = residual_module(["pose", "x_hat"], 6, 3)
+    assert res.out_keys == ["residual"] and (res(td.clone())["residual"] == 0).all()  # zero init
+    td["x_hat"][0, 0] = float("nan")
+    with pytest.raises(ValueError, match="1 of 2 input rows contain NaN or inf"):
+        msvf(td)
+    with pytest.raises(ValueError, match="unknown nominal kind 'quadratic'"):
+        nominal_module("quadratic", "R2")

@@ -2,12 +2,14 @@
 
 from .nominal import ROTATION_SLICE, LinearNominal, MSVFNominal
 from .policy import (METHODS, RESIDUAL_OUTPUTS, CommandLimit, ResidualPolicyMean, StateIndependentScale,
-                     find_msvf, make_actor, make_critic, prior_diagnostics, scale_action_std)
+                     find_msvf, make_actor, make_critic, nominal_module, per_env_spec, prior_diagnostics,
+                     residual_module, scale_action_std)
 from .residual import ImpedanceHead, MLPResidual, check_features
 
 __all__ = [
     "ROTATION_SLICE", "LinearNominal", "MSVFNominal",
     "METHODS", "RESIDUAL_OUTPUTS", "CommandLimit", "ResidualPolicyMean", "StateIndependentScale",
-    "find_msvf", "make_actor", "make_critic", "prior_diagnostics", "scale_action_std",
+    "find_msvf", "make_actor", "make_critic", "nominal_module", "per_env_spec", "prior_diagnostics",
+    "residual_module", "scale_action_std",
     "ImpedanceHead", "MLPResidual", "check_features",
 ]

@@ -36,6 +36,8 @@ __all__ = [
     "make_actor",
     "make_critic",
     "per_env_spec",
+    "nominal_module",
+    "residual_module",
     "find_msvf",
     "prior_diagnostics",
 ]
@@ -288,6 +290,39 @@ def make_actor(
         spec=spec,
         safe=False,  # never project samples onto the spec (see the docstring)
     )
+
+
+def nominal_module(kind: str, manifold: str, *, in_key: str = "x_hat", out_key: str = "nominal",
+                   nominal_limits: Sequence[float] | None = None, **msvf_kwargs) -> TensorDictModule:
+    """A nominal field as a TensorDictModule: reads ``in_key`` (the goal-frame tangent vector,
+    (..., n)), writes ``out_key`` (the world-frame velocity command, (..., n)).
+
+    ``kind``: "linear" (:class:`LinearNominal`) or "msvf" (:class:`MSVFNominal`, with
+    ``msvf_kwargs``). ``nominal_limits=(linear, angular)`` appends :class:`CommandLimit`. Inputs
+    are checked like the actor's (feature count; NaN/inf in eager calls). The module is
+    ``module.module`` (an ``nn.Sequential`` when limited); ``find_msvf`` finds the MSVF in it."""
+    if kind == "linear":
+        if msvf_kwargs:
+            raise ValueError(f"LinearNominal takes no options; got {sorted(msvf_kwargs)}")
+        field: nn.Module = LinearNominal(manifold)
+    elif kind == "msvf":
+        field = MSVFNominal(manifold, **msvf_kwargs)
+    else:
+        raise ValueError(f"unknown nominal kind {kind!r}; valid: ['linear', 'msvf']")
+    if nominal_limits is not None:
+        field = nn.Sequential(field, CommandLimit(manifold, nominal_limits))
+    return TensorDictModule(field, in_keys=[in_key], out_keys=[out_key])
+
+
+def residual_module(in_keys: Sequence[str], in_dim: int, out_dim: int, *, out_key: str = "residual",
+                    hidden: Sequence[int] = (64, 64), zero_init: bool = True) -> TensorDictModule:
+    """The residual MLP as a TensorDictModule: reads ``in_keys`` (concatenated along the last
+    dimension, ``in_dim`` features together, e.g. ``["pose", "force_normalised"]``), writes
+    ``out_key`` (``out_dim`` raw outputs; in an actor the impedance head splits them into
+    command and ``tanh``-ed gains). ``zero_init``: outputs 0 until trained (see
+    :class:`MLPResidual`)."""
+    return TensorDictModule(MLPResidual(in_dim, out_dim, hidden, zero_init=zero_init),
+                            in_keys=list(in_keys), out_keys=[out_key])
 
 
 def per_env_spec(spec, action_dim: int):
