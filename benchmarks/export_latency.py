@@ -1,7 +1,7 @@
 """Batch-1 latency of the deterministic MSVF + residual actor, per manifold and format, one thread.
 
-``python benchmarks/export_latency.py [--calls 10000] [--eager-calls 1000] [--no-compile]
-[--runs box2d=<run_dir>,box3d=<run_dir>]``
+``OMP_NUM_THREADS=1 python benchmarks/export_latency.py [--calls 10000] [--slow-calls 1000]
+[--no-compile] [--runs R2xSO2=<run_dir>,R3xSO3=<run_dir>]``
 
 For each task manifold (R2xSO2: the archived Box2D baseline, R3xSO3: the archived Box3D VIC
 run, both msvf_residual seed 0 at epoch 300) it exports the policy (``msvf_rl.export``, into
@@ -15,11 +15,12 @@ a temporary directory) and times one call at batch 1, after a warm-up, in each f
 - ``onnxruntime``: the .onnx in an onnxruntime session with one intra- and inter-op thread
   (needs onnxruntime only).
 
-Prints median and p99 per format, side by side. The standalone formats get ``--calls`` calls
-(10,000 by default, the issue's protocol); eager and compile get ``--eager-calls`` (default
-1,000: at ~5-20 ms a call, 10,000 would take minutes; pass ``--eager-calls 10000`` for the full
-protocol). ~1-2 minutes on a quiet machine with the defaults (the R3xSO3 compile dominates; skip
-it with ``--no-compile``). Quiet-machine numbers go to docs/benchmarks.md ("Deployment").
+Prints median and p99 per format, side by side. onnxruntime and compile get ``--calls`` calls
+(10,000 by default, the issue's protocol); eager and pt2, which run ~1,000 aten ops through
+Python at 5-20 ms a call, get ``--slow-calls`` (default 1,000; ``--slow-calls 10000`` for the
+full protocol, a few minutes more). The export and the torch.compile of each manifold take most
+of the 1-3 minutes the defaults run (``--no-compile`` skips compile). Quiet-machine numbers go
+to docs/benchmarks.md ("Deployment").
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ def summary(ms: list[float]) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=10_000)
-    ap.add_argument("--eager-calls", type=int, default=1_000)
+    ap.add_argument("--slow-calls", type=int, default=1_000, help="calls for eager and pt2")
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--runs", default="", help="manifold=run_dir,... to time other runs")
     args = ap.parse_args()
@@ -89,15 +90,15 @@ def main() -> None:
             pt2, onnx = Path(tmp) / f"{manifold}.pt2", Path(tmp) / f"{manifold}.onnx"
             export_pt2(export_ready, example, pt2)
             export_onnx(export_ready, example, onnx)
-            fns = {"eager": (loaded.deterministic, args.eager_calls)}
+            fns = {"eager": (loaded.deterministic, args.slow_calls)}
             if not args.no_compile:
                 compiled = torch.compile(export_ready, fullgraph=True, dynamic=False)
                 t0 = time.perf_counter()
                 with torch.no_grad():
                     compiled(*obs)
                 print(f"{manifold}: torch.compile took {time.perf_counter() - t0:.1f} s", flush=True)
-                fns["compile"] = (compiled, args.eager_calls)
-            fns["pt2"] = (run_pt2(pt2), args.calls)
+                fns["compile"] = (compiled, args.calls)
+            fns["pt2"] = (run_pt2(pt2), args.slow_calls)
             fns["onnxruntime"] = (run_onnx(onnx, threads=1), args.calls)
             label = f"{manifold} ({loaded.cfg.env.name}, {loaded.cfg.policy.method}, action {loaded.info['command_dim']}"
             label += f"+{loaded.info['gain_dim']})"

@@ -269,27 +269,33 @@ class MSVFNominal(nn.Module):
             self.weights_baked = True
         return self
 
-    def _H(self, y, t, weights, tangent=None):
+    def _layers(self, weights):
+        """``(W_y^T, b, w_t)`` per layer, sliced and transposed once per call rather than per
+        solver stage: ``w_t`` is the first layer's time column (None for the others)."""
+        n = self.dim
+        (w0, b0), *rest = weights
+        return [(w0[:, :n].T, b0, w0[:, n])] + [(w.T, b, None) for w, b in rest]
+
+    def _H(self, y, t, layers, tangent=None):
         """H(y, t) and, given ``tangent`` T (B, m, n) whose rows are directions in y-space,
         the directional derivatives ``(J_H T^T)^T`` (B, m, n). ``t`` broadcasts against (B, 1).
+        ``layers``: :meth:`_layers`.
 
         Tangents are kept row-wise so every layer is one folded matmul (B*m, k) @ (k, k')
         instead of a batched matmul per sample.
         """
-        n = self.dim
-        *body, (wl, bl) = weights
+        *body, (wl_t, bl, _) = layers
         a, da = y, tangent
-        for i, (w, b) in enumerate(body):
-            wy = w[:, :n] if i == 0 else w
-            z = a @ wy.T + b
-            if i == 0:
-                z = z + t * w[:, n]
+        for w_t, b, w_time in body:
+            z = a @ w_t + b
+            if w_time is not None:
+                z = z + t * w_time
             if da is not None:
                 slope = (z > 0).to(z.dtype).mul_(1.0 - self.negative_slope).add_(self.negative_slope)
-                da = (da @ wy.T) * slope.unsqueeze(-2)
+                da = (da @ w_t) * slope.unsqueeze(-2)
             a = torch.nn.functional.leaky_relu(z, self.negative_slope)
-        u = a @ wl.T + bl
-        du = da @ wl.T if da is not None else None
+        u = a @ wl_t + bl
+        du = da @ wl_t if da is not None else None
         if self.h_scale is None:
             return u, du
         th = torch.tanh(u)
@@ -320,7 +326,7 @@ class MSVFNominal(nn.Module):
         under torch.func transforms); prefer :meth:`diffeo`."""
         c, b = _SOLVERS[self.solver]
         h = 1.0 / self.steps
-        weights = self._weights()
+        weights = self._layers(self._weights())
         times = (
             torch.arange(self.steps, dtype=x.dtype, device=x.device).unsqueeze(-1)
             + torch.tensor(c, dtype=x.dtype, device=x.device)
