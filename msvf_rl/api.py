@@ -68,8 +68,10 @@ def build_env(cfg=None, *, num_envs: int | None = None, seed: int | None = None,
     if cfg is not None:
         if "task" in kwargs:
             raise TypeError("give either cfg or task=..., not both")
+        # force_obs: so that env.policy_keys says what the config's residual reads
         return ppo.build_env(cfg, num_envs=cfg.num_envs if num_envs is None else num_envs,
-                             seed=cfg.seed if seed is None else seed, overrides=kwargs or None)
+                             seed=cfg.seed if seed is None else seed,
+                             overrides={"force_obs": bool(cfg.force_obs), **kwargs})
     if "task" not in kwargs:
         raise TypeError("build_env needs a config or task=<name>")
     env = make_env(kwargs.pop("task"), num_envs=1 if num_envs is None else num_envs,

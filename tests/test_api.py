@@ -62,6 +62,11 @@ def test_build_env_and_actor_from_config_and_keywords():
         env.close()
     with pytest.raises(TypeError, match="config or task"):
         msvf_rl.build_env()
+    env = msvf_rl.build_env(msvf_rl.compose_config(["force_obs=true"]), num_envs=1)
+    try:
+        assert env.policy_keys == ("pose", "force_normalised")
+    finally:
+        env.close()
 
 
 def test_load_policy_matches_evaluate_build():
