@@ -357,7 +357,7 @@ def main(argv: list[str] | None = None) -> dict:
         formats = FORMATS if opts["format"] == "both" else (opts["format"],)
         meta = export_policy(opts["run"], opts["epoch"], formats, opts["out"], opts["check"] == "true",
                              opts["random"], opts["recorded"])
-    except (ValueError, ConfigError, CheckpointError, RuntimeError) as exc:
+    except (ValueError, ConfigError, CheckpointError, RuntimeError, AssertionError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
     out = Path(opts["out"]) if opts["out"] else Path(opts["run"]) / "export"
