@@ -406,7 +406,9 @@ class MSVFNominal(nn.Module):
         the fallback runs only when a row needs it and ``fallback_count`` counts such rows.
         Under vmap/compile/export, or with ``pullback_solver="unrolled"``, both solutions are
         computed for every row and ``torch.where`` picks one (no data-dependent branch, same
-        values; ``fallback_count`` is not updated there)."""
+        values; ``fallback_count`` is not updated there). "unrolled" is for inference: a
+        singular row's non-finite exact solution sits in the branch ``where`` drops, harmless
+        forward but a NaN gradient backward (the "lu" path swaps such rows for I first)."""
         n = self.dim
         if self.pullback_solver == "unrolled":
             # One elimination for both systems (stacked on the batch dimension): the damped
