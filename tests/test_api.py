@@ -108,3 +108,21 @@ def test_nominal_and_residual_as_tensordict_modules():
         msvf(td)
     with pytest.raises(ValueError, match="unknown nominal kind 'quadratic'"):
         nominal_module("quadratic", "R2")
+
+
+def test_actor_handles_an_empty_batch_and_keeps_log_probs():
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import IndependentNormal
+
+    from msvf_rl.modules import make_actor
+
+    actor = make_actor("msvf_residual", "R3xSO3", 6, 6, 7)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = actor(TensorDict(x_hat=torch.zeros(0, 6), pose=torch.zeros(0, 7), batch_size=[0]))
+        assert out["action"].shape == (0, 12) and out["action_log_prob"].shape == (0,)
+        td = TensorDict(x_hat=torch.randn(5, 6), pose=torch.randn(5, 7), batch_size=[5])
+        out = actor(td)
+    ref = IndependentNormal(out["loc"], out["scale"])
+    assert torch.equal(actor.get_dist(td).log_prob(out["action"]), ref.log_prob(out["action"]))
+    assert torch.equal(actor.get_dist(td).entropy(), ref.entropy())

@@ -28,6 +28,7 @@ from msvf_rl.modules.nominal import ROTATION_SLICE, LinearNominal, MSVFNominal
 from msvf_rl.modules.residual import ImpedanceHead, MLPResidual, check_features
 
 __all__ = [
+    "ActionNormal",
     "CommandLimit",
     "METHODS",
     "RESIDUAL_OUTPUTS",
@@ -186,6 +187,26 @@ class StateIndependentScale(nn.Module):
         return loc, self.log_std.exp().expand_as(loc)
 
 
+class ActionNormal(IndependentNormal):
+    """The actor's distribution: TorchRL's ``IndependentNormal`` (event dim 1) whose
+    ``log_prob`` and ``entropy`` also work on an empty batch. torch's ``Independent`` sums by
+    reshaping to ``(*batch, -1)``, which is ambiguous for 0 elements; summing the last
+    dimension is the same reduction, so the values are identical."""
+
+    def __init__(self, loc, scale, **kwargs):
+        if kwargs.get("event_dim", 1) != 1:
+            raise ValueError(f"ActionNormal has event_dim 1, got {kwargs['event_dim']}")
+        super().__init__(loc, scale, **kwargs)
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        if self._validate_args:
+            self._validate_sample(value)
+        return self.base_dist.log_prob(value).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return self.base_dist.entropy().sum(-1)
+
+
 def _valid_combination(method: str, residual_output: str, gain_dim: int) -> None:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid: {list(METHODS)}")
@@ -285,7 +306,7 @@ def make_actor(
         module,
         in_keys=["loc", "scale"],
         out_keys=["action"],
-        distribution_class=IndependentNormal,
+        distribution_class=ActionNormal,
         return_log_prob=True,
         spec=spec,
         safe=False,  # never project samples onto the spec (see the docstring)
