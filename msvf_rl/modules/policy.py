@@ -25,9 +25,10 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from msvf_rl.geometry import TANGENT_DIM
 from msvf_rl.modules.nominal import ROTATION_SLICE, LinearNominal, MSVFNominal
-from msvf_rl.modules.residual import ImpedanceHead, MLPResidual
+from msvf_rl.modules.residual import ImpedanceHead, MLPResidual, check_features
 
 __all__ = [
+    "ActionNormal",
     "CommandLimit",
     "METHODS",
     "RESIDUAL_OUTPUTS",
@@ -35,6 +36,9 @@ __all__ = [
     "StateIndependentScale",
     "make_actor",
     "make_critic",
+    "per_env_spec",
+    "nominal_module",
+    "residual_module",
     "find_msvf",
     "prior_diagnostics",
 ]
@@ -84,6 +88,13 @@ class ResidualPolicyMean(nn.Module):
 
     ``nominal`` is None for the pure MLP policy (then the inputs are only ``x_res``);
     ``residual`` is None for the pure nominal policy (then the only input is ``x_hat``).
+
+    Validation happens here, at the boundary: every input's feature count always, and (with
+    ``validate=True``, the default, in eager calls) NaN/inf rows, as a ``ValueError`` naming
+    the input. The nominal and residual are then called with ``validate=False``, so nothing
+    inside branches on data and the module runs under ``torch.vmap`` (e.g. over stacked
+    parameters), ``torch.compile(fullgraph=True)`` and ``torch.export``, where value checks
+    are skipped (see ``msvf_rl.modules.residual.is_traced``).
     """
 
     def __init__(
@@ -108,6 +119,9 @@ class ResidualPolicyMean(nn.Module):
         self.nominal = nominal
         self.nominal_limit = nominal_limit
         self.residual = residual
+        # False: skip the NaN/inf checks in eager calls too (shape checks stay).
+        self.validate = True
+        self.input_names: list[str] | None = None
         self.command_dim, self.gain_dim = int(command_dim), int(gain_dim)
         self.lam = float(lam)
         self.head = ImpedanceHead(self.command_dim if residual_output == "both" else 0, self.gain_dim)
@@ -116,10 +130,33 @@ class ResidualPolicyMean(nn.Module):
                 f"residual outputs {residual.out_features} values, the head expects {self.head.raw_dim}"
             )
 
+    def _check_inputs(self, inputs: tuple[torch.Tensor, ...]) -> None:
+        # input_names: the TensorDict keys make_actor wires in, so that an error names the key.
+        names = self.input_names or [f"input {i}" for i in range(len(inputs))]
+        n_nominal = int(self.nominal is not None)
+        if (self.residual is None and len(inputs) != 1) or len(inputs) < n_nominal + (self.residual is not None):
+            raise ValueError(f"{type(self).__name__}: got {len(inputs)} input tensors; expected "
+                             + ("x_hat only" if self.residual is None else
+                                "x_hat, then the residual inputs" if n_nominal else "the residual inputs"))
+        if n_nominal:
+            check_features(inputs[0], self.nominal.dim,
+                           f"{type(self.nominal).__name__}({self.nominal.manifold}) {names[0]}", self.validate)
+        if self.residual is not None:
+            width = sum(x.shape[-1] if x.ndim else 0 for x in inputs[n_nominal:])
+            if width != self.residual.in_features:
+                shape = (*inputs[n_nominal].shape[:-1], width)
+                parts = ", ".join(f"{names[i]} {tuple(inputs[i].shape)}" for i in range(n_nominal, len(inputs)))
+                raise ValueError(f"{type(self.residual).__name__}: expected {self.residual.in_features} features in "
+                                 f"the last dimension, got shape {shape} (concatenated from {parts})")
+            for i in range(n_nominal, len(inputs)):
+                check_features(inputs[i], inputs[i].shape[-1], f"{type(self.residual).__name__} {names[i]}",
+                               self.validate)
+
     def forward(self, *inputs: torch.Tensor):
+        self._check_inputs(inputs)
         if self.nominal is not None:
             x_hat, x_res = inputs[0], inputs[1:]
-            nominal = self.nominal(x_hat)
+            nominal = self.nominal(x_hat, validate=False)
             if self.nominal_limit is not None:
                 nominal = self.nominal_limit(nominal)
         else:
@@ -127,7 +164,7 @@ class ResidualPolicyMean(nn.Module):
             nominal = None
         if self.residual is None:
             return nominal, nominal, torch.zeros_like(nominal)
-        command, gains = self.head(self.residual(*x_res))
+        command, gains = self.head(self.residual(*x_res, validate=False))
         if nominal is None:
             nominal = gains.new_zeros(*gains.shape[:-1], self.command_dim)
         if command.shape[-1]:
@@ -148,6 +185,26 @@ class StateIndependentScale(nn.Module):
 
     def forward(self, loc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return loc, self.log_std.exp().expand_as(loc)
+
+
+class ActionNormal(IndependentNormal):
+    """The actor's distribution: TorchRL's ``IndependentNormal`` (event dim 1) whose
+    ``log_prob`` and ``entropy`` also work on an empty batch. torch's ``Independent`` sums by
+    reshaping to ``(*batch, -1)``, which is ambiguous for 0 elements; summing the last
+    dimension is the same reduction, so the values are identical."""
+
+    def __init__(self, loc, scale, **kwargs):
+        if kwargs.get("event_dim", 1) != 1:
+            raise ValueError(f"ActionNormal has event_dim 1, got {kwargs['event_dim']}")
+        super().__init__(loc, scale, **kwargs)
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        if self._validate_args:
+            self._validate_sample(value)
+        return self.base_dist.log_prob(value).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return self.base_dist.entropy().sum(-1)
 
 
 def _valid_combination(method: str, residual_output: str, gain_dim: int) -> None:
@@ -197,8 +254,16 @@ def make_actor(
     ``residual_zero_init`` is ignored (an all-zero standalone policy is no prior).
     ``nominal_limits=(linear, angular)``: scale the nominal command into these norm limits
     before the residual is added (:class:`CommandLimit`; not for "mlp", which has no nominal).
+
+    ``spec``: the action spec, for TorchRL losses that read it: ``SACLoss``' automatic target
+    entropy (``-action_dim``) and ``TD3Loss``' bounds. Give the env's ``action_spec``,
+    ``full_action_spec`` or ``per_env_action_spec``: leading batch dimensions are dropped (a
+    batch-locked spec of N envs would make SAC's target entropy ``-N * action_dim``). The
+    actor is built with ``safe=False``, so the spec never clamps a sampled action (PPO samples
+    the unbounded Normal; the env clips); ``msvf_rl.train`` passes no spec.
     """
     _valid_combination(method, residual_output, gain_dim)
+    spec = per_env_spec(spec, command_dim + gain_dim)
     if manifold not in TANGENT_DIM:
         raise ValueError(f"unknown manifold {manifold!r}; valid: {sorted(TANGENT_DIM)}")
     if command_dim != TANGENT_DIM[manifold]:
@@ -228,6 +293,7 @@ def make_actor(
     in_keys = ([nominal_key] if nominal is not None else []) + (
         list(residual_keys) if residual is not None else []
     )
+    mean.input_names = [str(k) for k in in_keys]
     module = TensorDictSequential(
         TensorDictModule(mean, in_keys=in_keys, out_keys=["loc", "nominal", "residual"]),
         TensorDictModule(
@@ -240,10 +306,62 @@ def make_actor(
         module,
         in_keys=["loc", "scale"],
         out_keys=["action"],
-        distribution_class=IndependentNormal,
+        distribution_class=ActionNormal,
         return_log_prob=True,
         spec=spec,
+        safe=False,  # never project samples onto the spec (see the docstring)
     )
+
+
+def nominal_module(kind: str, manifold: str, *, in_key: str = "x_hat", out_key: str = "nominal",
+                   nominal_limits: Sequence[float] | None = None, **msvf_kwargs) -> TensorDictModule:
+    """A nominal field as a TensorDictModule: reads ``in_key`` (the goal-frame tangent vector,
+    (..., n)), writes ``out_key`` (the world-frame velocity command, (..., n)).
+
+    ``kind``: "linear" (:class:`LinearNominal`) or "msvf" (:class:`MSVFNominal`, with
+    ``msvf_kwargs``). ``nominal_limits=(linear, angular)`` appends :class:`CommandLimit`. Inputs
+    are checked like the actor's (feature count; NaN/inf in eager calls). The module is
+    ``module.module`` (an ``nn.Sequential`` when limited); ``find_msvf`` finds the MSVF in it."""
+    if kind == "linear":
+        if msvf_kwargs:
+            raise ValueError(f"LinearNominal takes no options; got {sorted(msvf_kwargs)}")
+        field: nn.Module = LinearNominal(manifold)
+    elif kind == "msvf":
+        field = MSVFNominal(manifold, **msvf_kwargs)
+    else:
+        raise ValueError(f"unknown nominal kind {kind!r}; valid: ['linear', 'msvf']")
+    if nominal_limits is not None:
+        field = nn.Sequential(field, CommandLimit(manifold, nominal_limits))
+    return TensorDictModule(field, in_keys=[in_key], out_keys=[out_key])
+
+
+def residual_module(in_keys: Sequence[str], in_dim: int, out_dim: int, *, out_key: str = "residual",
+                    hidden: Sequence[int] = (64, 64), zero_init: bool = True) -> TensorDictModule:
+    """The residual MLP as a TensorDictModule: reads ``in_keys`` (concatenated along the last
+    dimension, ``in_dim`` features together, e.g. ``["pose", "force_normalised"]``), writes
+    ``out_key`` (``out_dim`` raw outputs; in an actor the impedance head splits them into
+    command and ``tanh``-ed gains). ``zero_init``: outputs 0 until trained (see
+    :class:`MLPResidual`)."""
+    return TensorDictModule(MLPResidual(in_dim, out_dim, hidden, zero_init=zero_init),
+                            in_keys=list(in_keys), out_keys=[out_key])
+
+
+def per_env_spec(spec, action_dim: int):
+    """The action spec of one env from a (possibly batch-locked or Composite) action spec."""
+    if spec is None:
+        return None
+    from torchrl.data import Composite
+
+    if isinstance(spec, Composite):
+        if "action" not in spec.keys():
+            raise ValueError(f"spec is a Composite without an 'action' entry (keys: {list(spec.keys())})")
+        spec = spec["action"]
+    if spec.ndim < 1 or spec.shape[-1] != action_dim:
+        raise ValueError(f"spec has shape {tuple(spec.shape)}; the actor's actions have {action_dim} "
+                         "dimensions (command_dim + gain_dim)")
+    while spec.ndim > 1:
+        spec = spec[0]
+    return spec
 
 
 def make_critic(in_keys: Sequence[str], in_dim: int, hidden: Sequence[int] = (64, 64)) -> ValueOperator:

@@ -1,0 +1,128 @@
+"""The Python API (msvf_rl.compose_config / build_env / build_actor / load_policy) and packaging."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import msvf_rl
+from msvf_rl.training.cli import CONF_DIR
+
+REPO = Path(__file__).resolve().parents[1]
+BOX2D = REPO / "docs/results/runs/box2d_baseline/msvf_residual/seed_0"
+
+
+def test_pyproject_lists_every_package_and_ships_conf():
+    if sys.version_info < (3, 11):
+        pytest.skip("tomllib")
+    import tomllib
+
+    from setuptools import find_packages
+
+    conf = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    found = set(find_packages(str(REPO), include=["msvf_rl*"]))
+    assert set(conf["packages"]) == found | {"msvf_rl.conf"}
+    assert conf["package-dir"] == {"msvf_rl.conf": "conf"}
+    assert (Path(CONF_DIR) / "config.yaml").is_file()
+
+
+def test_compose_config_from_python():
+    cfg = msvf_rl.compose_config(["env=box3d", "vic=true", "policy.lam=0.5"])
+    assert cfg.env.name == "box3d" and cfg.vic and cfg.policy.lam == 0.5
+    assert cfg.policy.method == "msvf_residual"
+    # composing twice in one process works (Hydra's global state is handled inside)
+    assert msvf_rl.compose_config().env.name == "box2d"
+    with pytest.raises(Exception, match="policy.lamda"):
+        msvf_rl.compose_config(["policy.lamda=0.5"])
+
+
+def test_build_env_and_actor_from_config_and_keywords():
+    cfg = msvf_rl.compose_config(["vic=true", "num_envs=2"])
+    env = msvf_rl.build_env(cfg)
+    try:
+        models = msvf_rl.build_actor(cfg, env)
+        td = env.rollout(3, models.actor)
+        assert td.batch_size == torch.Size([2, 3])
+        assert {"action", "loc", "nominal", "residual"} <= set(td.keys())
+        assert models.input_keys == ["x_hat", "pose"]
+        first = td[:, 0]
+        mean = models.deterministic(*(first[k] for k in models.input_keys))
+        torch.testing.assert_close(mean, first["loc"])
+        assert models.critic(first.clone())["state_value"].shape == (2, 1)
+    finally:
+        env.close()
+    env = msvf_rl.build_env(task="box2d", num_envs=1, vic=False)
+    try:
+        models = msvf_rl.build_actor(env=env, method="linear_residual")
+        assert models.actor(env.reset())["action"].shape == (1, 3)
+    finally:
+        env.close()
+    with pytest.raises(TypeError, match="config or task"):
+        msvf_rl.build_env()
+    env = msvf_rl.build_env(msvf_rl.compose_config(["force_obs=true"]), num_envs=1)
+    try:
+        assert env.policy_keys == ("pose", "force_normalised")
+    finally:
+        env.close()
+
+
+def test_load_policy_matches_evaluate_build():
+    loaded = msvf_rl.load_policy(BOX2D)
+    assert loaded.epoch == 300 and loaded.cfg.env.name == "box2d"
+    assert loaded.input_keys == ["x_hat", "pose"]
+    x_hat = torch.tensor([[0.1, -0.05, 0.3]])
+    pose = torch.tensor([[0.1, -0.05, 0.3]])
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        want = loaded.actor(TensorDict(x_hat=x_hat, pose=pose, batch_size=[1]))["action"]
+    torch.testing.assert_close(loaded.deterministic(x_hat, pose), want)
+    from msvf_rl.training.run_files import CheckpointError
+
+    with pytest.raises(CheckpointError, match=r"epoch=7 has no snapshot .*available: \[300\]"):
+        msvf_rl.load_policy(BOX2D, epoch=7)
+
+
+def test_nominal_and_residual_as_tensordict_modules():
+    from tensordict import TensorDict
+
+    from msvf_rl.modules import LinearNominal, find_msvf, nominal_module, residual_module
+
+    x_hat = torch.tensor([[3.0, 0.0, 0.1], [0.01, 0.02, -0.1]])
+    td = TensorDict(x_hat=x_hat, pose=torch.zeros(2, 3), batch_size=[2])
+    lin = nominal_module("linear", "R2xSO2", nominal_limits=(0.5, 1.0))
+    assert lin.in_keys == ["x_hat"] and lin.out_keys == ["nominal"]
+    out = lin(td.clone())["nominal"]
+    torch.testing.assert_close(out[0], torch.tensor([-0.5, 0.0, -0.1]))  # linear part limited to 0.5
+    torch.testing.assert_close(out[1], LinearNominal("R2xSO2")(x_hat[1:])[0])
+    msvf = nominal_module("msvf", "R2xSO2", in_key="x_hat", out_key="prior", steps=4)
+    assert find_msvf(msvf) is not None and msvf(td.clone())["prior"].shape == (2, 3)
+    res = residual_module(["pose", "x_hat"], 6, 3)
+    assert res.out_keys == ["residual"] and (res(td.clone())["residual"] == 0).all()  # zero init
+    td["x_hat"][0, 0] = float("nan")
+    with pytest.raises(ValueError, match="1 of 2 input rows contain NaN or inf"):
+        msvf(td)
+    with pytest.raises(ValueError, match="unknown nominal kind 'quadratic'"):
+        nominal_module("quadratic", "R2")
+
+
+def test_actor_handles_an_empty_batch_and_keeps_log_probs():
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import IndependentNormal
+
+    from msvf_rl.modules import make_actor
+
+    actor = make_actor("msvf_residual", "R3xSO3", 6, 6, 7)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = actor(TensorDict(x_hat=torch.zeros(0, 6), pose=torch.zeros(0, 7), batch_size=[0]))
+        assert out["action"].shape == (0, 12) and out["action_log_prob"].shape == (0,)
+        td = TensorDict(x_hat=torch.randn(5, 6), pose=torch.randn(5, 7), batch_size=[5])
+        out = actor(td)
+    ref = IndependentNormal(out["loc"], out["scale"])
+    assert torch.equal(actor.get_dist(td).log_prob(out["action"]), ref.log_prob(out["action"]))
+    assert torch.equal(actor.get_dist(td).entropy(), ref.entropy())
