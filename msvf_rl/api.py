@@ -161,23 +161,9 @@ def load_policy(run_dir, epoch: int | None = None) -> LoadedPolicy:
     the run's ``config.yaml`` describes. The task info is read from the checkpoint (no env is
     built) when it holds every field (checkpoints written before ``command_limits`` was saved
     build a one-env env to read it)."""
-    from omegaconf import OmegaConf
+    from msvf_rl.training.run_files import load_run_snapshot
 
-    from msvf_rl.evaluate import snapshots
-    from msvf_rl.training.config import TrainConfig, validate_config
-    from msvf_rl.training.run_files import CheckpointError, load_checkpoint, load_run_config
-
-    run_dir = Path(run_dir)
-    cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), load_run_config(run_dir))
-    validate_config(cfg)
-    snaps = snapshots(run_dir)
-    if not snaps:
-        raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
-    if epoch is None:
-        epoch = max(snaps)
-    elif epoch not in snaps:
-        raise CheckpointError(f"epoch={epoch} has no snapshot in {run_dir}; available: {list(snaps)}")
-    state = load_checkpoint(snaps[epoch], required=("format", "actor"))
+    cfg, epoch, state = load_run_snapshot(Path(run_dir), epoch)
     info = state.get("info")
     # Older checkpoints saved fewer fields (no command_limits before nominal_limit existed).
     if info is None or not _INFO_KEYS <= set(info):

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import sys
 from pathlib import Path
 
@@ -27,22 +26,13 @@ from omegaconf import OmegaConf
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, fail
 from msvf_rl.training.config import ConfigError, EvaluateConfig, TrainConfig, register_configs, validate_config
 from msvf_rl.training.run_files import (CheckpointError, DiskFullError, atomic_write_text, load_checkpoint,
-                                        load_run_config, result_path)
+                                        load_run_config, result_path, snapshots)
 
 PROG = "msvf_rl.evaluate"
 # noise_dims: the dims without noise get their std times this (under 1e-6 m/s: the mean action
 # in effect; a zero std is not a valid Normal).
 MEAN_ACTION_STD_FACTOR = 1e-6
 register_configs()
-
-
-def snapshots(run_dir: Path) -> dict[int, Path]:
-    out = {}
-    for p in (run_dir / "policy").glob("epoch_*.pt"):
-        m = re.fullmatch(r"epoch_(\d+)\.pt", p.name)
-        if m:
-            out[int(m.group(1))] = p
-    return dict(sorted(out.items()))
 
 
 def select_epoch(epoch, snaps: dict[int, Path], run_dir: Path) -> int:

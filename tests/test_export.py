@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDict
 from torch.func import functional_call, stack_module_state
 
-from msvf_rl.export import (deterministic_policy, eager_actions, export_onnx, export_policy, export_pt2,
+from msvf_rl.export import (deterministic_policy, eager_actions, export_policy, export_pt2,
                             policy_mean, random_observations, run_pt2)
 from msvf_rl.modules import MSVFNominal, make_actor
 from msvf_rl.modules.nominal import solve_unrolled

@@ -66,24 +66,11 @@ class LoadedPolicy:
 
 def load_policy(run_dir: str | Path, epoch: int | None = None, seed: int = 0, num_envs: int = 1) -> LoadedPolicy:
     """The env (``num_envs`` copies, seeded) and actor of a run's snapshot (default: the latest)."""
-    from omegaconf import OmegaConf
-
-    from msvf_rl.evaluate import snapshots
-    from msvf_rl.training.config import TrainConfig, validate_config
     from msvf_rl.training.ppo import build_env, build_models, env_info
-    from msvf_rl.training.run_files import CheckpointError, load_checkpoint, load_run_config
+    from msvf_rl.training.run_files import load_run_snapshot
 
     run_dir = Path(run_dir)
-    cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), load_run_config(run_dir))
-    validate_config(cfg)
-    snaps = snapshots(run_dir)
-    if not snaps:
-        raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
-    if epoch is None:
-        epoch = max(snaps)
-    if epoch not in snaps:
-        raise CheckpointError(f"epoch={epoch} has no snapshot in {run_dir}; available: {list(snaps)}")
-    state = load_checkpoint(snaps[epoch], required=("format", "actor"))
+    cfg, epoch, state = load_run_snapshot(run_dir, epoch)
     env = build_env(cfg, num_envs=num_envs, seed=seed)
     info = env_info(env)
     actor, _, _ = build_models(cfg, info)

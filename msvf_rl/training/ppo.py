@@ -20,7 +20,6 @@ from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
-from tensordict import TensorDict
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs import ParallelEnv, StepCounter, TransformedEnv

@@ -22,6 +22,7 @@ import io
 import json
 import os
 import platform
+import re
 import subprocess
 import tempfile
 from importlib import metadata
@@ -208,3 +209,31 @@ def read_metrics(run_dir: Path) -> list[dict[str, float]]:
         return []
     with open(path, newline="") as f:
         return [{k: float(v) for k, v in r.items() if v not in ("", None)} for r in csv.DictReader(f)]
+
+
+def snapshots(run_dir: Path) -> dict[int, Path]:
+    """``{epoch: path}`` of a run's policy snapshots (``policy/epoch_N.pt``), in epoch order."""
+    out = {}
+    for p in (Path(run_dir) / "policy").glob("epoch_*.pt"):
+        m = re.fullmatch(r"epoch_(\d+)\.pt", p.name)
+        if m:
+            out[int(m.group(1))] = p
+    return dict(sorted(out.items()))
+
+
+def load_run_snapshot(run_dir: Path, epoch: int | None = None):
+    """``(cfg, epoch, state)``: a run's resolved, validated training config and its policy
+    snapshot ``epoch`` (default: the last). Raises CheckpointError naming what is missing."""
+    from msvf_rl.training.config import TrainConfig, validate_config
+
+    run_dir = Path(run_dir)
+    cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), load_run_config(run_dir))
+    validate_config(cfg)
+    snaps = snapshots(run_dir)
+    if not snaps:
+        raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
+    if epoch is None:
+        epoch = max(snaps)
+    elif epoch not in snaps:
+        raise CheckpointError(f"epoch={epoch} has no snapshot in {run_dir}; available: {list(snaps)}")
+    return cfg, epoch, load_checkpoint(snaps[epoch], required=("format", "actor"))
