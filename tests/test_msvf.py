@@ -221,28 +221,35 @@ def integrate_until_goal(m: MSVFNominal, x: torch.Tensor, tol: float = 1e-3, eta
     """Explicit Euler on x_dot = field(x) with a per-trajectory step dt = min(dt_max, eta |x| / |v|)
     (each step moves a trajectory by at most 10 % of its distance to the goal; the field itself is
     never clamped). Returns the time each trajectory first gets within ``tol`` (NaN if never)
-    and the largest relative increase of |F(x)| between consecutive steps."""
+    and the largest cosine, over every visited point, between F(x) and the latent velocity
+    J_F(x) field(x) = d F(x(t)) / dt (one forward-mode JVP of the flow). |F| decreases along
+    the exact trajectories iff that cosine is negative; the pullback makes it -1 (the latent
+    field is -s y / sqrt(|y|^2 + rho^2)) up to the float32 solve's error, which grows with the
+    Jacobian's condition number (cosines of -0.99x are measured after regression). The discrete Euler steps themselves may raise |F| by their own
+    truncation error, which says nothing about the field."""
     reach = torch.full((x.shape[0],), float("nan"))
     idx = torch.arange(x.shape[0])
     t = torch.zeros(x.shape[0])
+
+    def descent_cosine(x, v, y):
+        _, ydot = torch.func.jvp(m.flow, (x,), (v,))
+        return ((y * ydot).sum(-1) / (y.norm(dim=-1) * ydot.norm(dim=-1)).clamp_min(1e-30)).max().item()
+
     v, y = m.field(x, return_latent=True)
-    fy = y.norm(dim=-1)
-    worst_increase = -float("inf")
+    worst_cos = descent_cosine(x, v, y)
     for _ in range(max_iter):
         dt = torch.clamp(eta * x.norm(dim=-1) / v.norm(dim=-1).clamp_min(1e-12), max=dt_max)
         x = x + dt[:, None] * v
         t = t + dt
         v, y = m.field(x, return_latent=True)
-        fy_new = y.norm(dim=-1)
-        worst_increase = max(worst_increase, ((fy_new - fy) / fy).max().item())
-        fy = fy_new
+        worst_cos = max(worst_cos, descent_cosine(x, v, y))
         done = x.norm(dim=-1) < tol
         reach[idx[done]] = t[done]
         keep = ~done
-        idx, x, v, t, fy = idx[keep], x[keep], v[keep], t[keep], fy[keep]
+        idx, x, v, t = idx[keep], x[keep], v[keep], t[keep]
         if idx.numel() == 0:
             break
-    return reach, worst_increase
+    return reach, worst_cos
 
 
 STABILITY_SEEDS = 3  # 5 once: ~90 s per case quiet, 622 s at load 4 (over its timeout)
@@ -256,8 +263,8 @@ def test_stability_random_inits_and_after_regression(manifold, speed):
     """3 random inits, each checked at init and after 500 Adam steps (lr 1e-2) regressing the
     field (+ fix-center loss) onto a random non-stable target field on the training region
     (positions in [-1, 1]^n, any rotation): 1,000 starts on 10x the training region in position
-    and rotation angles up to pi - 0.01 all reach the goal within the time bound, with |F(x)|
-    non-increasing along every trajectory."""
+    and rotation angles up to pi - 0.01 all reach the goal within the time bound, with
+    d|F(x(t))|/dt < 0 at every point visited (cosine of F and its velocity <= -0.9)."""
     tol = 1e-3
     gen = torch.Generator().manual_seed(7)
     starts = sample_tangent(manifold, 1000, pos_scale=10.0, max_angle=math.pi - 0.01, generator=gen)
@@ -280,14 +287,14 @@ def test_stability_random_inits_and_after_regression(manifold, speed):
             with torch.no_grad():
                 y0_max = m.diffeo(starts).norm(dim=-1).max().item()
             bound = convergence_time_bound(m, y0_max, tol)
-            reach, worst_increase = integrate_until_goal(m, starts, tol)
+            reach, worst_cos = integrate_until_goal(m, starts, tol)
             label = f"{manifold} {speed} seed {seed} {phase}"
             assert not reach.isnan().any(), f"{label}: {int(reach.isnan().sum())} trajectories did not converge"
             assert reach.max().item() <= bound, f"{label}: reach {reach.max().item():.1f} > bound {bound:.1f}"
-            assert worst_increase <= 1e-5, f"{label}: |F| increased by {worst_increase:.2e} (relative)"
+            assert worst_cos <= -0.9, f"{label}: d|F|/dt not clearly negative everywhere (cosine {worst_cos:.4f})"
             assert m.fallback_count == 0
             print(f"{label}: max reach time {reach.max().item():.1f} <= bound {bound:.1f}, "
-                  f"max |F(x0)| {y0_max:.1f}, worst |F| step change {worst_increase:.1e}")
+                  f"max |F(x0)| {y0_max:.1f}, worst descent cosine {worst_cos:.6f}")
 
 
 # --- expressiveness ------------------------------------------------------------------------
@@ -323,8 +330,8 @@ def test_expressiveness_spiral():
     assert cos_msvf >= 0.95
     assert cos_lin <= 0.75
     starts = torch.rand(1000, 2) * 20 - 10
-    reach, worst_increase = integrate_until_goal(m, starts)
-    assert not reach.isnan().any() and worst_increase <= 1e-5
+    reach, worst_cos = integrate_until_goal(m, starts)
+    assert not reach.isnan().any() and worst_cos <= -0.9
 
 
 # --- linear nominal, options, errors -------------------------------------------------------
