@@ -252,15 +252,16 @@ def integrate_until_goal(m: MSVFNominal, x: torch.Tensor, tol: float = 1e-3, eta
     return reach, worst_cos
 
 
-STABILITY_SEEDS = 3  # 5 once: ~90 s per case quiet, 622 s at load 4 (over its timeout)
+STABILITY_SEEDS = 2  # 5 once, then 3: each init costs ~40 s quiet (two phases, 1,000 starts)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)  # 95-160 s per case measured at load 5; far above that
-@pytest.mark.parametrize("speed", ["exp_tanh", "min_softplus"])
-@pytest.mark.parametrize("manifold", ROT_MANIFOLDS)
+# min_softplus on the harder manifold only: the CI budget (every case costs minutes on 2 cores).
+@pytest.mark.parametrize("manifold,speed", [("R2xSO2", "exp_tanh"), ("R3xSO3", "exp_tanh"),
+                                            ("R3xSO3", "min_softplus")])
 def test_stability_random_inits_and_after_regression(manifold, speed):
-    """3 random inits, each checked at init and after 500 Adam steps (lr 1e-2) regressing the
+    """2 random inits, each checked at init and after 500 Adam steps (lr 1e-2) regressing the
     field (+ fix-center loss) onto a random non-stable target field on the training region
     (positions in [-1, 1]^n, any rotation): 1,000 starts on 10x the training region in position
     and rotation angles up to pi - 0.01 all reach the goal within the time bound, with
