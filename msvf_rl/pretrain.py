@@ -59,7 +59,7 @@ def main(argv: list[str]) -> None:
 
     from msvf_rl.demos import DemoError, load_demos
     from msvf_rl.envs import make_env
-    from msvf_rl.modules import MSVFNominal, make_actor
+    from msvf_rl.modules import MSVFNominal, find_msvf, make_actor
     from msvf_rl.training.evaluation import run_episodes
     from msvf_rl.training.pretrain import fit_msvf, save_nominal
 
@@ -95,7 +95,7 @@ def main(argv: list[str]) -> None:
         if cfg.eval_episodes:
             actor = make_actor("msvf", manifold, env.base_env.command_dim, 0, residual_in_dim=0,
                                msvf_kwargs=msvf_kwargs, nominal_limits=limits)
-            next(m for m in actor.modules() if isinstance(m, MSVFNominal)).load_state_dict(msvf.state_dict())
+            find_msvf(actor).load_state_dict(msvf.state_dict())
             if env.base_env.gain_dim:
                 fail(PROG, "the demonstrations were recorded with vic; the nominal alone outputs no gains")
             stats = run_episodes(env, actor, cfg.eval_episodes, True, env.base_env.max_steps)
