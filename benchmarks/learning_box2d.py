@@ -16,7 +16,7 @@ import argparse
 from pathlib import Path
 
 from msvf_rl.training.report import mean_ci95
-from msvf_rl.training.sweep import ensure_evaluated, ensure_trained, wall_minutes
+from msvf_rl.experiments.sweep import ensure_evaluated, ensure_trained, wall_minutes
 
 ROOT = Path("outputs/benchmarks/learning_box2d")
 

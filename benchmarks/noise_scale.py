@@ -28,7 +28,7 @@ from pathlib import Path
 
 from msvf_rl.training.report import mean_ci95
 from msvf_rl.training.run_files import result_path
-from msvf_rl.training.sweep import ensure_evaluated
+from msvf_rl.experiments.sweep import ensure_evaluated
 
 DEFAULT_RUNS = "outputs/reproduce/runs/franka_box_baseline/msvf_residual/seed_*"
 

@@ -13,8 +13,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from msvf_rl.training.report import (cost_markdown, duplicates_markdown, find_runs, ordering_markdown,
-                                     plot_learning_curves, tables_markdown)
+from msvf_rl.experiments.curves import plot_learning_curves
+from msvf_rl.training.report import cost_markdown, duplicates_markdown, find_runs, ordering_markdown, tables_markdown
 
 
 def main(argv: list[str] | None = None) -> int:

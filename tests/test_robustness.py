@@ -1,10 +1,10 @@
 """Robustness tests and the reproduction pipeline: the mid-episode push task option, evaluation
-under start-region/push overrides, and benchmarks/reproduce.py end to end on a tiny grid."""
+under start-region/push overrides, and the reproduction grid (msvf_rl.experiments, run as
+benchmarks/reproduce.py) end to end on a tiny grid."""
 
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import io
 import json
 import os
@@ -19,6 +19,7 @@ import pytest
 from omegaconf import OmegaConf
 from torchrl.envs.utils import step_mdp
 
+from msvf_rl import experiments
 from msvf_rl.envs import make_env
 from msvf_rl.envs.registry import make_composer_env
 from msvf_rl.training.config import ConfigError, EvaluateConfig
@@ -107,14 +108,6 @@ TINY = ["--only", "box2d", "--epochs", "2", "--num-envs", "4", "--set", "ppo.hor
         "ppo.mini_epochs=1", "ppo.minibatch_size=50", "eval_episodes=4", "tensorboard=false", "--episodes", "10"]
 
 
-def _load_reproduce():
-    spec = importlib.util.spec_from_file_location("reproduce", REPO / "benchmarks" / "reproduce.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["reproduce"] = mod  # its dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.fixture(scope="module")
 def tiny_grid(tmp_path_factory):
     """One sitting of the tiny grid: trains the first box2d run, evaluates it (+ robustness)."""
@@ -128,10 +121,10 @@ def tiny_grid(tmp_path_factory):
     return root, docs
 
 
-def _main(mod, *argv) -> str:
+def _main(*argv) -> str:
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        assert mod.main(list(argv)) == 0
+        assert experiments.grid_main(list(argv)) == 0
     return buf.getvalue()
 
 
@@ -173,19 +166,18 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     (root / "grid.json").write_text(json.dumps(grid))
 
     # A second sitting skips what is finished: no new training or evaluation command.
-    mod = _load_reproduce()
     logs = {p: p.read_text() for p in run.parent.glob("seed_0*.log")}
-    _main(mod, "--root", str(root), "--docs", str(docs), *TINY, "--max-runs", "0", "--robustness")
+    _main("--root", str(root), "--docs", str(docs), *TINY, "--max-runs", "0", "--robustness")
     assert {p: p.read_text() for p in logs} == logs
     grid = json.loads((root / "grid.json").read_text())
     assert grid["runs"]["other_sitting/run"] == {"state": "partial"} and len(grid["sittings"]) == 2
     # --dry-run: the state of every run and the commands that would run next.
-    out = _main(mod, "--dry-run", "--root", str(root), *TINY)
+    out = _main("--dry-run", "--root", str(root), *TINY)
     assert "box2d_baseline/mlp/seed_0" in out.split("\n")[0] and "done" in out.split("\n")[0]
     assert "evaluated 1/1 snapshots" in out
     assert "box2d_baseline/msvf/seed_0" in out and "missing" in out
     assert "15 runs selected: 1 done, 0 partial, 14 missing" in out
-    out = _main(mod, "--dry-run", "--root", str(root), "--only", "box2d_baseline", "mlp", "seed_0",
+    out = _main("--dry-run", "--root", str(root), "--only", "box2d_baseline", "mlp", "seed_0",
                 "--epochs", "3")
     assert "partial 2 epochs" in out and f"resume={run} epochs=3" in out
 
@@ -296,8 +288,7 @@ def test_report_cli_writes_tables_and_curves(tiny_grid, tmp_path, capsys):
 
 def test_archive_keeps_the_evidence_of_finished_runs(tiny_grid, tmp_path):
     root, _ = tiny_grid
-    mod = _load_reproduce()
-    out = _main(mod, "--root", str(root), *TINY, "--report-only", "--no-docs", "--archive", str(tmp_path / "arch"))
+    out = _main("--root", str(root), *TINY, "--report-only", "--no-docs", "--archive", str(tmp_path / "arch"))
     assert "archived 1 runs" in out
     run = tmp_path / "arch" / "box2d_baseline" / "mlp" / "seed_0"
     # 2 of the declared 300 epochs: the checkpoint is kept, so a sitting elsewhere can go on.
@@ -312,49 +303,47 @@ def test_archive_keeps_the_evidence_of_finished_runs(tiny_grid, tmp_path):
     # A fresh machine (empty --root) continues from the archive: nothing is trained or
     # evaluated again, and the report still gives the training command.
     fresh, docs = tmp_path / "fresh", tmp_path / "fresh_results.md"
-    out = _main(mod, "--root", str(fresh), "--docs", str(docs), *TINY, "--max-runs", "0", "--robustness",
+    out = _main("--root", str(fresh), "--docs", str(docs), *TINY, "--max-runs", "0", "--robustness",
                 "--archive", str(tmp_path / "arch"))
     assert "restored 1 runs" in out
     restored = fresh / "runs" / "box2d_baseline" / "mlp" / "seed_0"
     assert not (restored.parent / "seed_0.log").exists() and not (restored.parent / "seed_0.eval.log").exists()
     md = docs.read_text()
     assert "Grid state: 1 of 46 runs finished" in md and f"- train: `{cmds[0]}`" in md
-    out = _main(mod, "--dry-run", "--root", str(fresh), "--only", "box2d_baseline", "mlp", "seed_0", "--epochs", "3")
+    out = _main("--dry-run", "--root", str(fresh), "--only", "box2d_baseline", "mlp", "seed_0", "--epochs", "3")
     assert "partial 2 epochs" in out and f"resume={restored} epochs=3" in out
 
 
 def test_archive_of_a_finished_run_drops_its_checkpoint_and_restores_as_done(tiny_grid, tmp_path):
     root, _ = tiny_grid
-    mod = _load_reproduce()
-    entry = mod.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)  # declared as long as the tiny run
-    (run,) = mod.expand([entry], root)
-    assert mod.archive_runs(root, [run], tmp_path / "arch") == 1
+    entry = experiments.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)  # declared as long as the tiny run
+    (run,) = experiments.expand([entry], root)
+    assert experiments.archive_runs(root, [run], tmp_path / "arch") == 1
     arch = tmp_path / "arch" / "box2d_baseline" / "mlp" / "seed_0"
     assert not (arch / "checkpoint.pt").exists() and (arch / "policy" / "epoch_2.pt").is_file()
-    (fresh,) = mod.expand([entry], tmp_path / "fresh")
-    assert mod.state_of(fresh) == ("missing", 0)
-    assert mod.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 1
-    assert mod.state_of(fresh) == ("done", 2)
-    assert mod.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 0  # the working copy is kept
+    (fresh,) = experiments.expand([entry], tmp_path / "fresh")
+    assert experiments.state_of(fresh) == ("missing", 0)
+    assert experiments.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 1
+    assert experiments.state_of(fresh) == ("done", 2)
+    assert experiments.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 0  # the working copy is kept
 
 
 def test_a_trained_run_stopped_before_its_evaluation_keeps_what_finishing_needs(tiny_grid, tmp_path):
     """A sitting stopped after training but before every snapshot was evaluated: the archive keeps
     the checkpoint, so the next sitting evaluates the run instead of training it again."""
     root, _ = tiny_grid
-    mod = _load_reproduce()
-    entry = mod.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
+    entry = experiments.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
     copy = tmp_path / "copy"
     shutil.copytree(root / "runs", copy / "runs")
-    (run,) = mod.expand([entry], copy)
+    (run,) = experiments.expand([entry], copy)
     for res in (run.dir / "eval").glob("epoch_2*.json"):
         res.unlink()
-    assert mod.archive_runs(copy, [run], tmp_path / "arch") == 1
+    assert experiments.archive_runs(copy, [run], tmp_path / "arch") == 1
     assert (tmp_path / "arch" / "box2d_baseline" / "mlp" / "seed_0" / "checkpoint.pt").is_file()
-    (fresh,) = mod.expand([entry], tmp_path / "fresh")
-    assert mod.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 1
-    assert mod.state_of(fresh) == ("done", 2)
-    out = _main(mod, "--root", str(tmp_path / "fresh"), "--no-docs", "--only", "box2d_baseline", "mlp", "seed_0",
+    (fresh,) = experiments.expand([entry], tmp_path / "fresh")
+    assert experiments.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 1
+    assert experiments.state_of(fresh) == ("done", 2)
+    out = _main("--root", str(tmp_path / "fresh"), "--no-docs", "--only", "box2d_baseline", "mlp", "seed_0",
                 *TINY[2:])
     assert "training" not in out and "epoch 2: success" in out
     assert (fresh.dir / "eval" / "epoch_2.json").is_file()
@@ -365,7 +354,7 @@ def test_a_shorter_sitting_counts_at_the_epoch_it_reached(tiny_grid, tmp_path):
     snapshot still fills the tables, marked with the epoch it is at."""
     root, _ = tiny_grid
     docs = tmp_path / "results.md"
-    _main(_load_reproduce(), "--root", str(root), "--docs", str(docs), "--report-only", "--episodes", "10")
+    _main("--root", str(root), "--docs", str(docs), "--report-only", "--episodes", "10")
     md = docs.read_text()
     assert "Grid state: 0 of 46 runs finished, 1 partial, 45 missing" in md
     assert "@2 [thesis 61.92 ± 3.55]" in md
@@ -377,18 +366,17 @@ def test_a_restored_shorter_run_without_checkpoint_is_retrained_not_mixed(tiny_g
     """An archived run that stopped short of the declared epochs and kept no checkpoint cannot be
     extended: the next sitting trains it anew, and no result of the old run survives in the mirror."""
     root, _ = tiny_grid
-    mod = _load_reproduce()
-    short = mod.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
-    assert mod.archive_runs(root, mod.expand([short], root), tmp_path / "arch") == 1
+    short = experiments.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
+    assert experiments.archive_runs(root, experiments.expand([short], root), tmp_path / "arch") == 1
     fresh, arch = tmp_path / "fresh", tmp_path / "arch"
     sel = ["--only", "box2d_baseline", "mlp", "seed_0"]
     tiny3 = ["--epochs", "3", *TINY[4:]]  # the tiny settings, 3 epochs instead of 2
-    out = _main(mod, "--dry-run", "--root", str(fresh), "--archive", str(arch), *sel, *tiny3)
+    out = _main("--dry-run", "--root", str(fresh), "--archive", str(arch), *sel, *tiny3)
     assert "missing (evaluated @2, no checkpoint: trains anew)" in out
-    out = _main(mod, "--root", str(fresh), "--no-docs", "--archive", str(arch), *sel, *tiny3)
+    out = _main("--root", str(fresh), "--no-docs", "--archive", str(arch), *sel, *tiny3)
     assert "no checkpoint to resume from: moved to" in out
     run = fresh / "runs" / "box2d_baseline" / "mlp" / "seed_0"
-    assert mod.finished_epochs(run) == 3 and not (run / "eval" / "epoch_2.json").exists()
+    assert experiments.finished_epochs(run) == 3 and not (run / "eval" / "epoch_2.json").exists()
     assert len(list(run.parent.glob("seed_0.replaced-*"))) == 1
     mirrored = arch / "box2d_baseline" / "mlp" / "seed_0"
     assert sorted(p.name for p in (mirrored / "eval").glob("epoch_*.json")) == ["epoch_3.json"]

@@ -1,4 +1,5 @@
-"""Seed sweeps -> thesis-style tables (5.1 steps to insert, 5.2 success rate) and learning curves.
+"""Seed sweeps -> thesis-style tables (5.1 steps to insert, 5.2 success rate); the learning
+curves drawn from the same runs are msvf_rl.experiments.curves.
 
 A run is grouped by (block, env, method); ``block`` is the thesis table block the run belongs
 to: baseline, fixed_rotation (learn_rotation=false), vic, force_obs, gains_only, with the
@@ -260,47 +261,3 @@ def cost_markdown(runs: list[Run]) -> str:
         wall = "-" if r.wall_s is None else f"{r.wall_s / 60:.1f}"
         lines.append(f"| {r.path} | {r.env} | {r.method} | {r.block} | {r.seed} | {r.frames or '-'} | {wall} |")
     return "\n".join(lines)
-
-
-def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
-    """One PNG per block: a panel per env, methods overlaid, mean with a 95 % band (figs 5.4-5.7)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for block in sorted({r.block for r in runs}):
-        brs = [r for r in runs if r.block == block and r.curve]
-        envs = [e for e in ENVS if any(r.env == e for r in brs)]
-        if not envs:
-            continue
-        fig, axes = plt.subplots(2, len(envs), figsize=(max(4.2 * len(envs), 5.0), 6.8), squeeze=False)
-        for j, e in enumerate(envs):
-            for m in METHODS:
-                rs = [r for r in brs if r.env == e and r.method == m]
-                if not rs:
-                    continue
-                epochs = sorted(set.intersection(*[set(r.curve) for r in rs]))
-                for i, key in enumerate(("success_rate", "mean_steps")):
-                    stats = [mean_ci95([r.curve[ep][key] for r in rs]) for ep in epochs]
-                    mu = [s[0] for s in stats]
-                    ci = [0.0 if math.isnan(s[1]) else s[1] for s in stats]
-                    ax = axes[i][j]
-                    (line,) = ax.plot(epochs, mu, marker="o", ms=3, label=f"{m} (n={len(rs)})",
-                                      color=f"C{METHODS.index(m)}")  # one colour per method in every panel
-                    ax.fill_between(epochs, [a - b for a, b in zip(mu, ci)], [a + b for a, b in zip(mu, ci)],
-                                    color=line.get_color(), alpha=0.2)
-            axes[0][j].set_title(e)
-            axes[0][j].set_ylabel("success rate")
-            axes[1][j].set_ylabel("steps to insert")
-            axes[1][j].set_xlabel("epoch")
-            axes[0][j].legend(fontsize=7)
-        fig.suptitle(f"{block}\nmean and 95 % confidence interval over seeds", fontsize=10)
-        fig.tight_layout()
-        path = out_dir / f"learning_curves_{block}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
-    return written

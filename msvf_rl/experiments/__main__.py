@@ -1,0 +1,24 @@
+"""``python -m msvf_rl.experiments grid|ablation [options]``: the reproduction grid
+(``benchmarks/reproduce.py``) or the prior ablation (``benchmarks/prior_ablation.py``)."""
+
+from __future__ import annotations
+
+import sys
+
+from msvf_rl.experiments.cli import ablation_main, grid_main
+
+COMMANDS = {"grid": grid_main, "ablation": ablation_main}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] not in COMMANDS:
+        got = repr(argv[0]) if argv else "nothing"
+        print(f"usage: python -m msvf_rl.experiments {{{','.join(COMMANDS)}}} [options]; got {got} "
+              f"(--help after a command lists its options)", file=sys.stderr)
+        return 2
+    return COMMANDS[argv[0]](argv[1:], prog=f"python -m msvf_rl.experiments {argv[0]}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

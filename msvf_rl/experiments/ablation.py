@@ -1,0 +1,190 @@
+"""What makes the stable prior help: the residual-authority / MSVF-gain ablation (issue #23).
+
+On ``box3d`` and ``franka_box``, 3 seeds, 150 epochs each (thesis PPO settings), snapshots
+every 25 epochs, every snapshot evaluated with 1,000 stochastic episodes, the arms of ``ARMS``.
+Its runs are grid runs (``msvf_rl.experiments.grid``: block "ablation", same layout, state,
+archive and restore); this module declares them, runs a sitting and writes its markdown section.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+import traceback
+from pathlib import Path
+
+from msvf_rl.experiments.archive import archive_runs
+from msvf_rl.experiments.grid import Entry, RunSpec, expand
+from msvf_rl.experiments.state import epoch_of, eval_results, snapshots, state_of
+from msvf_rl.experiments.sweep import ensure_evaluated, ensure_trained
+from msvf_rl.training.report import mean_ci95
+from msvf_rl.training.run_files import atomic_write_text
+
+TASKS = ("box3d", "franka_box")
+SEEDS = (0, 1, 2)
+EPOCHS = 150
+REPORT_EPOCHS = (25, 50, 100, 150)
+EPISODES = 1000
+THESIS_MSVF = ("+policy.msvf.speed=softplus", "+policy.msvf.center=penalty", "+policy.msvf.lipschitz=false")
+LIMITED = ("policy.nominal_limit=true",)
+# arm -> (method, overrides). Sitting order: the new arms first, the grid's own settings last
+# (the grid already has them at @50 / @100 / @150 from 300-epoch runs of the same seeds).
+ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "linear_limited": ("linear_residual", LIMITED),
+    "msvf_limited": ("msvf_residual", LIMITED),
+    "msvf_limited_uncapped": ("msvf_residual", LIMITED + ("+policy.msvf.speed=min_softplus",)),
+    "msvf_thesis": ("msvf_residual", THESIS_MSVF),
+    "msvf_thesis_limited": ("msvf_residual", THESIS_MSVF + LIMITED),
+    "msvf_today": ("msvf_residual", ()),
+    "linear_today": ("linear_residual", ()),
+}
+LINEAR_ARMS = ("linear_today", "linear_limited")
+DIAGNOSTICS = ("msvf_speed", "msvf_gain", "msvf_angle_deg", "prior_over_limit")
+
+
+def ablation_entries() -> list[Entry]:
+    return [Entry(f"{task}_{arm}", task, (method,), SEEDS, EPOCHS, "ablation", ("eval_every=25", *ov))
+            for task in TASKS for arm, (method, ov) in ARMS.items()]
+
+
+def ablation_runs(root: Path) -> list[RunSpec]:
+    """Seed by seed, then task, then arm: a partial ablation has every arm with seed 0 first."""
+    specs = expand(ablation_entries(), root)
+    return sorted(specs, key=lambda r: (r.seed, TASKS.index(r.entry.env), list(ARMS).index(arm_of(r))))
+
+
+def arm_of(r: RunSpec) -> str:
+    return r.entry.name[len(r.entry.env) + 1:]
+
+
+# ----------------------------------------------------------------------------- a sitting
+def run_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archive: Path, out: Path,
+                episodes: int, max_runs: int | None) -> list[str]:
+    """Train (at most ``max_runs``) and evaluate ``chosen``, archiving each run and rewriting
+    ``out`` (the section over all ``specs``) after it; returns one line per failed run."""
+    failures, trained = [], 0
+    for r in chosen:
+        state, have = state_of(r)
+        try:
+            if state != "done":
+                if max_runs is not None and trained >= max_runs:
+                    continue
+                t0 = time.time()
+                print(f"[{r.id}] {state} ({have}/{r.epochs}): training ...", flush=True)
+                ensure_trained(r.dir, r.overrides, r.epochs)
+                trained += 1
+                print(f"[{r.id}] trained, {(time.time() - t0) / 60:.1f} min", flush=True)
+            for e in snapshots(r.dir):
+                x = ensure_evaluated(r.dir, e, episodes)
+                print(f"[{r.id}] @{e}: success {x['success_rate']:.3f}, steps {x['mean_steps']:.1f}", flush=True)
+        except Exception as exc:  # one failing run must not stop the sitting
+            failures.append(f"{r.id}: {exc}")
+            traceback.print_exc()
+        archive_runs(root, [r], archive)
+        atomic_write_text(out, markdown(specs))
+    return failures
+
+
+# ----------------------------------------------------------------------------- report
+def _result(r: RunSpec, epoch: int) -> dict | None:
+    return eval_results(r).get(f"epoch_{epoch}")
+
+
+def _diagnostics(r: RunSpec, epoch: int) -> dict[str, float]:
+    path = r.dir / "metrics.csv"
+    if not path.is_file():
+        return {}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            if int(row["epoch"]) == epoch:
+                return {k: float(row[k]) for k in DIAGNOSTICS if row.get(k) not in (None, "")}
+    return {}
+
+
+def _cell(values: list[float], digits: int) -> str:
+    if not values:
+        return "-"
+    m, ci = mean_ci95(values)
+    return f"{m:.{digits}f}" + ("" if math.isnan(ci) else f" ± {ci:.{digits}f}") + f" (n={len(values)})"
+
+
+def _first_over(r: RunSpec, threshold: float = 0.95) -> str:
+    res = eval_results(r)
+    evaluated = sorted(e for k in res if (e := epoch_of(Path(k))) is not None)
+    for e in evaluated:
+        if res[f"epoch_{e}"]["success_rate"] >= threshold:
+            return str(e)
+    return f">{evaluated[-1]}" if evaluated else "-"
+
+
+def separation(task_runs: dict[str, list[RunSpec]], epoch: int) -> list[str]:
+    """MSVF arms whose steps interval lies wholly below the best linear arm's (fewer steps)."""
+    def steps(arm):
+        return [x["mean_steps"] for r in task_runs.get(arm, []) if (x := _result(r, epoch))]
+
+    linear = [(mean_ci95(v), a) for a in LINEAR_ARMS if len(v := steps(a)) >= 2]
+    if not linear:
+        return []
+    (lm, lci), best = min(linear)
+    out = []
+    for arm in ARMS:
+        if arm in LINEAR_ARMS or len(v := steps(arm)) < 2:
+            continue
+        m, ci = mean_ci95(v)
+        if m + ci < lm - lci:
+            out.append(f"{arm} {m:.1f} ± {ci:.1f} < {best} {lm:.1f} ± {lci:.1f}")
+        elif m - ci > lm + lci:
+            out.append(f"{arm} {m:.1f} ± {ci:.1f} > {best} {lm:.1f} ± {lci:.1f} (worse)")
+    return out
+
+
+def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
+    out = [f"### {task}", "",
+           "| arm | " + " | ".join(f"@{e} success" for e in REPORT_EPOCHS) + " | "
+           + " | ".join(f"@{e} steps" for e in REPORT_EPOCHS) + " | first >= 0.95 (per seed) |",
+           "|---|" + "---|" * (2 * len(REPORT_EPOCHS) + 1)]
+    for arm in ARMS:
+        rs = arms.get(arm, [])
+        succ = [_cell([x["success_rate"] for r in rs if (x := _result(r, e))], 3) for e in REPORT_EPOCHS]
+        steps = [_cell([x["mean_steps"] for r in rs if (x := _result(r, e))], 1) for e in REPORT_EPOCHS]
+        first = ", ".join(f"s{r.seed}: {_first_over(r)}" for r in rs if eval_results(r))
+        out.append(f"| {arm} | " + " | ".join(succ + steps) + f" | {first or '-'} |")
+    out += ["", f"MSVF diagnostics at @{EPOCHS} (metrics.csv, measured on the epoch's training batch): "
+            "median latent speed s, median |field| / |x_hat|, median angle between the field and "
+            "-x_hat, fraction of nominal commands above the velocity limit (before limiting).", "",
+            "| arm | speed s | gain | angle (deg) | over limit |", "|---|---|---|---|---|"]
+    for arm in ARMS:
+        if arm in LINEAR_ARMS:
+            continue
+        d = [x for x in (_diagnostics(r, EPOCHS) for r in arms.get(arm, [])) if x]
+        cells = [_cell([x[k] for x in d if k in x], 2) for k in DIAGNOSTICS]
+        out.append(f"| {arm} | " + " | ".join(cells) + " |")
+    out.append("")
+    for e in (50, 100):
+        sep = separation(arms, e)
+        out.append(f"- @{e}: " + ("; ".join(sep) if sep else
+                                  "no MSVF arm's steps interval is apart from the best linear arm's "
+                                  "(or fewer than 2 seeds per arm so far)"))
+    out.append("")
+    return out
+
+
+def markdown(specs: list[RunSpec]) -> str:
+    """The ablation's section of docs/results.md ("What makes the prior help")."""
+    out = ["## What makes the prior help (ablation, issue #23)", "",
+           f"`python benchmarks/prior_ablation.py`: {', '.join(TASKS)}, seeds {', '.join(map(str, SEEDS))}, "
+           f"{EPOCHS} epochs x 10,000 env steps, thesis PPO settings, {EPISODES:,} stochastic episodes per "
+           "snapshot (eval seed 12345). Cells: mean ± 95 % t-interval over seeds (no interval for n = 1); "
+           "steps to insert count the 300 / 400 step limit for failures. Arms:", ""]
+    for arm, (method, ov) in ARMS.items():
+        out.append(f"- `{arm}`: `policy={method}` {' '.join(f'`{o}`' for o in ov) or '(the grid settings)'}")
+    out.append("")
+    by_task: dict[str, dict[str, list[RunSpec]]] = {}
+    for r in specs:
+        by_task.setdefault(r.entry.env, {}).setdefault(arm_of(r), []).append(r)
+    done = sum(state_of(r)[0] == "done" for r in specs)
+    out += [f"State: {done} of {len(specs)} runs trained to {EPOCHS} epochs.", ""]
+    for task in TASKS:
+        out += _task_markdown(task, by_task.get(task, {}))
+    return "\n".join(out) + "\n"

@@ -1,0 +1,73 @@
+"""The durable copy of a grid: each run mirrored into ``<archive>/<entry>/<method>/seed_<s>``
+(committed, e.g. docs/results/runs) and restored from there into a fresh working copy."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from msvf_rl.experiments.grid import RunSpec
+from msvf_rl.experiments.state import (TRAIN_COMMANDS, epoch_of, eval_results, evaluated_snapshots, snapshots,
+                                       state_of, train_commands)
+from msvf_rl.training.run_files import atomic_write_text
+
+ARCHIVED = ("config.yaml", "git.json", "versions.json", "metrics.csv")
+
+
+def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
+    """Mirror every started run into ``dest/<entry>/<method>/seed_<s>``: resolved config,
+    versions, git commit, per-epoch metrics, training commands, every evaluation result and the
+    last policy snapshot (enough for ``python -m msvf_rl.evaluate|record|plot_fields run=<that
+    dir>``), a few hundred kB per run; a run short of its declared epochs (``Entry.epochs``) or
+    with a snapshot not yet evaluated also keeps its training checkpoint and every snapshot, so
+    a later sitting elsewhere can resume, extend or finish evaluating it. Returns the number of
+    runs archived."""
+    n = 0
+    for g in grid_runs:
+        out = dest / g.dir.relative_to(root / "runs")
+        state, have = state_of(g)
+        if state == "missing" or out.resolve() == g.dir.resolve():
+            continue
+        snaps = snapshots(g.dir)
+        # Short of its epochs, or trained but killed before every snapshot was evaluated: keep
+        # what resuming needs (the checkpoint and every snapshot), or those evaluations are lost.
+        unevaluated = set(snaps) - set(evaluated_snapshots(g, eval_results(g)))
+        short = (have < g.entry.epochs or bool(unevaluated)) and (g.dir / "checkpoint.pt").is_file()
+        archived = [e for e in map(epoch_of, (out / "eval").glob("epoch_*.json")) if e is not None]
+        if archived and max(archived) > max(snaps, default=0):
+            print(f"[{g.id}] not archived: the archive holds a run evaluated at epoch {max(archived)}, "
+                  f"this one is at {have} epochs", flush=True)
+            continue
+        tmp = out.with_name(out.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        (tmp / "eval").mkdir(parents=True)
+        (tmp / "policy").mkdir()
+        for name in ARCHIVED + (("checkpoint.pt",) if short else ()):
+            if (g.dir / name).is_file():
+                shutil.copy2(g.dir / name, tmp / name)
+        atomic_write_text(tmp / TRAIN_COMMANDS, json.dumps({"overrides": g.overrides, "commands": train_commands(g)},
+                                                           indent=2))
+        for res in (g.dir / "eval").glob("epoch_*.json"):
+            shutil.copy2(res, tmp / "eval" / res.name)
+        for e in snaps if short else snaps[-1:]:
+            shutil.copy2(g.dir / "policy" / f"epoch_{e}.pt", tmp / "policy" / f"epoch_{e}.pt")
+        shutil.rmtree(out, ignore_errors=True)  # a mirror: nothing stale (a replaced run's results) survives
+        tmp.rename(out)
+        n += 1
+    return n
+
+
+def restore_runs(root: Path, grid_runs: list[RunSpec], src: Path) -> int:
+    """Copy the archived runs that ``root`` lacks (no checkpoint, no evaluation) back into it, so
+    the grid continues where the archive left it. Returns the number of runs restored."""
+    n = 0
+    for g in grid_runs:
+        arch = src / g.dir.relative_to(root / "runs")
+        if not (arch / "config.yaml").is_file() or arch.resolve() == g.dir.resolve():
+            continue
+        if (g.dir / "checkpoint.pt").is_file() or any((g.dir / "eval").glob("epoch_*.json")):
+            continue  # the working copy is ahead of (or equal to) the archive
+        shutil.copytree(arch, g.dir, dirs_exist_ok=True)
+        n += 1
+    return n

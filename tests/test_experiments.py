@@ -1,0 +1,140 @@
+"""msvf_rl.experiments without training: the learning curves' bands, the grid and ablation run
+lists and their selection, and the command lines' handling of bad input. (The grid end to end,
+with training, archive and restore, is tests/test_robustness.py.)"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from msvf_rl.experiments import ablation
+from msvf_rl.experiments.__main__ import main as experiments_main
+from msvf_rl.experiments.cli import ablation_main, grid_main
+from msvf_rl.experiments.curves import curve, plot_learning_curves, pooled_success, wilson_interval
+from msvf_rl.experiments.grid import GRID, expand, select, unknown_words
+from msvf_rl.training.report import Run
+
+
+# ----------------------------------------------------------------------------- success bands
+@pytest.mark.parametrize("successes, episodes", [(0, 100), (100, 100), (1, 1), (0, 1), (50, 100), (999, 1000)])
+def test_wilson_interval_stays_in_unit_interval_and_holds_the_rate(successes, episodes):
+    low, high = wilson_interval(successes, episodes)
+    assert 0.0 <= low <= successes / episodes <= high <= 1.0
+    assert high - low > 0.0  # never the zero-width band of a t-interval at 0/n or n/n
+
+
+def test_wilson_interval_matches_the_closed_form_at_the_edges():
+    z2 = 1.959963984540054 ** 2
+    # k = 0: [0, z^2 / (n + z^2)]; k = n: [n / (n + z^2), 1]
+    assert wilson_interval(0, 100) == pytest.approx((0.0, z2 / (100 + z2)), abs=1e-12)
+    assert wilson_interval(100, 100) == pytest.approx((100 / (100 + z2), 1.0), abs=1e-12)
+    assert wilson_interval(0, 100)[1] == pytest.approx(0.0370, abs=1e-4)
+
+
+@pytest.mark.parametrize("successes, episodes, match", [
+    (0, 0, "episodes=0 is not valid"), (5, 4, "successes=5 is not valid"), (-1, 4, "successes=-1 is not valid"),
+    (1, 2.0, "episodes=2.0 is not valid"),
+])
+def test_wilson_interval_rejects_bad_counts(successes, episodes, match):
+    with pytest.raises(ValueError, match=match):
+        wilson_interval(successes, episodes)
+
+
+def _result(rate, episodes=100):
+    return {"success_rate": rate, "episodes": episodes, "mean_steps": 100.0 * (1.0 - rate) + 50.0}
+
+
+@pytest.mark.parametrize("rates", [[0.0], [1.0], [0.0, 0.0], [1.0, 1.0], [0.0, 1.0], [0.97, 1.0, 0.99]])
+def test_pooled_success_band_of_seeds_stays_in_unit_interval(rates):
+    rate, low, high = pooled_success([_result(r) for r in rates])
+    assert rate == pytest.approx(sum(rates) / len(rates))
+    assert 0.0 <= low <= rate <= high <= 1.0
+
+
+def test_pooled_success_pools_episodes_not_seed_means():
+    # seeds 0.0 and 1.0, 100 episodes each: 100 of 200 episodes, a narrow band around 0.5
+    # (a t-interval over the two seeds spans 0.5 +- 6.35)
+    rate, low, high = pooled_success([_result(0.0), _result(1.0)])
+    assert rate == 0.5 and (low, high) == pytest.approx(wilson_interval(100, 200))
+    assert 0.43 < low < 0.5 < high < 0.57
+    # unequal episode counts weigh each seed by its episodes
+    rate, _, _ = pooled_success([_result(0.0, 100), _result(1.0, 300)])
+    assert rate == 0.75
+
+
+def test_pooled_success_without_episode_counts_has_no_band():
+    rate, low, high = pooled_success([{"success_rate": 0.2}, {"success_rate": 0.4}])  # metrics.csv rows
+    assert rate == pytest.approx(0.3) and math.isnan(low) and math.isnan(high)
+    with pytest.raises(ValueError, match="at least one result"):
+        pooled_success([])
+
+
+def _curve_run(seed, rates):
+    return Run(Path(f"/runs/msvf_residual/{seed}"), "box2d", "msvf_residual", "baseline", seed,
+               evals={50 * (i + 1): _result(r) for i, r in enumerate(rates)},
+               curve={50 * (i + 1): _result(r) for i, r in enumerate(rates)})
+
+
+def test_learning_curve_success_band_stays_in_unit_interval_for_disagreeing_seeds(tmp_path):
+    runs = [_curve_run(0, [0.0, 0.0, 1.0]), _curve_run(1, [1.0, 0.0, 1.0])]
+    epochs, stats = curve(runs, "success_rate")
+    assert epochs == [50, 100, 150]
+    for rate, low, high in stats:
+        assert 0.0 <= low <= rate <= high <= 1.0
+    assert stats[0][0] == 0.5 and stats[1][2] > 0.0 and stats[2][1] < 1.0
+    _, steps = curve(runs, "mean_steps")  # steps keep the t-interval over seeds
+    # steps 150 and 50: sd 50 sqrt(2), t_1 12.706, ci t sd / sqrt(2)
+    assert steps[0] == pytest.approx((100.0, 100.0 - 12.706 * 50.0, 100.0 + 12.706 * 50.0))
+    (png,) = plot_learning_curves(runs, tmp_path)
+    assert png.name == "learning_curves_baseline.png" and png.stat().st_size > 1000
+
+
+# ----------------------------------------------------------------------------- run lists
+def test_grid_expands_in_sitting_order_and_selects_by_words(tmp_path):
+    runs = expand(GRID, tmp_path)
+    assert len(runs) == 46
+    assert [r.id for r in runs[:5]] == ["box2d_baseline/mlp/seed_0", "box2d_baseline/msvf/seed_0",
+                                        "box2d_baseline/linear_residual/seed_0", "box2d_baseline/msvf_residual/seed_0",
+                                        "box2d_baseline/mlp/seed_1"]
+    chosen = select(runs, ["box2d,box3d", "msvf_residual", "vic"])
+    assert [r.id for r in chosen] == [f"{e}_vic/msvf_residual/seed_{s}" for e in ("box2d", "box3d") for s in (0, 1, 2)]
+    assert chosen[0].dir == tmp_path / "runs" / "box2d_vic" / "msvf_residual" / "seed_0"
+    assert "vic=true" in chosen[0].overrides and chosen[0].frames_planned() == 3_000_000
+    assert unknown_words(runs, ["box2d,box4d", "seed_9"]) == ["box4d", "seed_9"]
+
+
+def test_ablation_runs_seed_by_seed_with_their_arms(tmp_path):
+    runs = ablation.ablation_runs(tmp_path)
+    assert len(runs) == len(ablation.TASKS) * len(ablation.ARMS) * len(ablation.SEEDS) == 42
+    first = runs[: len(ablation.TASKS) * len(ablation.ARMS)]
+    assert {r.seed for r in first} == {0}
+    assert [ablation.arm_of(r) for r in first[:len(ablation.ARMS)]] == list(ablation.ARMS)
+    r = next(r for r in runs if r.id == "franka_box_msvf_thesis_limited/msvf_residual/seed_2")
+    assert r.overrides[-5:] == ["eval_every=25", *ablation.THESIS_MSVF, "policy.nominal_limit=true"]
+    assert r.entry.block == "ablation" and r.epochs == 150
+
+
+@pytest.mark.parametrize("main", [grid_main, ablation_main])
+def test_cli_rejects_an_unknown_only_word(main, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--dry-run", "--root", str(tmp_path), "--archive", str(tmp_path / "none"), "--only", "box3d,box9d"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--only: unknown word(s) ['box9d']; valid: [" in err and "'box3d'" in err
+
+
+def test_experiments_module_names_its_commands(capsys):
+    assert experiments_main(["train"]) == 2
+    assert "python -m msvf_rl.experiments {grid,ablation} [options]; got 'train'" in capsys.readouterr().err
+
+
+def test_ablation_dry_run_lists_every_run_with_its_command(tmp_path, capsys):
+    assert experiments_main(["ablation", "--dry-run", "--root", str(tmp_path), "--archive", str(tmp_path / "none"),
+                             "--only", "box3d", "seed_1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == len(ablation.ARMS)
+    assert lines[0] == ("box3d_linear_limited/linear_residual/seed_1: missing (0/150)  python -m msvf_rl.train "
+                        "env=box3d policy=linear_residual seed=1 threads=1 eval_every=50 eval_every=25 "
+                        "policy.nominal_limit=true")
