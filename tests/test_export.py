@@ -126,6 +126,7 @@ def test_compile_fullgraph_matches_eager():
     torch.testing.assert_close(compiled(x_hat, pose)[0], mean(x_hat, pose)[0], atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method,kw", [
     ("msvf_residual", dict(nominal_limits=(0.1, 0.5))),
     ("msvf", {}),

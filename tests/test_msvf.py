@@ -100,6 +100,7 @@ def test_center_fixed_by_construction_throughout_training():
     assert m.field(zero).abs().max().item() <= 1e-6
 
 
+@pytest.mark.slow
 def test_penalty_option_fix_center_loss_reaches_center():
     torch.manual_seed(4)
     m = MSVFNominal("R2xSO2", center="penalty")
@@ -149,6 +150,7 @@ def test_pullback_guard_falls_back_on_singular_jacobian():
     assert torch.isfinite(jac.grad).all()
 
 
+@pytest.mark.slow
 def test_speed_bounded_where_softplus_collapses():
     """Regressing the field onto 0 drives the thesis softplus speed towards 0; the default
     exp(tanh(.)) speed cannot leave [1/e, e]."""
@@ -173,6 +175,7 @@ def test_speed_bounded_where_softplus_collapses():
     assert speeds["softplus"] < 0.05, speeds
 
 
+@pytest.mark.slow
 def test_min_softplus_speed_has_a_floor_but_no_cap():
     """Regressing onto a field 10x faster than the linear one drives min_softplus past the
     exp_tanh cap e; regressing onto 0 leaves it at its floor s_min, never below."""
@@ -300,6 +303,7 @@ def test_stability_random_inits_and_after_regression(manifold, speed):
 
 # --- expressiveness ------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_expressiveness_spiral():
     """A 45-degree stable spiral x_dot = -A x, A = [[1, -1], [1, 1]] / sqrt(2): the linear
     nominal's cosine similarity is cos(45 deg) = 0.707 everywhere; the fitted MSVF >= 0.95."""

@@ -173,6 +173,7 @@ def test_record_episodes_box2d(tmp_path):
 
 
 # ----------------------------------------------------------------------------- plots
+@pytest.mark.slow
 def test_plots_from_callables_and_actor(tmp_path):
     from msvf_rl.recording.plots import plot_gains, plot_vector_fields, policy_fields
     from msvf_rl.training.ppo import build_models
@@ -194,6 +195,7 @@ def test_plots_from_callables_and_actor(tmp_path):
     assert (tmp_path / "g.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_plot_commands_on_a_run_dir(tmp_path):
     from msvf_rl.record import plot_fields_run, plot_gains_run
     from msvf_rl.training.config import ConfigError, RecordConfig
@@ -208,6 +210,7 @@ def test_plot_commands_on_a_run_dir(tmp_path):
 
 
 # ----------------------------------------------------------------------------- command line
+@pytest.mark.slow
 def test_record_command_writes_mcap_and_video(tmp_path):
     """One tiny offscreen render (MUJOCO_GL=egl, else osmesa)."""
     import imageio.v2 as imageio
@@ -226,6 +229,7 @@ def test_record_command_writes_mcap_and_video(tmp_path):
     assert frames[0].shape == (240, 320, 3) and frames[0].std() > 0  # not a blank image
 
 
+@pytest.mark.slow
 def test_sigint_leaves_a_readable_recording(tmp_path):
     run = make_run_dir(tmp_path / "run", vic=False, steps=300)
     out = tmp_path / "interrupted.mcap"

@@ -128,6 +128,7 @@ def _main(*argv) -> str:
     return buf.getvalue()
 
 
+@pytest.mark.slow
 def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     root, docs = tiny_grid
     run = root / "runs" / "box2d_baseline" / "mlp" / "seed_0"
@@ -182,6 +183,7 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     assert "partial 2 epochs" in out and f"resume={run} epochs=3" in out
 
 
+@pytest.mark.slow
 def test_evaluate_start_region_override_writes_tagged_json(tiny_grid):
     from msvf_rl.evaluate import evaluate_run
 
@@ -198,6 +200,7 @@ def test_evaluate_start_region_override_writes_tagged_json(tiny_grid):
     assert not (run / "eval" / "epoch_2_bad.json").exists()
 
 
+@pytest.mark.slow
 def test_evaluate_noise_scale_writes_its_own_result_and_rejects_bad_values(tiny_grid):
     from msvf_rl.evaluate import evaluate_run
 
@@ -271,6 +274,7 @@ def test_ordering_marks_overlapping_intervals():
     assert ordering_markdown([_run("mlp", 0, {300: 60}, env="box3d")]) == ""
 
 
+@pytest.mark.slow
 def test_report_cli_writes_tables_and_curves(tiny_grid, tmp_path, capsys):
     from msvf_rl import report
     root, _ = tiny_grid
@@ -286,6 +290,7 @@ def test_report_cli_writes_tables_and_curves(tiny_grid, tmp_path, capsys):
     assert "directory not found" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_archive_keeps_the_evidence_of_finished_runs(tiny_grid, tmp_path):
     root, _ = tiny_grid
     out = _main("--root", str(root), *TINY, "--report-only", "--no-docs", "--archive", str(tmp_path / "arch"))
@@ -314,6 +319,7 @@ def test_archive_keeps_the_evidence_of_finished_runs(tiny_grid, tmp_path):
     assert "partial 2 epochs" in out and f"resume={restored} epochs=3" in out
 
 
+@pytest.mark.slow
 def test_archive_of_a_finished_run_drops_its_checkpoint_and_restores_as_done(tiny_grid, tmp_path):
     root, _ = tiny_grid
     entry = experiments.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)  # declared as long as the tiny run
@@ -328,6 +334,7 @@ def test_archive_of_a_finished_run_drops_its_checkpoint_and_restores_as_done(tin
     assert experiments.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 0  # the working copy is kept
 
 
+@pytest.mark.slow
 def test_a_trained_run_stopped_before_its_evaluation_keeps_what_finishing_needs(tiny_grid, tmp_path):
     """A sitting stopped after training but before every snapshot was evaluated: the archive keeps
     the checkpoint, so the next sitting evaluates the run instead of training it again."""
@@ -349,6 +356,7 @@ def test_a_trained_run_stopped_before_its_evaluation_keeps_what_finishing_needs(
     assert (fresh.dir / "eval" / "epoch_2.json").is_file()
 
 
+@pytest.mark.slow
 def test_a_shorter_sitting_counts_at_the_epoch_it_reached(tiny_grid, tmp_path):
     """Without --epochs the tiny run is partial (2 of the declared 300 epochs): its evaluated
     snapshot still fills the tables, marked with the epoch it is at."""
@@ -362,6 +370,7 @@ def test_a_shorter_sitting_counts_at_the_epoch_it_reached(tiny_grid, tmp_path):
     assert robust.count("(n=1) @2") == 5  # training starts, behind, wide_angle, push, det
 
 
+@pytest.mark.slow
 def test_a_restored_shorter_run_without_checkpoint_is_retrained_not_mixed(tiny_grid, tmp_path):
     """An archived run that stopped short of the declared epochs and kept no checkpoint cannot be
     extended: the next sitting trains it anew, and no result of the old run survives in the mirror."""

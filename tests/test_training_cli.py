@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
+pytestmark = pytest.mark.slow  # every test runs python -m msvf_rl.<command> subprocesses (5-30 s each)
 REPO = Path(__file__).resolve().parents[1]
 SMALL = [
     "env=box2d",

@@ -92,6 +92,7 @@ def tasks_of(env):
 
 
 # ----------------------------------------------------------------------------- structure
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", list(VARIANTS))
 @pytest.mark.parametrize("task", TASKS)
 def test_variant_structure_every_method(task, variant):
@@ -146,6 +147,7 @@ def test_variant_structure_every_method(task, variant):
 
 
 # ----------------------------------------------------------------------------- VIC
+@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 def test_vic_gains_stay_in_range_and_kd_is_critical(task):
     """With random and extreme gain actions (and the policy's own), the stiffness the task
@@ -243,6 +245,7 @@ def test_force_obs_leaves_the_nominal_input_unchanged(task, method):
 
 
 # ----------------------------------------------------------------------------- learn_rotation
+@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 def test_fixed_rotation_is_driven_by_the_linear_controller(task):
     """learn_rotation=false: manifold R2/R3, x_hat and command are position-only, and with a
@@ -337,6 +340,7 @@ def _train_cases():
     return cases
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task,variant,method", _train_cases())
 def test_variant_trains(task, variant, method, tmp_path):
     """Two tiny PPO epochs of every task x variant (the methods rotate over the grid)."""
@@ -369,6 +373,7 @@ def test_variant_trains(task, variant, method, tmp_path):
     assert saved.clearance == cfg.clearance
 
 
+@pytest.mark.slow
 def test_deterministic_evaluation_and_gains_plot(tmp_path):
     """``python -m msvf_rl.evaluate ... deterministic=true`` path on a vic run: the action is
     the mean, the result file is epoch_N_det.json; the gains plot of the same run."""
@@ -406,6 +411,7 @@ def test_experiment_entries_exist():
     assert set(EXPERIMENTS) <= names, sorted(set(EXPERIMENTS) - names)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("experiment", sorted(p.stem for p in (Path(CONF_DIR) / "experiment").glob("*.yaml")))
 def test_experiment_sweep_jobs_compose_and_validate(experiment):
     """``python -m msvf_rl.train -m +experiment=<name>``: every job of the sweep composes
@@ -470,6 +476,7 @@ def test_invalid_variant_combinations_raise_config_error(overrides, must_contain
         assert s in str(exc.value), str(exc.value)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("flag", [False, True])
 def test_full_osc_override_reaches_the_franka_controller(flag):
     cfg = make_cfg("env=franka_box", "num_envs=2", f"env.full_osc={str(flag).lower()}")
