@@ -83,6 +83,7 @@ def test_bad_demo_sets_name_the_problem(tmp_path):
         load_demos(tmp_path / "x.mcap")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_mcap_recording_imports_as_demonstrations(tmp_path):
     run = REPO / "docs/results/runs/box2d_baseline/msvf_residual/seed_0"
@@ -140,6 +141,7 @@ def test_fit_lowers_the_error_and_the_prior_initialises_training(tmp_path):
         prior_config(cfg)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_demos_cli_writes_nothing_on_bad_input(tmp_path):
     def run(*args):

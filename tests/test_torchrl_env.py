@@ -157,6 +157,7 @@ def test_transforms():
     torch.testing.assert_close(td2["x_hat"], td2["pose"][:, :2])
 
 
+@pytest.mark.slow
 def test_parallel_env_two_workers():
     penv = ParallelEnv(2, functools.partial(make_env, "box2d", 3, 0), mp_start_method="spawn")
     try:
