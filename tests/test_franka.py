@@ -295,7 +295,6 @@ def test_bad_options_are_rejected():
         FrankaInsertionTask("box", start_region={"x": (0, 1)}, visual=False)
 
 
-@pytest.mark.slow
 def test_visuals_are_converted_once_into_the_cache(tmp_path, monkeypatch):
     from msvf_rl.envs import panda
 

@@ -147,7 +147,6 @@ def test_variant_structure_every_method(task, variant):
 
 
 # ----------------------------------------------------------------------------- VIC
-@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 def test_vic_gains_stay_in_range_and_kd_is_critical(task):
     """With random and extreme gain actions (and the policy's own), the stiffness the task
@@ -245,7 +244,6 @@ def test_force_obs_leaves_the_nominal_input_unchanged(task, method):
 
 
 # ----------------------------------------------------------------------------- learn_rotation
-@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 def test_fixed_rotation_is_driven_by_the_linear_controller(task):
     """learn_rotation=false: manifold R2/R3, x_hat and command are position-only, and with a
@@ -476,7 +474,6 @@ def test_invalid_variant_combinations_raise_config_error(overrides, must_contain
         assert s in str(exc.value), str(exc.value)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("flag", [False, True])
 def test_full_osc_override_reaches_the_franka_controller(flag):
     cfg = make_cfg("env=franka_box", "num_envs=2", f"env.full_osc={str(flag).lower()}")
