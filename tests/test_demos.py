@@ -140,6 +140,30 @@ def test_fit_lowers_the_error_and_the_prior_initialises_training(tmp_path):
         prior_config(cfg)
 
 
+def test_behaviour_cloning_lowers_the_mean_error_and_a_rewritten_prior_is_reread(tmp_path):
+    from msvf_rl.modules import MSVFNominal, make_actor
+    from msvf_rl.training.config import ConfigError
+    from msvf_rl.training.pretrain import behaviour_clone, load_nominal, save_nominal
+
+    td, _ = _record("box2d", 3)
+    info = {"manifold": "R2xSO2", "command_limits": (0.2, 0.1)}
+    torch.manual_seed(0)
+    actor = make_actor("mlp", "R2xSO2", 3, 0, residual_in_dim=3)
+    before = behaviour_clone(actor, td, info, iterations=0)["bc_error"]
+    after = behaviour_clone(actor, td, info, iterations=300)["bc_error"]
+    assert after < 0.5 * before, (before, after)
+    with pytest.raises(ConfigError, match=r"have no \['pose'\]"):
+        behaviour_clone(actor, td.exclude("pose"), info, iterations=1)
+
+    ckpt = tmp_path / "nominal.pt"
+    for speed in ("min_softplus", "exp_tanh"):  # same path, new contents: the cache must not serve the old one
+        save_nominal(ckpt, MSVFNominal("R2xSO2", speed=speed), task="box2d", msvf_kwargs={"speed": speed},
+                     limits=(0.2, 0.1), fit={}, demos="x")
+        assert load_nominal(ckpt)["msvf_kwargs"] == {"speed": speed}
+    load_nominal(ckpt)["msvf_kwargs"]["speed"] = "mutated"  # a caller's edit must not reach the next reader
+    assert load_nominal(ckpt)["msvf_kwargs"] == {"speed": "exp_tanh"}
+
+
 @pytest.mark.timeout(600)
 def test_demos_cli_writes_nothing_on_bad_input(tmp_path):
     def run(*args):

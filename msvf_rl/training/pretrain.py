@@ -11,6 +11,7 @@ the policy that uses it runs with ``policy.nominal_limit=true``, the setting it 
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from pathlib import Path
@@ -22,7 +23,7 @@ from msvf_rl.modules import CommandLimit, MSVFNominal, find_msvf
 from msvf_rl.training.config import ConfigError
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, load_checkpoint
 
-__all__ = ["NOMINAL_FORMAT", "behaviour_clone", "fit_msvf", "init_from_prior", "load_nominal", "prior_config"]
+__all__ = ["NOMINAL_FORMAT", "behaviour_clone", "fit_msvf", "init_from_prior", "load_nominal", "prior_config", "regress"]
 
 NOMINAL_FORMAT = "msvf_rl.nominal/1"
 
@@ -34,41 +35,52 @@ def _scaled_error(pred: torch.Tensor, target: torch.Tensor, limit: CommandLimit)
     return ((pred - target) / scale).square().sum(-1)
 
 
-def fit_msvf(msvf: MSVFNominal, x_hat: torch.Tensor, command: torch.Tensor, limits, *, iterations: int = 2000,
-             lr: float = 3e-3, batch_size: int = 1024, seed: int = 0, progress: bool = True) -> dict:
-    """Fit ``msvf`` in place to demonstrated (x_hat, command) pairs; returns the fit summary
-    (initial and final mean scaled squared error, cosine of the limited commands, seconds)."""
-    limit = CommandLimit(msvf.manifold, limits)
-    target = limit(command)
+def regress(params, loss_of, n: int, *, iterations: int, lr: float, batch_size: int = 1024, seed: int = 0,
+            clip_grad: float | None = None, cosine_lr: bool = False, desc: str | None = None) -> None:
+    """Adam on ``loss_of(idx)`` over random minibatches of ``n`` samples, in place: the one
+    regression loop behind fitting the MSVF and behaviour cloning. ``desc`` shows a progress bar."""
+    params = list(params)
     gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(msvf.parameters(), lr=lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iterations)
-
-    def error(x, t):
-        return _scaled_error(limit(msvf(x)), t, limit)
-
-    with torch.no_grad():
-        initial = float(error(x_hat, target).mean())
+    opt = torch.optim.Adam(params, lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iterations) if cosine_lr else None
     bar = None
-    if progress:
+    if desc is not None:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=iterations, desc="fit MSVF", unit="it")
-    t0 = time.perf_counter()
+        bar = tqdm(total=iterations, desc=desc, unit="it")
     for it in range(iterations):
-        idx = torch.randint(0, x_hat.shape[0], (min(batch_size, x_hat.shape[0]),), generator=gen)
-        loss = error(x_hat[idx], target[idx]).mean()
+        loss = loss_of(torch.randint(0, n, (min(batch_size, n),), generator=gen))
         opt.zero_grad()
         loss.backward()
-        nn.utils.clip_grad_norm_(msvf.parameters(), 1.0)
+        if clip_grad is not None:
+            nn.utils.clip_grad_norm_(params, clip_grad)
         opt.step()
-        sched.step()
+        if sched is not None:
+            sched.step()
         if bar is not None:
             bar.update(1)
             if it % 50 == 0:
                 bar.set_postfix(loss=f"{float(loss):.4f}")
     if bar is not None:
         bar.close()
+
+
+def fit_msvf(msvf: MSVFNominal, x_hat: torch.Tensor, command: torch.Tensor, limits, *, iterations: int = 2000,
+             lr: float = 3e-3, batch_size: int = 1024, seed: int = 0, progress: bool = True) -> dict:
+    """Fit ``msvf`` in place to demonstrated (x_hat, command) pairs; returns the fit summary
+    (initial and final mean scaled squared error, cosine of the limited commands, seconds)."""
+    limit = CommandLimit(msvf.manifold, limits)
+    target = limit(command)
+
+    def error(idx):
+        return _scaled_error(limit(msvf(x_hat[idx])), target[idx], limit)
+
+    everything = torch.arange(x_hat.shape[0])
+    with torch.no_grad():
+        initial = float(error(everything).mean())
+    t0 = time.perf_counter()
+    regress(msvf.parameters(), lambda idx: error(idx).mean(), x_hat.shape[0], iterations=iterations, lr=lr,
+            batch_size=batch_size, seed=seed, clip_grad=1.0, cosine_lr=True, desc="fit MSVF" if progress else None)
     with torch.no_grad():
         pred = limit(msvf(x_hat))
         final = float(_scaled_error(pred, target, limit).mean())
@@ -85,11 +97,26 @@ def save_nominal(path: Path, msvf: MSVFNominal, *, task: str, msvf_kwargs: dict,
 
 
 def load_nominal(path: Path) -> dict:
-    state = load_checkpoint(Path(path), required=("format", "manifold", "msvf_kwargs", "state_dict"))
-    if state["format"] != NOMINAL_FORMAT:
-        raise CheckpointError(f"{str(path)!r} has format {state['format']!r}, not a nominal checkpoint "
-                              f"({NOMINAL_FORMAT!r}; write one with python -m msvf_rl.pretrain)")
-    return state
+    """The nominal checkpoint at ``path``, validated. A run reads it several times (the config
+    check before the run dir exists, then the actor's initialisation): it is read from disk once
+    per file version."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        st = None  # load_checkpoint raises the clear error
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size) if st is not None else None
+    if key is None or key not in _NOMINAL_CACHE:
+        state = load_checkpoint(path, required=("format", "manifold", "msvf_kwargs", "state_dict"))
+        if state["format"] != NOMINAL_FORMAT:
+            raise CheckpointError(f"{str(path)!r} has format {state['format']!r}, not a nominal checkpoint "
+                                  f"({NOMINAL_FORMAT!r}; write one with python -m msvf_rl.pretrain)")
+        _NOMINAL_CACHE.clear()  # one entry: a run uses one prior
+        _NOMINAL_CACHE[key] = state
+    return copy.deepcopy(_NOMINAL_CACHE[key])
+
+
+_NOMINAL_CACHE: dict = {}
 
 
 def prior_config(cfg) -> None:
@@ -147,29 +174,27 @@ def init_from_prior(cfg, actor, info: dict) -> dict:
 
 
 def behaviour_clone(actor, demos, info: dict, *, iterations: int = 2000, lr: float = 1e-3, seed: int = 0) -> dict:
-    """Regress the actor's mean on the demonstrated commands (clipped to the limits, each dim
-    scaled by its limit), in place. For the mlp policy (its mean is the network output)."""
-    from tensordict import TensorDict
+    """Regress the actor's deterministic mean on the demonstrated commands (both clipped to the
+    limits, each dim scaled by its limit), in place. For the mlp policy (its mean is the network output)."""
+    from msvf_rl.export import policy_mean
 
     limit = CommandLimit(info["manifold"], info["command_limits"])
     target = limit(demos["command"])
     C = target.shape[-1]
-    obs = TensorDict({k: demos[k] for k in ("pose", "x_hat") if k in demos.keys()}, demos.batch_size)
-    if "force_normalised" in actor.in_keys and "force_normalised" not in obs.keys():
-        raise ConfigError("policy.bc_init with force_obs=true needs demonstrations with force observations")
-    gen = torch.Generator().manual_seed(seed)
+    mean = policy_mean(actor)
+    missing = [k for k in mean.input_names if k not in demos.keys()]
+    if missing:
+        raise ConfigError(f"policy.bc_init: the demonstrations have no {missing} (they hold {sorted(demos.keys())}); "
+                          "the actor reads " + str(list(mean.input_names)))
+    inputs = [demos[k] for k in mean.input_names]
+
+    def error(idx):
+        return _scaled_error(limit(mean(*(x[idx] for x in inputs))[0][..., :C]), target[idx], limit)
+
     params = [p for p in actor.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=lr)
-    mean = actor.module[0]
-    for _ in range(iterations):
-        idx = torch.randint(0, obs.shape[0], (min(1024, obs.shape[0]),), generator=gen)
-        loc = mean(obs[idx].clone())["loc"][..., :C]
-        loss = _scaled_error(limit(loc), target[idx], limit).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    regress(params, lambda idx: error(idx).mean(), target.shape[0], iterations=iterations, lr=lr, seed=seed)
     with torch.no_grad():
-        final = float(_scaled_error(limit(mean(obs.clone())["loc"][..., :C]), target, limit).mean())
+        final = float(error(torch.arange(target.shape[0])).mean())
     if not math.isfinite(final):
         raise ConfigError("behaviour cloning diverged (non-finite error); check the demonstrations")
     return {"bc_init": "demos", "bc_error": final}
