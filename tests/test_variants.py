@@ -92,6 +92,7 @@ def tasks_of(env):
 
 
 # ----------------------------------------------------------------------------- structure
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", list(VARIANTS))
 @pytest.mark.parametrize("task", TASKS)
 def test_variant_structure_every_method(task, variant):
@@ -337,6 +338,7 @@ def _train_cases():
     return cases
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task,variant,method", _train_cases())
 def test_variant_trains(task, variant, method, tmp_path):
     """Two tiny PPO epochs of every task x variant (the methods rotate over the grid)."""
@@ -369,6 +371,7 @@ def test_variant_trains(task, variant, method, tmp_path):
     assert saved.clearance == cfg.clearance
 
 
+@pytest.mark.slow
 def test_deterministic_evaluation_and_gains_plot(tmp_path):
     """``python -m msvf_rl.evaluate ... deterministic=true`` path on a vic run: the action is
     the mean, the result file is epoch_N_det.json; the gains plot of the same run."""
@@ -406,6 +409,7 @@ def test_experiment_entries_exist():
     assert set(EXPERIMENTS) <= names, sorted(set(EXPERIMENTS) - names)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("experiment", sorted(p.stem for p in (Path(CONF_DIR) / "experiment").glob("*.yaml")))
 def test_experiment_sweep_jobs_compose_and_validate(experiment):
     """``python -m msvf_rl.train -m +experiment=<name>``: every job of the sweep composes
