@@ -138,3 +138,27 @@ def test_ablation_dry_run_lists_every_run_with_its_command(tmp_path, capsys):
     assert lines[0] == ("box3d_linear_limited/linear_residual/seed_1: missing (0/150)  python -m msvf_rl.train "
                         "env=box3d policy=linear_residual seed=1 threads=1 eval_every=50 eval_every=25 "
                         "policy.nominal_limit=true")
+
+
+def test_archive_keeps_what_was_added_beside_the_same_run_and_drops_it_for_a_replaced_one(tmp_path, capsys):
+    from msvf_rl.experiments.archive import _carry_extras
+
+    old, new = tmp_path / "old", tmp_path / "new"
+    for d in (old, new):
+        (d / "eval").mkdir(parents=True)
+        (d / "config.yaml").write_text("seed: 0\n")
+        (d / "git.json").write_text('{"commit": "abc"}')
+    (old / "recordings").mkdir()
+    (old / "recordings" / "episode.mcap").write_bytes(b"mcap")
+    (old / "checkpoint.pt").write_bytes(b"ckpt")  # a finished run's archive drops its checkpoint on purpose
+    _carry_extras(old, new, "run")
+    assert (new / "recordings" / "episode.mcap").read_bytes() == b"mcap"
+    assert not (new / "checkpoint.pt").exists()
+
+    replaced = tmp_path / "replaced"
+    (replaced / "eval").mkdir(parents=True)
+    (replaced / "config.yaml").write_text("seed: 0\n")
+    (replaced / "git.json").write_text('{"commit": "def"}')
+    _carry_extras(old, replaced, "run")
+    assert not (replaced / "recordings").exists()
+    assert "dropped ['recordings']" in capsys.readouterr().out

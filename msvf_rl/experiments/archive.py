@@ -52,10 +52,32 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
             shutil.copy2(res, tmp / "eval" / res.name)
         for e in snaps if short else snaps[-1:]:
             shutil.copy2(g.dir / "policy" / f"epoch_{e}.pt", tmp / "policy" / f"epoch_{e}.pt")
+        _carry_extras(out, tmp, g.id)
         shutil.rmtree(out, ignore_errors=True)  # a mirror: nothing stale (a replaced run's results) survives
         tmp.rename(out)
         n += 1
     return n
+
+
+def _same_run(a: Path, b: Path) -> bool:
+    return all((a / f).is_file() and (b / f).is_file() and (a / f).read_bytes() == (b / f).read_bytes()
+               for f in ("config.yaml", "git.json"))
+
+
+def _carry_extras(old: Path, new: Path, run_id: str) -> None:
+    """Keep what was added to an archived run beside the mirror (e.g. ``recordings/``) while it
+    is the same run (same resolved config and commit); a replaced run drops them, and says so."""
+    if not old.is_dir():
+        return
+    extras = [p for p in old.iterdir() if not (new / p.name).exists() and p.name != "checkpoint.pt"]
+    if not extras:
+        return
+    if not _same_run(old, new):
+        print(f"[{run_id}] archive: the run was replaced; dropped {sorted(p.name for p in extras)} "
+              "that belonged to the old one", flush=True)
+        return
+    for p in extras:
+        (shutil.copytree if p.is_dir() else shutil.copy2)(p, new / p.name)
 
 
 def restore_runs(root: Path, grid_runs: list[RunSpec], src: Path) -> int:
