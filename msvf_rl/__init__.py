@@ -41,10 +41,14 @@ for _name in ("OpenGL.acceleratesupport", "absl"):
 # The Python API (msvf_rl/api.py; README "Python API"), imported on first use so that
 # ``import msvf_rl`` stays light (no torchrl/Hydra until needed).
 _API = ("compose_config", "build_env", "build_actor", "load_policy")
-__all__ = ["__version__", "configure_headless_gl", *_API, "export_policy"]
+__all__ = ["__version__", "configure_headless_gl", *_API, "export_policy", "register_task"]
 
 
 def __getattr__(name):
+    if name == "register_task":  # msvf_rl/registry.py: add a task under a new env.name
+        from msvf_rl.registry import register_task
+
+        return register_task
     if name == "export_policy":
         from msvf_rl.export import export_policy
 

@@ -52,7 +52,7 @@ def select_epoch(epoch, snaps: dict[int, Path], run_dir: Path) -> int:
 def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
     from msvf_rl.modules import scale_action_std
     from msvf_rl.training.evaluation import run_episodes
-    from msvf_rl.training.ppo import build_env, build_models, env_info
+    from msvf_rl.build import build_env, build_models, env_info
 
     run_dir = Path(run_dir)
     cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), load_run_config(run_dir))
@@ -93,7 +93,7 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
 
     try:
         env = build_env(cfg, num_envs=min(ecfg.num_envs, ecfg.episodes), seed=ecfg.seed,
-                        overrides=None if push is None else {"push": push})
+                        **({} if push is None else {"push": push}))
     except ValueError as exc:  # e.g. a push impulse of the wrong length for the task
         raise ConfigError(str(exc)) from exc
     info = env_info(env)

@@ -42,6 +42,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from msvf_rl.geometry import POSITION_DIM, TANGENT_DIM
 from msvf_rl.modules.nominal import MSVFNominal
 from msvf_rl.modules.policy import ResidualPolicyMean
 
@@ -119,7 +120,7 @@ def random_observations(info: dict, keys: list[str], n: int, seed: int = 0) -> l
     out = []
     for key in keys:
         if key == "x_hat":
-            dim = {"R2": 2, "R3": 3, "R2xSO2": 3, "R3xSO3": 6}[manifold]
+            dim = TANGENT_DIM[manifold]
             x = 0.2 * torch.randn(n, dim, generator=g)
             if manifold == "R2xSO2":
                 x[:, 2] = (torch.rand(n, generator=g) * 2 - 1) * math.pi * 0.999
@@ -147,7 +148,7 @@ def recorded_observations(cfg, actor: nn.Module, keys: list[str], n: int, seed: 
     episodes restart where they end)."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from msvf_rl.training.ppo import build_env
+    from msvf_rl.build import build_env
 
     num_envs = min(10, n)
     env = build_env(cfg, num_envs=num_envs, seed=seed)
@@ -230,8 +231,8 @@ def sidecar(cfg, info: dict, keys: list[str], epoch: int, run_dir: Path, files: 
     import msvf_rl
 
     lin, ang = info["command_limits"]
-    n_lin = info["command_dim"] if info["manifold"] in ("R2", "R3") else info["command_dim"] // 2
-    dims = {"x_hat": {"R2": 2, "R3": 3, "R2xSO2": 3, "R3xSO3": 6}[info["manifold"]],
+    n_lin = POSITION_DIM[info["manifold"]]
+    dims = {"x_hat": TANGENT_DIM[info["manifold"]],
             "pose": info["pose_dim"], "force_normalised": info["force_dim"]}
     return {
         "format": f"msvf_rl.export/{SIDECAR_VERSION}",

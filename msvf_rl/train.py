@@ -126,7 +126,8 @@ def main(cfg) -> float | None:
     print(f"{PROG}: {'resuming' if cfg.resume else 'training'} {cfg.env.name}/{cfg.policy.method} seed {cfg.seed}, "
           f"{cfg.epochs} epochs, threads={cfg.threads}, in {run_dir}{tb}", flush=True)
     try:
-        from msvf_rl.training.ppo import load_resume_state, train  # heavy imports after the checks
+        from msvf_rl.training.checkpoint import load_resume_state  # heavy imports after the checks
+        from msvf_rl.training.ppo import train
 
         if cfg.resume:
             resume_state = load_resume_state(run_dir)

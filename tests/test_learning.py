@@ -7,6 +7,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from msvf_rl import build
 from msvf_rl.training import ppo
 from msvf_rl.training.cli import CONF_DIR
 from msvf_rl.training.config import register_configs
@@ -28,9 +29,9 @@ def test_ppo_raises_box2d_success_over_the_untrained_policy(tmp_path):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=overrides)
     torch.manual_seed(cfg.seed)
-    env = ppo.build_env(cfg, num_envs=EVAL_EPISODES, seed=EVAL_SEED)
-    info = ppo.env_info(env)
-    untrained, _, _ = ppo.build_models(cfg, info)
+    env = build.build_env(cfg, num_envs=EVAL_EPISODES, seed=EVAL_SEED)
+    info = build.env_info(env)
+    untrained, _, _ = build.build_models(cfg, info)
 
     def success(actor) -> float:
         env.set_seed(EVAL_SEED)  # the same start states for both policies
@@ -38,7 +39,7 @@ def test_ppo_raises_box2d_success_over_the_untrained_policy(tmp_path):
 
     before = success(untrained)
     ppo.train(cfg, tmp_path)
-    trained, _, _ = ppo.build_models(cfg, info)
+    trained, _, _ = build.build_models(cfg, info)
     trained.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=False)["actor"])
     after = success(trained)
     env.close()

@@ -11,12 +11,13 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from msvf_rl import registry
 from msvf_rl.modules import (ImpedanceHead, LinearNominal, MLPResidual, MSVFNominal, find_msvf,
                              make_actor, make_critic, scale_action_std)
 
 # (manifold, command_dim, pose_dim): full rotation and fixed-rotation (learn_rotation=False) modes
 SETUPS = [("R2xSO2", 3, 3), ("R3xSO3", 6, 7), ("R2", 2, 3), ("R3", 3, 7)]
-METHODS = ["mlp", "msvf", "linear_residual", "msvf_residual"]
+METHODS = list(registry.METHODS)
 
 
 def make_td(manifold_dim: int, pose_dim: int, batch=(8,), force_dim: int | None = None) -> TensorDict:
@@ -138,7 +139,7 @@ def test_critic():
 
 
 @pytest.mark.parametrize("kwargs,match", [
-    (dict(method="msvf", gain_dim=3), "no learned network to output gains"),
+    (dict(method="msvf", gain_dim=3), "learned network to output the gains"),
     (dict(method="mlp", residual_output="gains"), "linear_residual"),
     (dict(method="msvf", residual_output="gains", gain_dim=0), "linear_residual"),
     (dict(method="linear_residual", residual_output="gains", gain_dim=0), "gain_dim=0"),

@@ -69,7 +69,8 @@ def make_cfg(env="box2d", vic=True, method="msvf_residual", steps=STEPS):
 
 def make_run_dir(path: Path, **kw) -> Path:
     """A run directory as msvf_rl.train writes it: config.yaml and policy/epoch_0.pt."""
-    from msvf_rl.training.ppo import CHECKPOINT_FORMAT, build_env, build_models, env_info
+    from msvf_rl.build import build_env, build_models, env_info
+    from msvf_rl.training.checkpoint import CHECKPOINT_FORMAT
     from msvf_rl.training.run_files import atomic_torch_save, write_run_metadata
 
     cfg = make_cfg(**kw)
@@ -118,7 +119,7 @@ def test_mcap_writer_round_trip(tmp_path):
 # ----------------------------------------------------------------------------- an episode set
 def test_record_episodes_box2d(tmp_path):
     from msvf_rl.recording import record_episodes
-    from msvf_rl.training.ppo import build_env, build_models, env_info
+    from msvf_rl.build import build_env, build_models, env_info
 
     cfg = make_cfg(vic=True)
     env = build_env(cfg, num_envs=1, seed=3)
@@ -175,7 +176,7 @@ def test_record_episodes_box2d(tmp_path):
 # ----------------------------------------------------------------------------- plots
 def test_plots_from_callables_and_actor(tmp_path):
     from msvf_rl.recording.plots import plot_gains, plot_vector_fields, policy_fields
-    from msvf_rl.training.ppo import build_models
+    from msvf_rl.build import build_models
 
     info = dict(manifold="R2xSO2", command_dim=3, gain_dim=3, max_steps=STEPS, pose_dim=3, force_dim=3,
                 has_quaternion=False)

@@ -215,7 +215,7 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
     """A run and its resume from the same working directory: one run dir, nothing else (no
     outputs/<time>_... of the resume), the start banner names it, metrics.csv has one complete
     header with the evaluation columns, empty outside snapshot epochs."""
-    from msvf_rl.training.ppo import EVAL_COLUMNS
+    from msvf_rl.training.logs import EVAL_COLUMNS
 
     run = tmp_path / "run"
     first = run_cli("msvf_rl.train", *SMALL, "epochs=1", f"hydra.run.dir={run}", cwd=tmp_path, check_rc=0)

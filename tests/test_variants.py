@@ -25,21 +25,25 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from msvf_rl import registry
+from msvf_rl.build import build_env, build_models, env_info, policy_keys
+from msvf_rl.geometry import POSITION_MANIFOLD
 from msvf_rl.modules.policy import ResidualPolicyMean
 from msvf_rl.training.cli import CONF_DIR
 from msvf_rl.training.config import ConfigError, EvaluateConfig, register_configs, validate_config
-from msvf_rl.training.ppo import build_env, build_models, env_info, metrics_columns, policy_keys, train
+from msvf_rl.training.logs import metrics_columns
+from msvf_rl.training.ppo import train
 
 register_configs()
 
-TASKS = ("box2d", "box3d", "franka_box", "franka_ubongo")
-METHODS = ("mlp", "msvf", "linear_residual", "msvf_residual")
-LEARNED = ("mlp", "linear_residual", "msvf_residual")  # methods with an MLP (can output gains)
-NOMINAL = {"mlp": False, "msvf": True, "linear_residual": True, "msvf_residual": True}
+TASKS = registry.BUILTIN_TASKS
+METHODS = registry.METHODS
+LEARNED = tuple(m for m in METHODS if registry.method(m).residual)  # methods with an MLP (can output gains)
+NOMINAL = {m: registry.method(m).nominal is not None for m in METHODS}
 # (linear dims, rotation dims, pose size, force size) per task
 DIMS = {"box2d": (2, 1, 3, 3), "box3d": (3, 3, 7, 6), "franka_box": (3, 3, 7, 6), "franka_ubongo": (3, 3, 7, 6)}
 FULL = {"box2d": "R2xSO2", "box3d": "R3xSO3", "franka_box": "R3xSO3", "franka_ubongo": "R3xSO3"}
-POSITION = {"R2xSO2": "R2", "R3xSO3": "R3"}
+POSITION = POSITION_MANIFOLD
 
 # name -> (overrides, methods it applies to)
 VARIANTS = {

@@ -25,8 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from msvf_rl.geometry import TANGENT_DIM, goal_tangent_to_world
-from msvf_rl.modules.nominal import ROTATION_SLICE
+from msvf_rl.geometry import ROTATION_SLICE, TANGENT_DIM, goal_tangent_to_world
 
 __all__ = ["DEMONSTRATORS", "DemoGeometry", "ScriptedInsertion", "demonstrator_for"]
 

@@ -1,4 +1,5 @@
-"""Task name -> composer task factory, and ``make_env`` (docs/ARCHITECTURE.md, envs).
+"""Task name -> composer task, and ``make_env`` (docs/ARCHITECTURE.md, envs). The names and
+factories are those of :mod:`msvf_rl.registry` (``register_task`` adds one).
 
 A factory is ``factory(**options) -> InsertionTask`` taking at least the keyword options
 ``clearance``, ``start_region``, ``max_steps``, ``vic``, ``learn_rotation`` (plus any task
@@ -15,39 +16,25 @@ from typing import Callable
 
 from dm_control import composer
 
-_FACTORIES: dict[str, Callable | str] = {
-    "box2d": "msvf_rl.envs.box_tasks:make_box2d",
-    "box3d": "msvf_rl.envs.box_tasks:make_box3d",
-    "franka_box": "msvf_rl.envs.franka_tasks:franka_box",
-    "franka_ubongo": "msvf_rl.envs.franka_tasks:franka_ubongo",
-}
-
-
-def register_task(name: str, factory: Callable | str, *, overwrite: bool = False) -> None:
-    """Add a task factory (a callable, or a lazy ``"module:function"`` string). A factory
-    taking ``**kwargs`` can name the class whose keyword-only options it forwards as its
-    ``task_class`` attribute, so that ``make_env`` rejects unknown options by name."""
-    if name in _FACTORIES and not overwrite:
-        raise ValueError(f"task {name!r} is already registered")
-    _FACTORIES[name] = factory
+from msvf_rl import registry
+from msvf_rl.registry import register_task  # re-exported: msvf_rl.envs.register_task
 
 
 def available_tasks() -> list[str]:
-    return sorted(_FACTORIES)
+    return sorted(registry.task_names())
 
 
 def _resolve(task: str) -> Callable:
-    if task not in _FACTORIES:
-        raise ValueError(f"unknown task {task!r}; available: {available_tasks()}")
-    f = _FACTORIES[task]
+    entry = registry.task(task)  # ValueError naming the valid tasks
+    f = entry.factory
     if isinstance(f, str):
         module, _, name = f.partition(":")
         try:
             f = getattr(importlib.import_module(module), name)
         except (ImportError, AttributeError) as e:
-            raise ValueError(f"task {task!r}: cannot load its factory {_FACTORIES[task]!r}: "
+            raise ValueError(f"task {task!r}: cannot load its factory {entry.factory!r}: "
                              f"{e}") from e
-        _FACTORIES[task] = f
+        registry._resolved(task, f)
     return f
 
 
@@ -88,11 +75,12 @@ _MAKE_ENV_OPTIONS = ("device", "vic", "learn_rotation", "clearance", "start_regi
 
 
 def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
-             learn_rotation=True, clearance=0.005, start_region=None, max_steps=None,
+             learn_rotation=True, clearance=None, start_region=None, max_steps=None,
              push=None, force_obs=False, transforms=True, **task_kwargs):
     """``TransformedEnv(InsertionEnv, Compose(GoalFrameLogMap, ForceNormalisation))``.
 
-    Every option of ``python -m msvf_rl.train`` that concerns the env is a keyword here:
+    Every option of ``python -m msvf_rl.train`` that concerns the env is a keyword here (None:
+    the task's default):
     ``vic``, ``learn_rotation``, ``clearance``, ``start_region`` (``{"x": [lo, hi], ...}``),
     ``max_steps``, ``push``, ``force_obs`` and, for the Franka tasks, ``full_osc`` (a task
     option, see :func:`task_options`). ``force_obs=True`` does not change the observation
@@ -120,12 +108,12 @@ def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
             allowed = sorted(set(_MAKE_ENV_OPTIONS) | set(valid))
             raise ValueError(f"make_env({task!r}): unknown option {unknown[0]!r}"
                              f"{f' (and {unknown[1:]})' if len(unknown) > 1 else ''}; valid: {allowed}")
-    if push is not None:
-        task_kwargs["push"] = push
+    # An option left at None is not passed: the task's own default applies (0.005 m clearance
+    # and the task's start region and step limit for the built-in tasks).
+    given = dict(clearance=clearance, start_region=start_region, max_steps=max_steps, push=push)
+    task_kwargs.update({k: v for k, v in given.items() if v is not None})
     env = InsertionEnv(task, num_envs=num_envs, seed=seed, device=device, vic=vic,
-                       learn_rotation=learn_rotation, clearance=clearance,
-                       start_region=start_region, max_steps=max_steps, force_obs=force_obs,
-                       **task_kwargs)
+                       learn_rotation=learn_rotation, force_obs=force_obs, **task_kwargs)
     if not transforms:
         return env
     return TransformedEnv(env, Compose(

@@ -43,7 +43,7 @@ from dm_control.rl import control as rl_control
 from dm_env import specs
 
 from msvf_rl.control import clip_by_norm, stiffness_from_action, task_space_force
-from msvf_rl.geometry import wrap_angle
+from msvf_rl.geometry import POSITION_DIM, ROTATION_DIM, wrap_angle
 
 SUCCESS_POSITION = 0.025
 SUCCESS_ROTATION = np.deg2rad(5.0)
@@ -53,8 +53,8 @@ _INSTABILITY_WARNINGS = np.array([
     int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADCTRL)])
 
 _YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])  # cross product by index
-_POS_DIM = {"R2xSO2": 2, "R3xSO3": 3}
-_ROT_DIM = {"R2xSO2": 1, "R3xSO3": 3}
+# The full pose manifolds of an object (a rotation part always).
+_OBJECT_MANIFOLDS = ("R2xSO2", "R3xSO3")
 
 
 def rotation_error(pose: np.ndarray, manifold: str) -> np.ndarray:
@@ -94,13 +94,13 @@ class InsertionTask(composer.Task, abc.ABC):
     def __init__(self, *, manifold, limits, max_steps, start_region, max_force,
                  kp_force=None, kp_normalised=None, vic=False, learn_rotation=True,
                  control_timestep, physics_timestep, max_start_attempts=1000, push=None):
-        if manifold not in _POS_DIM:
-            raise ValueError(f"manifold must be one of {sorted(_POS_DIM)}, got {manifold!r}")
+        if manifold not in _OBJECT_MANIFOLDS:
+            raise ValueError(f"manifold must be one of {list(_OBJECT_MANIFOLDS)}, got {manifold!r}")
         if (kp_force is None) == (kp_normalised is None):
             raise ValueError("give exactly one of kp_force and kp_normalised")
         self.manifold_full = manifold
-        self.n_lin = _POS_DIM[manifold]
-        self.n_rot = _ROT_DIM[manifold]
+        self.n_lin = POSITION_DIM[manifold]
+        self.n_rot = ROTATION_DIM[manifold]
         self.task_dim = self.n_lin + self.n_rot
         self.vic = bool(vic)
         self.learn_rotation = bool(learn_rotation)

@@ -24,9 +24,9 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from msvf_rl.envs.registry import make_composer_env
+from msvf_rl.geometry import POSE_DIM, POSITION_DIM, POSITION_MANIFOLD
 from msvf_rl.envs.task_base import control_step
 
-_POSITION_MANIFOLD = {"R2xSO2": "R2", "R3xSO3": "R3"}
 
 
 class InsertionEnv(EnvBase):
@@ -59,7 +59,7 @@ class InsertionEnv(EnvBase):
         t0 = self._envs[0].task
         self.full_manifold = t0.manifold_full
         self.manifold = (self.full_manifold if t0.learn_rotation
-                         else _POSITION_MANIFOLD[self.full_manifold])
+                         else POSITION_MANIFOLD[self.full_manifold])
         self.command_dim, self.gain_dim = t0.command_dim, t0.gain_dim
         self.action_dim = t0.action_dim
         self.max_steps = t0.max_steps
@@ -68,7 +68,7 @@ class InsertionEnv(EnvBase):
         self.max_force = t0.max_force.copy()
         self.instability_count = 0
 
-        P = 3 if self.full_manifold == "R2xSO2" else 7
+        P = POSE_DIM[self.full_manifold]
         F = t0.task_dim
         self._pose = np.zeros((N, P))
         self._force = np.zeros((N, F))
@@ -104,7 +104,7 @@ class InsertionEnv(EnvBase):
         is executed unchanged (e.g. ``(lin, lin, lin)`` is scaled by 1/sqrt(3)).
         """
         lin, ang = self.command_limits
-        n_lin = {"R2xSO2": 2, "R3xSO3": 3}[self.full_manifold]
+        n_lin = POSITION_DIM[self.full_manifold]
         n_ang = self.command_dim - n_lin  # 0 with learn_rotation=False
         high = torch.tensor([lin] * n_lin + [ang] * n_ang + [1.0] * self.gain_dim, dtype=torch.float32)
         return -high, high

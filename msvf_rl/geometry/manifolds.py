@@ -15,6 +15,14 @@ from .rotations import (check_finite, check_quat, check_shape, quat_multiply, qu
 MANIFOLDS = ("R2", "R2xSO2", "R3", "R3xSO3")
 TANGENT_DIM = {"R2": 2, "R2xSO2": 3, "R3": 3, "R3xSO3": 6}
 POSE_DIM = {"R2": 2, "R2xSO2": 3, "R3": 3, "R3xSO3": 7}
+# The tangent vector is (position..., rotation...): how many of each, and where the rotation
+# coordinates sit (None: no rotation part).
+POSITION_DIM = {"R2": 2, "R2xSO2": 2, "R3": 3, "R3xSO3": 3}
+ROTATION_DIM = {"R2": 0, "R2xSO2": 1, "R3": 0, "R3xSO3": 3}
+ROTATION_SLICE: dict[str, slice | None] = {
+    m: (slice(POSITION_DIM[m], TANGENT_DIM[m]) if ROTATION_DIM[m] else None) for m in MANIFOLDS}
+# The manifold of the position part alone (a policy that does not learn the rotation).
+POSITION_MANIFOLD = {"R2": "R2", "R2xSO2": "R2", "R3": "R3", "R3xSO3": "R3"}
 
 
 def _check(manifold: str, validate: bool, **tensors: torch.Tensor | None) -> None:

@@ -14,19 +14,12 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from msvf_rl.geometry import POSE_DIM, TANGENT_DIM, goal_tangent_to_world
+from msvf_rl.geometry import POSE_DIM, ROTATION_SLICE, TANGENT_DIM, goal_tangent_to_world
 from msvf_rl.geometry.rotations import check_finite, check_quat, check_shape
 from msvf_rl.modules.residual import check_features, is_traced
 
 __all__ = ["LinearNominal", "MSVFNominal", "ROTATION_SLICE", "PULLBACK_SOLVERS", "solve_unrolled"]
 
-# Where the rotation coordinates sit in x_hat (None: no rotation part).
-ROTATION_SLICE: dict[str, slice | None] = {
-    "R2": None,
-    "R2xSO2": slice(2, 3),
-    "R3": None,
-    "R3xSO3": slice(3, 6),
-}
 
 # Explicit Runge-Kutta schemes in which stage i is evaluated at y + h * c_i * k_{i-1}
 # (true for Euler and classic RK4): (c, b).

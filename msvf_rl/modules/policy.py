@@ -21,10 +21,12 @@ from collections.abc import Mapping, Sequence
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
+from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, ValueOperator
 
-from msvf_rl.geometry import TANGENT_DIM
-from msvf_rl.modules.nominal import ROTATION_SLICE, LinearNominal, MSVFNominal
+from msvf_rl import registry
+from msvf_rl.geometry import ROTATION_SLICE, TANGENT_DIM
+from msvf_rl.registry import METHODS, RESIDUAL_OUTPUTS
+from msvf_rl.modules.nominal import LinearNominal, MSVFNominal
 from msvf_rl.modules.residual import ImpedanceHead, MLPResidual, check_features
 
 __all__ = [
@@ -43,8 +45,6 @@ __all__ = [
     "prior_diagnostics",
 ]
 
-METHODS = ("mlp", "msvf", "linear_residual", "msvf_residual")
-RESIDUAL_OUTPUTS = ("both", "gains")
 
 
 class CommandLimit(nn.Module):
@@ -207,26 +207,6 @@ class ActionNormal(IndependentNormal):
         return self.base_dist.entropy().sum(-1)
 
 
-def _valid_combination(method: str, residual_output: str, gain_dim: int) -> None:
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; valid: {list(METHODS)}")
-    if residual_output not in RESIDUAL_OUTPUTS:
-        raise ValueError(f"unknown residual_output {residual_output!r}; valid: {list(RESIDUAL_OUTPUTS)}")
-    if method == "msvf" and gain_dim > 0:
-        raise ValueError(
-            "method 'msvf' has no learned network to output gains (gain_dim > 0); "
-            "use 'msvf_residual' (optionally residual_output='gains') or gain_dim=0"
-        )
-    if residual_output == "gains":
-        if method in ("mlp", "msvf"):
-            raise ValueError(
-                f"residual_output='gains' needs a nominal velocity plus a residual; method {method!r} "
-                "is not one of ['linear_residual', 'msvf_residual']"
-            )
-        if gain_dim == 0:
-            raise ValueError("residual_output='gains' with gain_dim=0 leaves the residual nothing to output")
-
-
 def make_actor(
     method: str,
     manifold: str,
@@ -262,7 +242,8 @@ def make_actor(
     actor is built with ``safe=False``, so the spec never clamps a sampled action (PPO samples
     the unbounded Normal; the env clips); ``msvf_rl.train`` passes no spec.
     """
-    _valid_combination(method, residual_output, gain_dim)
+    parts = registry.method(method)
+    registry.check_policy_options(method, residual_output=residual_output, gains=gain_dim > 0)
     spec = per_env_spec(spec, command_dim + gain_dim)
     if manifold not in TANGENT_DIM:
         raise ValueError(f"unknown manifold {manifold!r}; valid: {sorted(TANGENT_DIM)}")
@@ -272,17 +253,17 @@ def make_actor(
         )
     residual_keys = tuple(residual_keys)
     nominal: nn.Module | None = None
-    if method in ("msvf", "msvf_residual"):
+    if parts.nominal == "msvf":
         nominal = MSVFNominal(manifold, **dict(msvf_kwargs or {}))
-    elif method == "linear_residual":
+    elif parts.nominal == "linear":
         nominal = LinearNominal(manifold)
     residual = None
-    if method != "msvf":
+    if parts.residual:
         if not residual_keys:
             raise ValueError(f"method {method!r} needs at least one residual key")
         out = (command_dim if residual_output == "both" else 0) + gain_dim
         residual = MLPResidual(
-            residual_in_dim, out, residual_hidden, zero_init=residual_zero_init and method != "mlp"
+            residual_in_dim, out, residual_hidden, zero_init=residual_zero_init and nominal is not None
         )
     limit = None
     if nominal_limits is not None:
@@ -365,8 +346,10 @@ def per_env_spec(spec, action_dim: int):
 
 
 def make_critic(in_keys: Sequence[str], in_dim: int, hidden: Sequence[int] = (64, 64)) -> ValueOperator:
-    """State-value MLP (ReLU) on the concatenation of ``in_keys``, writing ``state_value``."""
-    return ValueOperator(MLPResidual(in_dim, 1, hidden, zero_init=False), in_keys=list(in_keys))
+    """State-value MLP (ReLU; ``torchrl.modules.MLP``, which concatenates its inputs) on
+    ``in_keys``, writing ``state_value``. Its inputs are the actor's, which checks them."""
+    return ValueOperator(MLP(in_features=in_dim, out_features=1, num_cells=list(hidden), activation_class=nn.ReLU),
+                         in_keys=list(in_keys))
 
 
 def scale_action_std(actor: nn.Module, factor: float | Sequence[float]) -> None:

@@ -9,15 +9,16 @@ allowed.
 
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass, field, fields
 from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 
-ENVS = ("box2d", "box3d", "franka_box", "franka_ubongo")
-METHODS = ("mlp", "msvf", "linear_residual", "msvf_residual")
-RESIDUAL_OUTPUTS = ("both", "gains")
+from msvf_rl import registry
+from msvf_rl.registry import METHODS, RESIDUAL_OUTPUTS
+
+# The built-in tasks, in table order (reports); a valid env.name is any of registry.task_names().
+ENVS = registry.BUILTIN_TASKS
 DEVICES = ("cpu", "cuda", "auto")
 
 
@@ -150,9 +151,7 @@ def register_configs() -> None:
 
 def _choice(name: str, value: Any, allowed) -> None:
     if value not in allowed:
-        hint = difflib.get_close_matches(str(value), [str(a) for a in allowed], n=1)
-        maybe = f" (did you mean {hint[0]!r}?)" if hint else ""
-        raise ConfigError(f"{name}={value!r} is not valid{maybe}; choose one of: {', '.join(allowed)}")
+        raise ConfigError(registry.unknown_name_message(name, value, allowed))
 
 
 def _positive(name: str, value, allow_zero: bool = False) -> None:
@@ -164,7 +163,7 @@ def _positive(name: str, value, allow_zero: bool = False) -> None:
 
 def validate_config(cfg) -> None:
     """Semantic checks of a composed TrainConfig; raises ConfigError on the first problem."""
-    _choice("env", cfg.env.name, ENVS)
+    _choice("env", cfg.env.name, registry.task_names())
     _choice("policy", cfg.policy.method, METHODS)
     _choice("policy.residual_output", cfg.policy.residual_output, RESIDUAL_OUTPUTS)
     _choice("device", cfg.device, DEVICES)
@@ -184,9 +183,10 @@ def validate_config(cfg) -> None:
     _positive("ppo.minibatch_size", cfg.ppo.minibatch_size)
     _positive("ppo.lr_actor", cfg.ppo.lr_actor)
     _positive("ppo.lr_critic", cfg.ppo.lr_critic)
-    if cfg.env.get("full_osc") and not cfg.env.name.startswith("franka"):
+    if cfg.env.get("full_osc") and not registry.task(cfg.env.name).has_arm:
+        arms = " or ".join(f"env={t}" for t in registry.task_names() if registry.task(t).has_arm)
         raise ConfigError(f"env.full_osc=true is a Franka controller option; env={cfg.env.name!r} has no "
-                          "arm: use env=franka_box or env=franka_ubongo")
+                          f"arm: use {arms}")
     if cfg.num_envs % cfg.env.workers:
         raise ConfigError(
             f"num_envs={cfg.num_envs} must be a multiple of env.workers={cfg.env.workers}"
@@ -197,22 +197,11 @@ def validate_config(cfg) -> None:
         raise ConfigError(f"ppo.gae_lambda={cfg.ppo.gae_lambda!r} is not valid; it must be in [0, 1]")
     if cfg.clearance is not None and not 0.0 < cfg.clearance < 0.05:
         raise ConfigError(f"clearance={cfg.clearance!r} is not valid; it must be in (0, 0.05) metres")
-    if cfg.vic and cfg.policy.method == "msvf":
-        raise ConfigError(
-            "vic=true needs a policy with a learned MLP to output the gains; "
-            f"policy={cfg.policy.method!r} has none: use mlp, linear_residual or msvf_residual"
-        )
-    if cfg.policy.get("nominal_limit") and cfg.policy.method == "mlp":
-        raise ConfigError("policy.nominal_limit=true limits the nominal command; policy='mlp' has no nominal: "
-                          "use msvf, linear_residual or msvf_residual")
-    if cfg.policy.residual_output == "gains":
-        if cfg.policy.method not in ("linear_residual", "msvf_residual"):
-            raise ConfigError(
-                "policy.residual_output=gains needs a nominal policy; "
-                f"policy={cfg.policy.method!r}: use linear_residual or msvf_residual"
-            )
-        if not cfg.vic:
-            raise ConfigError("policy.residual_output=gains needs vic=true (the residual outputs only gains)")
+    try:
+        registry.check_policy_options(cfg.policy.method, residual_output=cfg.policy.residual_output,
+                                      gains=bool(cfg.vic), nominal_limit=bool(cfg.policy.get("nominal_limit")))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def top_level_keys(schema=TrainConfig) -> list[str]:

@@ -5,7 +5,7 @@ Layout of ``<run_dir>``::
     config.yaml        resolved TrainConfig
     versions.json      python and package versions
     git.json           commit and dirty flag of the msvf_rl source tree
-    metrics.csv        one row per epoch, columns fixed by the config (ppo.metrics_columns)
+    metrics.csv        one row per epoch, columns fixed by the config (training.logs.metrics_columns)
     checkpoint.pt      full training state after the last finished epoch (atomic)
     policy/epoch_N.pt  policy snapshots every eval_every epochs
     eval/epoch_N[_det][_noiseS][_tag].json   evaluation results
@@ -169,7 +169,7 @@ def load_run_config(run_dir: Path):
 
 
 class CSVLog:
-    """Per-epoch metrics under a header fixed before the first row (``ppo.metrics_columns``):
+    """Per-epoch metrics under a header fixed before the first row (``training.logs.metrics_columns``):
     a column a row does not fill (the evaluation columns outside snapshot epochs) is an empty
     cell, never a column dropped from the file.
 
@@ -198,7 +198,7 @@ class CSVLog:
         extra = [k for k in row if k not in self.fields]
         if extra:
             raise ValueError(f"metrics row has keys {extra} that are not columns of {self.path} "
-                             f"({', '.join(self.fields)}); add them to ppo.metrics_columns")
+                             f"({', '.join(self.fields)}); add them to msvf_rl.training.logs.metrics_columns")
         with open(self.path, "a", newline="") as f:
             csv.DictWriter(f, fieldnames=self.fields, restval="").writerow(row)
 
@@ -211,14 +211,18 @@ def read_metrics(run_dir: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in r.items() if v not in ("", None)} for r in csv.DictReader(f)]
 
 
+def epoch_of(path: str | Path, prefix: str = "epoch_") -> int | None:
+    """N of an untagged ``<prefix>N.<ext>`` run file (``policy/epoch_N.pt``,
+    ``eval/epoch_N.json``, ``eval/train_epoch_N.json`` with ``prefix="train_epoch_"``); None for
+    any other name, e.g. a tagged result ``epoch_N_det.json``. The one parser of these names."""
+    m = re.fullmatch(rf"{re.escape(prefix)}(\d+)\.[A-Za-z0-9]+", Path(path).name)
+    return int(m.group(1)) if m else None
+
+
 def snapshots(run_dir: Path) -> dict[int, Path]:
     """``{epoch: path}`` of a run's policy snapshots (``policy/epoch_N.pt``), in epoch order."""
-    out = {}
-    for p in (Path(run_dir) / "policy").glob("epoch_*.pt"):
-        m = re.fullmatch(r"epoch_(\d+)\.pt", p.name)
-        if m:
-            out[int(m.group(1))] = p
-    return dict(sorted(out.items()))
+    found = {epoch_of(p): p for p in (Path(run_dir) / "policy").glob("epoch_*.pt")}
+    return dict(sorted((e, p) for e, p in found.items() if e is not None))
 
 
 def load_run_snapshot(run_dir: Path, epoch: int | None = None):

@@ -1,0 +1,155 @@
+"""The one list of tasks and policy methods: the config schema's choices, the error messages,
+the metrics columns and the tests all read it.
+
+Importing this module imports neither torch nor mujoco, so that ``validate_config`` can check
+``env=`` and ``policy=`` within seconds, before anything heavy is loaded.
+
+A task is a name and its composer-task factory (a callable or a lazy ``"module:function"``
+string, see :func:`msvf_rl.envs.registry.make_task`) plus ``has_arm`` (the task drives a
+Franka arm: the arm-only option ``env.full_osc`` is allowed). :func:`register_task` adds one
+(``msvf_rl.register_task`` / ``msvf_rl.envs.register_task`` are this function); it is then a
+valid ``env.name`` for ``compose_config``, ``validate_config``, ``build_env`` and training in
+the same process (a ``ParallelEnv`` worker, started by spawn, registers nothing: train a
+registered task with ``env.workers=1``, or register it in a module the factory string names).
+
+A method is a name and which parts its actor has: a nominal field (linear or MSVF) and a
+residual MLP. Every rule about what a method can do (gains need a residual; a nominal limit
+needs a nominal; ``residual_output=gains`` needs both) is decided from these two facts, in
+:func:`check_policy_options`, once for the config and the actor factory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+__all__ = ["BUILTIN_TASKS", "METHODS", "RESIDUAL_OUTPUTS", "Method", "Task", "check_policy_options", "method",
+           "method_names", "register_task", "task", "task_names", "unknown_name_message", "unregister_task"]
+
+
+@dataclass(frozen=True)
+class Task:
+    name: str
+    factory: Callable | str
+    has_arm: bool = False
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    nominal: str | None  # "linear", "msvf" or None
+    residual: bool
+
+    @property
+    def has_msvf(self) -> bool:
+        return self.nominal == "msvf"
+
+
+_TASKS: dict[str, Task] = {}
+for _t in (Task("box2d", "msvf_rl.envs.box_tasks:make_box2d"),
+           Task("box3d", "msvf_rl.envs.box_tasks:make_box3d"),
+           Task("franka_box", "msvf_rl.envs.franka_tasks:franka_box", has_arm=True),
+           Task("franka_ubongo", "msvf_rl.envs.franka_tasks:franka_ubongo", has_arm=True)):
+    _TASKS[_t.name] = _t
+# The tasks the package ships (grid tables and reports list them in this order).
+BUILTIN_TASKS: tuple[str, ...] = tuple(_TASKS)
+
+_METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("mlp", nominal=None, residual=True),
+    Method("msvf", nominal="msvf", residual=False),
+    Method("linear_residual", nominal="linear", residual=True),
+    Method("msvf_residual", nominal="msvf", residual=True),
+)}
+METHODS: tuple[str, ...] = tuple(_METHODS)
+# "both": the residual outputs the velocity correction (+ gains with vic); "gains": gains only.
+RESIDUAL_OUTPUTS: tuple[str, ...] = ("both", "gains")
+
+
+def unknown_name_message(kind: str, value, allowed) -> str:
+    """``"<kind>=<value> is not valid (did you mean ...?); choose one of: ..."``, the one
+    wording of every unknown-name error (config keys, task and method names)."""
+    import difflib
+
+    hint = difflib.get_close_matches(str(value), [str(a) for a in allowed], n=1)
+    maybe = f" (did you mean {hint[0]!r}?)" if hint else ""
+    return f"{kind}={value!r} is not valid{maybe}; choose one of: {', '.join(str(a) for a in allowed)}"
+
+
+def task_names() -> tuple[str, ...]:
+    """Every task that can be built now: the built-in ones, then those registered."""
+    return tuple(_TASKS)
+
+
+def task(name: str) -> Task:
+    if name not in _TASKS:
+        raise ValueError(unknown_name_message("env", name, task_names()))
+    return _TASKS[name]
+
+
+def register_task(name: str, factory: Callable | str, *, has_arm: bool = False, overwrite: bool = False) -> None:
+    """Add a task: ``factory(**options) -> InsertionTask`` (a callable, or a lazy
+    ``"module:function"`` string), taking the keyword options ``clearance``, ``start_region``,
+    ``max_steps``, ``vic``, ``learn_rotation`` (and any task option it forwards; a factory
+    taking ``**kwargs`` can name the class whose keyword-only options it forwards as its
+    ``task_class`` attribute, so that ``make_env`` rejects unknown options by name)."""
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"task name {name!r} is not valid; use letters, digits and '_' (e.g. 'box2d_wide')")
+    if name in _TASKS and not overwrite:
+        raise ValueError(f"task {name!r} is already registered (overwrite=True replaces it)")
+    if not (callable(factory) or (isinstance(factory, str) and ":" in factory)):
+        raise ValueError(f"factory {factory!r} of task {name!r} is not valid; give a callable or "
+                         "a 'module:function' string")
+    _TASKS[name] = Task(name, factory, has_arm=has_arm)
+
+
+def unregister_task(name: str) -> None:
+    """Remove a task added with :func:`register_task` (the built-in tasks stay)."""
+    if name in BUILTIN_TASKS:
+        raise ValueError(f"task {name!r} is built in and cannot be removed")
+    task(name)  # ValueError naming the registered tasks
+    del _TASKS[name]
+
+
+def _resolved(name: str, factory: Callable) -> None:
+    """Cache the imported factory of a lazy entry (``msvf_rl.envs.registry``)."""
+    _TASKS[name] = Task(name, factory, has_arm=_TASKS[name].has_arm)
+
+
+def method_names() -> tuple[str, ...]:
+    return METHODS
+
+
+def method(name: str) -> Method:
+    if name not in _METHODS:
+        raise ValueError(unknown_name_message("policy", name, METHODS))
+    return _METHODS[name]
+
+
+def _names_where(predicate) -> str:
+    """``"a, b or c"``: the methods for which ``predicate`` holds."""
+    names = [m.name for m in _METHODS.values() if predicate(m)]
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+
+
+def check_policy_options(method_name: str, *, residual_output: str = "both", gains: bool = False,
+                         nominal_limit: bool = False) -> None:
+    """Raise ``ValueError`` naming the option and the methods that allow it when ``method_name``
+    cannot have these options: ``gains`` (VIC: the residual outputs gains), ``nominal_limit``
+    (the nominal is scaled into the command limits), ``residual_output="gains"`` (the nominal
+    gives the velocity, the residual only gains, which needs ``gains``)."""
+    m = method(method_name)
+    if residual_output not in RESIDUAL_OUTPUTS:
+        raise ValueError(unknown_name_message("policy.residual_output", residual_output, RESIDUAL_OUTPUTS))
+    if gains and not m.residual:
+        raise ValueError(f"vic=true needs a policy with a learned network to output the gains (gain_dim > 0); "
+                         f"policy={m.name!r} has none: use {_names_where(lambda k: k.residual)}")
+    if nominal_limit and m.nominal is None:
+        raise ValueError(f"policy.nominal_limit=true limits the nominal command; policy={m.name!r} has no "
+                         f"nominal: use {_names_where(lambda k: k.nominal is not None)}")
+    if residual_output == "gains":
+        if m.nominal is None or not m.residual:
+            raise ValueError("policy.residual_output=gains needs a nominal policy plus a residual; "
+                             f"policy={m.name!r}: use {_names_where(lambda k: k.nominal and k.residual)}")
+        if not gains:
+            raise ValueError("policy.residual_output=gains needs vic=true (the residual outputs only gains; "
+                             "with gain_dim=0 it has nothing to output)")
