@@ -6,6 +6,7 @@ import csv
 import errno
 import os
 import stat
+from pathlib import Path
 
 import pytest
 import torch
@@ -95,3 +96,39 @@ def test_other_write_errors_are_not_called_disk_full(tmp_path):
     with pytest.raises(OSError, match="Input/output error") as exc:
         run_files.atomic_write_bytes(tmp_path / "x", fails)
     assert not isinstance(exc.value, DiskFullError)
+
+
+ARCHIVED_CHECKPOINT_RUN = (Path(__file__).resolve().parents[1]
+                           / "docs/results/ablation/box3d_linear_limited/linear_residual/seed_0")
+
+
+def test_archived_checkpoint_resumes_into_todays_models():
+    """checkpoint.pt written while the critic was msvf_rl's MLPResidual (parameters
+    ``module.net.net.<i>``) loads into today's torchrl MLP critic, which then computes the same
+    values as the archived network."""
+    from omegaconf import OmegaConf
+    from tensordict import TensorDict
+    from torchrl.modules import ValueOperator
+    from torchrl.modules.value_norm import RunningValueNorm
+
+    from msvf_rl.build import DenormalisedValue, build_models, policy_keys
+    from msvf_rl.modules import MLPResidual
+    from msvf_rl.training.checkpoint import load_resume_state, restore_weights
+    from msvf_rl.training.config import TrainConfig
+    from msvf_rl.training.ppo import make_update
+
+    state = load_resume_state(ARCHIVED_CHECKPOINT_RUN)
+    assert any(k.startswith("module.net.net.") for k in state["critic"])  # the old layout
+    cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), run_files.load_run_config(ARCHIVED_CHECKPOINT_RUN))
+    info = state["info"]
+    actor, critic, value_norm = build_models(cfg, info)
+    optim = make_update(cfg, info, actor, critic, value_norm).optim
+    assert restore_weights(state, actor, critic, optim) == (state["epoch"], state["frames"], state["elapsed"])
+
+    keys = policy_keys(cfg)
+    old = ValueOperator(DenormalisedValue(MLPResidual(info["pose_dim"], 1, zero_init=False), RunningValueNorm(shape=1)),
+                        in_keys=list(keys))
+    old.load_state_dict(state["critic"])
+    pose = torch.cat([torch.randn(64, 3) * 0.2, torch.nn.functional.normalize(torch.randn(64, 4), dim=-1)], -1)
+    td = TensorDict({"pose": pose}, [64])
+    assert torch.equal(critic(td.clone())["state_value"], old(td.clone())["state_value"])

@@ -28,6 +28,25 @@ class EpisodeStats:
     steps: list[int] = field(default_factory=list, repr=False)
     success: list[bool] = field(default_factory=list, repr=False)
 
+    @classmethod
+    def from_rounds(cls, steps: torch.Tensor, success: torch.Tensor, *, deterministic: bool, max_steps: int,
+                    unstable: int) -> "EpisodeStats":
+        """From (rounds, envs) tables of steps and success; -1 steps: a round an env did not run."""
+        valid = steps >= 0
+        steps_all, success_all = steps[valid].tolist(), success[valid].tolist()  # row-major: episode order
+        ok = [s for s, k in zip(steps_all, success_all) if k]
+        return cls(
+            episodes=len(steps_all),
+            deterministic=deterministic,
+            success_rate=sum(success_all) / len(success_all),
+            mean_steps=sum(steps_all) / len(steps_all),
+            mean_steps_success=(sum(ok) / len(ok)) if ok else None,
+            max_steps=max_steps,
+            unstable=unstable,
+            steps=steps_all,
+            success=success_all,
+        )
+
     def to_dict(self, with_episodes: bool = False) -> dict:
         d = asdict(self)
         if not with_episodes:
@@ -93,17 +112,5 @@ def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int
             td = td_next
         else:
             raise RuntimeError(f"evaluation did not finish {episodes} episodes within the step limit {max_steps}")
-    valid = steps >= 0
-    steps_all, success_all = steps[valid].tolist(), success[valid].tolist()  # row-major: episode order
-    ok = [s for s, k in zip(steps_all, success_all) if k]
-    return EpisodeStats(
-        episodes=len(steps_all),
-        deterministic=deterministic,
-        success_rate=sum(success_all) / len(success_all),
-        mean_steps=sum(steps_all) / len(steps_all),
-        mean_steps_success=(sum(ok) / len(ok)) if ok else None,
-        max_steps=max_steps,
-        unstable=unstable,
-        steps=steps_all,
-        success=success_all,
-    )
+    return EpisodeStats.from_rounds(steps, success, deterministic=deterministic, max_steps=max_steps,
+                                    unstable=unstable)
