@@ -221,3 +221,19 @@ def test_export_cli_rejects_bad_arguments(capsys):
         with pytest.raises(SystemExit):
             main(argv)
         assert match in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("manifold, command_dim, linear, angular", [
+    ("R2xSO2", 3, [0, 1], [2]), ("R3xSO3", 6, [0, 1, 2], [3, 4, 5]), ("R2", 2, [0, 1], []), ("R3", 3, [0, 1, 2], [])])
+def test_sidecar_command_limits_split_linear_and_angular(manifold, command_dim, linear, angular, tmp_path):
+    """The sidecar's linear/angular command indices follow the manifold (R2xSO2 once had 1
+    linear and 2 angular indices)."""
+    import msvf_rl
+    from msvf_rl.export import sidecar
+
+    cfg = msvf_rl.compose_config()
+    info = dict(manifold=manifold, command_dim=command_dim, gain_dim=0, max_steps=300, command_limits=(0.3, 1.0),
+                pose_dim=3, force_dim=3, has_quaternion=False)
+    meta = sidecar(cfg, info, ["x_hat", "pose"], 1, tmp_path, files={}, checks={})
+    assert meta["limits"]["command"]["linear_indices"] == linear
+    assert meta["limits"]["command"]["angular_indices"] == angular
