@@ -17,7 +17,7 @@ from typing import Callable
 from dm_control import composer
 
 from msvf_rl import registry
-from msvf_rl.registry import register_task  # re-exported: msvf_rl.envs.register_task
+from msvf_rl.registry import register_task  # noqa: F401 (re-exported: msvf_rl.envs.register_task)
 
 
 def available_tasks() -> list[str]:

@@ -243,7 +243,8 @@ def make_actor(
     the unbounded Normal; the env clips); ``msvf_rl.train`` passes no spec.
     """
     parts = registry.method(method)
-    registry.check_policy_options(method, residual_output=residual_output, gains=gain_dim > 0)
+    registry.check_policy_options(method, residual_output=residual_output, gains=gain_dim > 0,
+                                  nominal_limit=nominal_limits is not None)
     spec = per_env_spec(spec, command_dim + gain_dim)
     if manifold not in TANGENT_DIM:
         raise ValueError(f"unknown manifold {manifold!r}; valid: {sorted(TANGENT_DIM)}")
@@ -267,8 +268,6 @@ def make_actor(
         )
     limit = None
     if nominal_limits is not None:
-        if nominal is None:
-            raise ValueError(f"nominal_limits limits the nominal command; method {method!r} has no nominal")
         limit = CommandLimit(manifold, nominal_limits)
     mean = ResidualPolicyMean(nominal, residual, command_dim, gain_dim, residual_output, lam, limit)
     in_keys = ([nominal_key] if nominal is not None else []) + (
