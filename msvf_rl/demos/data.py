@@ -200,7 +200,8 @@ def demos_from_mcap(path: Path, task: str) -> tuple[TensorDict, dict]:
     if not actions:
         raise DemoError(f"MCAP recording {str(path)!r} has no {TOPIC_ACTION} messages: nothing to learn from")
     dim = len(next(iter(states.values()))["x_hat"]) if states else 0
-    manifold = {3: "R2xSO2", 6: "R3xSO3"}.get(dim)
+    # the object manifolds (with rotation) by their tangent size: 3 -> R2xSO2, 6 -> R3xSO3
+    manifold = next((m for m in ("R2xSO2", "R3xSO3") if TANGENT_DIM[m] == dim), None)
     if manifold is None:
         raise DemoError(f"MCAP recording {str(path)!r}: x_hat has {dim} values; expected 3 (R2xSO2) or 6 (R3xSO3)")
     from msvf_rl.demos.demonstrator import DEMONSTRATORS
