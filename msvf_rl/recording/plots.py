@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from msvf_rl import registry
+
 Field = Callable[[np.ndarray], np.ndarray]  # (N, 2) positions -> (N, 2) velocity commands
 
 GAIN_LABELS = {3: ("x", "y", "theta"), 6: ("x", "y", "z", "rx", "ry", "rz")}
@@ -120,11 +122,12 @@ def policy_fields(actor, method: str, manifold: str, pose_dim: int,
     """The linear nominal field, the policy's learned nominal (MSVF methods) and its full mean
     (nominal + residual) as x-y fields at theta = 0. ``extra``: other actor inputs (e.g.
     ``{"force_normalised": 3}``), set to zero (free space, no contact)."""
+    parts = registry.method(method)
     run = _actor_outputs(actor, manifold, pose_dim, extra or {})
     fields: dict[str, Field] = {r"linear nominal $-\hat{x}$": lambda xy: -np.asarray(xy)}
-    if method in ("msvf", "msvf_residual"):
+    if parts.has_msvf:
         fields["MSVF nominal"] = lambda xy: run(xy)["nominal"][:, :2].numpy()
-    if method != "msvf":
-        name = "MLP policy" if method == "mlp" else "nominal + residual"
+    if parts.residual:
+        name = "MLP policy" if parts.nominal is None else "nominal + residual"
         fields[name] = lambda xy: run(xy)["loc"][:, :2].numpy()
     return fields
