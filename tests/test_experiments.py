@@ -162,3 +162,17 @@ def test_archive_keeps_what_was_added_beside_the_same_run_and_drops_it_for_a_rep
     _carry_extras(old, replaced, "run")
     assert not (replaced / "recordings").exists()
     assert "dropped ['recordings']" in capsys.readouterr().out
+
+
+def test_ablation_first_snapshot_over_threshold_reads_the_untagged_results(tmp_path):
+    import json
+    from types import SimpleNamespace
+
+    from msvf_rl.experiments.ablation import _first_over
+
+    (tmp_path / "eval").mkdir()
+    for epoch, rate in ((25, 0.4), (50, 0.96), (75, 0.99)):
+        (tmp_path / "eval" / f"epoch_{epoch}.json").write_text(json.dumps({"success_rate": rate}))
+    (tmp_path / "eval" / "epoch_25_det.json").write_text(json.dumps({"success_rate": 1.0}))  # tagged: not counted
+    assert _first_over(SimpleNamespace(dir=tmp_path)) == "50"
+    assert _first_over(SimpleNamespace(dir=tmp_path), threshold=0.995) == ">75"

@@ -16,7 +16,8 @@ from pathlib import Path
 
 from msvf_rl.experiments.archive import archive_runs
 from msvf_rl.experiments.grid import Entry, RunSpec, expand
-from msvf_rl.experiments.state import epoch_of, eval_results, snapshots, state_of
+from msvf_rl.experiments.state import eval_results, snapshots, state_of
+from msvf_rl.training.run_files import epoch_of
 from msvf_rl.experiments.sweep import ensure_evaluated, ensure_trained
 from msvf_rl.training.report import mean_ci95
 from msvf_rl.training.run_files import atomic_write_text
@@ -111,7 +112,7 @@ def _cell(values: list[float], digits: int) -> str:
 
 def _first_over(r: RunSpec, threshold: float = 0.95) -> str:
     res = eval_results(r)
-    evaluated = sorted(e for k in res if (e := epoch_of(Path(k))) is not None)
+    evaluated = sorted(e for k in res if (e := epoch_of(f"{k}.json")) is not None)  # keys are file stems
     for e in evaluated:
         if res[f"epoch_{e}"]["success_rate"] >= threshold:
             return str(e)

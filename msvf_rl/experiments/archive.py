@@ -8,9 +8,9 @@ import shutil
 from pathlib import Path
 
 from msvf_rl.experiments.grid import RunSpec
-from msvf_rl.experiments.state import (TRAIN_COMMANDS, epoch_of, eval_results, evaluated_snapshots, snapshots,
+from msvf_rl.experiments.state import (TRAIN_COMMANDS, eval_results, evaluated_snapshots, snapshots,
                                        state_of, train_commands)
-from msvf_rl.training.run_files import atomic_write_text
+from msvf_rl.training.run_files import atomic_write_text, epoch_of
 
 ARCHIVED = ("config.yaml", "git.json", "versions.json", "metrics.csv")
 

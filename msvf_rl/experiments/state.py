@@ -22,12 +22,6 @@ from msvf_rl.training.run_files import atomic_write_text
 TRAIN_COMMANDS = "train_commands.json"  # a run's training commands, kept with it in the archive
 
 
-def epoch_of(path: Path) -> int | None:
-    """N of an untagged ``epoch_N.<ext>`` file; None for a tagged result (``epoch_N_<tag>``)."""
-    parts = path.stem.split("_", 2)
-    return int(parts[1]) if len(parts) == 2 else None
-
-
 def snapshots(run_dir: Path) -> list[int]:
     """The epochs of a run's policy snapshots, ascending."""
     return sorted(run_files.snapshots(run_dir))

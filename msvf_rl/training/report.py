@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from importlib import resources
@@ -21,7 +20,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from msvf_rl.training.config import ENVS, METHODS
-from msvf_rl.training.run_files import read_metrics
+from msvf_rl.training.run_files import epoch_of, read_metrics
 
 # Two-sided 95 % Student-t quantiles t_{0.975, dof}; the CI of a mean over n seeds is
 # t_{n-1} * std / sqrt(n) (beyond 30 dof the normal quantile is within 2 %).
@@ -77,13 +76,10 @@ def block_of(cfg) -> str:
     return name
 
 
-def _load_json_dir(run_dir: Path, pattern: str) -> dict[int, dict]:
-    out = {}
-    for p in (run_dir / "eval").glob("*.json"):
-        m = re.fullmatch(pattern, p.name)
-        if m:
-            out[int(m.group(1))] = json.loads(p.read_text())
-    return out
+def _load_json_dir(run_dir: Path, prefix: str) -> dict[int, dict]:
+    """``{N: result}`` of the untagged ``eval/<prefix>N.json`` files."""
+    found = {epoch_of(p, prefix): p for p in (run_dir / "eval").glob(f"{prefix}*.json")}
+    return {e: json.loads(p.read_text()) for e, p in found.items() if e is not None}
 
 
 def find_runs(dirs: list[Path]) -> list[Run]:
@@ -97,8 +93,8 @@ def find_runs(dirs: list[Path]) -> list[Run]:
             if "policy" not in cfg or "env" not in cfg:
                 continue
             run = Run(run_dir, cfg.env.name, cfg.policy.method, block_of(cfg), int(cfg.seed))
-            run.evals = _load_json_dir(run_dir, r"epoch_(\d+)\.json")
-            train_evals = _load_json_dir(run_dir, r"train_epoch_(\d+)\.json")
+            run.evals = _load_json_dir(run_dir, "epoch_")
+            train_evals = _load_json_dir(run_dir, "train_epoch_")
             run.curve = run.evals or train_evals
             metrics = read_metrics(run_dir)
             if metrics:
