@@ -30,7 +30,7 @@ SMALL = [
 ]
 # Checks that end before any env or directory exists take seconds (~4 s quiet); this bound only
 # catches a check that waits for the envs to be built (42-59 s once), with room for a loaded machine.
-FAST_FAIL_S = 40
+HEAVY_MODULES = ("torchrl", "mujoco", "msvf_rl.envs.torchrl_env", "msvf_rl.training.ppo")
 
 
 def cli_env() -> dict:
@@ -88,14 +88,22 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
     ],
 )
 def test_bad_value_fails_fast_and_creates_no_directory(override, must_contain, tmp_path):
+    """Fast means: refused before the training stack (torchrl, MuJoCo, the envs, the PPO loop)
+    is imported, which once took 42-59 s; a property that holds however loaded the machine is."""
     if override == "device=cuda" and torch.cuda.is_available():
         pytest.skip("a CUDA device is available")
-    t0 = time.monotonic()
-    proc = run_cli("msvf_rl.train", override, cwd=tmp_path, timeout=300)  # default outputs/<time>_... run dir
-    elapsed = time.monotonic() - t0
+    child = f"""
+import atexit, json, runpy, sys
+atexit.register(lambda: print("LOADED " + json.dumps(sorted(m for m in {HEAVY_MODULES!r} if m in sys.modules))))
+sys.argv = ["msvf_rl.train", {override!r}]
+runpy.run_module("msvf_rl.train", run_name="__main__", alter_sys=True)
+"""
+    proc = subprocess.run([sys.executable, "-c", child], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=300, env=cli_env())  # default outputs/<time>_... run dir in the cwd
     assert must_contain in error_line(proc)
     assert list(tmp_path.iterdir()) == []
-    assert elapsed < FAST_FAIL_S, f"{override} took {elapsed:.0f} s to fail"
+    loaded = json.loads(proc.stdout.split("LOADED ", 1)[1])
+    assert loaded == [], f"{override} failed only after importing {loaded}"
 
 
 def _digest(d: Path) -> dict[str, str]:
