@@ -100,7 +100,8 @@ def record_episodes(env, actor, episodes: int, *, deterministic: bool = True,
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-    from msvf_rl.recording.mcap_writer import McapRecorder, SceneLogger, deferred_interrupt
+    from msvf_rl.recording.mcap_writer import McapRecorder, SceneLogger
+    from msvf_rl.training.interrupts import deferred_interrupt
     from msvf_rl.recording.video import FrameRenderer, VideoWriter
 
     cenv = composer_env(env)

@@ -40,9 +40,7 @@ loop polls between steps, so it stops at a message boundary instead of dying mid
 
 from __future__ import annotations
 
-import contextlib
 import json
-import signal
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, Callable
@@ -179,44 +177,6 @@ class JsonDecoderFactory(DecoderFactory):
 
     def decoder_for(self, message_encoding, schema):
         return json.loads if message_encoding == "json" else None
-
-
-class InterruptFlag:
-    """Set by ``deferred_interrupt``'s handler: the name of the signal that asked to stop."""
-
-    def __init__(self):
-        self.requested: str | None = None
-
-    def check(self) -> None:
-        if self.requested:
-            raise KeyboardInterrupt(f"stopped by {self.requested}")
-
-
-@contextlib.contextmanager
-def deferred_interrupt(signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM)):
-    """Turn the first of ``signals`` into a flag the caller polls between steps, so it stops at
-    a message boundary and closes its files (a KeyboardInterrupt raised inside the MCAP writer
-    could leave a half-written record in the chunk). A second signal raises at once. SIGTERM is
-    included because its default kills the process without running ``finally``. The previous
-    handlers are restored on exit."""
-    flag = InterruptFlag()
-
-    def handler(signum, frame):
-        if flag.requested:
-            raise KeyboardInterrupt(f"second signal {signal.Signals(signum).name}")
-        flag.requested = signal.Signals(signum).name
-
-    previous = {}
-    try:
-        for s in signals:
-            previous[s] = signal.signal(s, handler)
-    except ValueError:  # not the main thread: signals cannot be handled here
-        pass
-    try:
-        yield flag
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 # ----------------------------------------------------------------------------- message builders

@@ -14,6 +14,7 @@ where the checkpoint was written.
 from __future__ import annotations
 
 import json
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,7 @@ from msvf_rl.modules import find_msvf, prior_diagnostics
 from msvf_rl.training.checkpoint import (load_resume_state, restore_collection, restore_weights, save_checkpoint,
                                          save_snapshot)
 from msvf_rl.training.evaluation import run_episodes
+from msvf_rl.training.interrupts import deferred_interrupt
 from msvf_rl.training.logs import RunLogs
 from msvf_rl.training.pretrain import init_from_prior
 from msvf_rl.training.run_files import atomic_write_text
@@ -291,17 +293,20 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     batches, row = iter(collector), {}
     # try/finally: an interrupted run (Ctrl-C) still ends its bar and flushes its logs; the
     # checkpoint of the last finished epoch is on disk already (train.py says how to resume).
+    # Ctrl-C raises at once; the flag re-raises at the next epoch if a finaliser swallowed it.
     try:
-        while progress.epoch < end_epoch:
-            row, ep = train_epoch(u, batches, progress, info)
-            collector.update_policy_weights_()
-            progress.epoch += 1
-            # Checkpoint before anything else can fail, so a kill loses at most this epoch.
-            row.update(snapshot_and_evaluate(cfg, run_dir, progress.epoch, actor, info))
-            logs.csv.write(row)
-            save_checkpoint(run_dir, epoch=progress.epoch, frames=progress.frames, elapsed=progress.elapsed,
-                            actor=actor, critic=critic, optim=u.optim, env=env, collector=collector, info=info)
-            logs.scalars(row, progress.epoch, ep)
+        with deferred_interrupt((signal.SIGINT,), raise_at_once=True) as ctrl_c:
+            while progress.epoch < end_epoch:
+                ctrl_c.check()
+                row, ep = train_epoch(u, batches, progress, info)
+                collector.update_policy_weights_()
+                progress.epoch += 1
+                # Checkpoint before anything else can fail, so a kill loses at most this epoch.
+                row.update(snapshot_and_evaluate(cfg, run_dir, progress.epoch, actor, info))
+                logs.csv.write(row)
+                save_checkpoint(run_dir, epoch=progress.epoch, frames=progress.frames, elapsed=progress.elapsed,
+                                actor=actor, critic=critic, optim=u.optim, env=env, collector=collector, info=info)
+                logs.scalars(row, progress.epoch, ep)
     finally:
         logs.close()
     collector.shutdown()
