@@ -74,8 +74,8 @@ def plain_mujoco_rate(task: str, num_envs: int, seconds: float) -> float:
     t = cenv.task
     m = cenv.physics.model.ptr
     n_sub = t.physics_steps_per_control_step
-    Lam = np.diag(t._Lambda_const.diagonal())
-    kp = t._kp_force / Lam.diagonal()
+    Lam = np.diag(t.controller.Lambda.diagonal())
+    kp = t.controller.kp_nominal
     kd = 2 * np.sqrt(kp)
     body = t._object_body_id
     rng = np.random.default_rng(0)

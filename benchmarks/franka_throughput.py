@@ -8,8 +8,9 @@ field ``a = -x_hat`` plus Gaussian noise (so episodes approach the fixture and m
 - ``torchrl``: ``make_env(task, num_envs)`` with its transforms, ``step_and_maybe_reset``;
 - ``control_step``: the same composer envs through ``task_base.control_step`` only (the
   task hooks: OSC, contact wrench, outcome), i.e. the env minus TorchRL/tensor overhead;
-- ``plain mujoco``: the same compiled model and ``OperationalSpaceController`` in a bare
-  ``mj_step`` loop (no contact-wrench accumulation, no composer), the physics+controller floor.
+- ``plain mujoco``: the same compiled model and controller (``panda_controller()``:
+  ``set_command`` per control step, ``apply`` per substep) in a bare ``mj_step`` loop (no
+  contact-wrench accumulation, no composer), the physics+controller floor.
 
 Then the controller's own cost per physics substep, side by side: ``joint_torques`` alone
 (``J^T F`` + null space: the default controller) and ``actuator_torques`` of the full OSC
@@ -68,10 +69,9 @@ def bench_control_step(task: str, num_envs: int, steps: int, seed: int = 0) -> f
 
 
 def bench_plain_mujoco(task: str, num_envs: int, steps: int, seed: int = 0) -> float:
-    """Same model and controller, bare loop: per control step update_dynamics, per substep
-    torques + mj_step; the pose is read from MjData directly."""
-    from msvf_rl.control import clip_by_norm
-    from msvf_rl.envs.franka_tasks import KP, LIMITS, MAX_STEPS
+    """Same model and controller, bare loop: per control step ``set_command`` (clipping,
+    update_dynamics, gains), per substep ``apply`` + mj_step; the pose is read from MjData."""
+    from msvf_rl.envs.franka_tasks import MAX_STEPS, panda_controller
     from msvf_rl.envs.panda import Q_REST
     from msvf_rl.envs.registry import make_composer_env
 
@@ -80,14 +80,14 @@ def bench_plain_mujoco(task: str, num_envs: int, steps: int, seed: int = 0) -> f
     t = template.task
     m = template.physics.model.ptr
     n_sub = t.physics_steps_per_control_step
-    kp = np.full(6, KP)
-    kd = 2.0 * np.sqrt(kp)
     rng = np.random.default_rng(seed)
     datas, ctrls = [], []
     for _ in range(num_envs):
         d = mujoco.MjData(m)
-        ctrls.append(type(t.controller)(m, t._site_id, t._dof_ids, t._qpos_ids, Q_REST))
+        c = panda_controller()
+        c.bind(m, d, t._site_id, t._dof_ids, t._qpos_ids, t._act_ids)
         datas.append(d)
+        ctrls.append(c)
 
     def reset(d):
         mujoco.mj_resetData(m, d)
@@ -102,12 +102,9 @@ def bench_plain_mujoco(task: str, num_envs: int, steps: int, seed: int = 0) -> f
     for _ in range(steps):
         for i, (d, c) in enumerate(zip(datas, ctrls)):
             pose = np.concatenate([d.site_xpos[site], d.xquat[body]])
-            a = _nominal(pose) + rng.normal(0, 0.1, 6)
-            a[:3] = clip_by_norm(a[:3], LIMITS[0])
-            a[3:] = clip_by_norm(a[3:], LIMITS[1])
-            c.update_dynamics(m, d)
+            c.set_command(_nominal(pose) + rng.normal(0, 0.1, 6), pose)
             for _ in range(n_sub):
-                d.ctrl[:] = c.torques(m, d, a, kp, kd)
+                c.apply()
                 mujoco.mj_step(m, d)
             counts[i] += 1
             if counts[i] >= MAX_STEPS:
@@ -122,12 +119,11 @@ def controller_cost_us(task: str, calls: int = 20000) -> tuple[float, float]:
 
     env = make_composer_env(task, seed=0, full_osc=True)
     env.reset()
-    m, d = env.physics.model.ptr, env.physics.data.ptr
     c = env.task.controller
-    c.update_dynamics(m, d)
+    c.update_dynamics()
     wrench = np.ones(6)
     out = []
-    for f in (lambda: c.joint_torques(d, wrench), lambda: c.actuator_torques(m, d, wrench)):
+    for f in (lambda: c.joint_torques(wrench), lambda: c.actuator_torques(wrench)):
         t0 = time.perf_counter()
         for _ in range(calls):
             f()

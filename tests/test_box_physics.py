@@ -130,7 +130,7 @@ def test_free_space_steady_speed(task, vic):
     for _ in range(50):  # 1 s; the critically damped transient decays as exp(-t sqrt(Kp/m))
         assert not control_step(env, action)
     n = env.task.n_lin
-    inertia = np.diag(env.task._Lambda_const)
+    inertia = np.diag(env.task.controller.Lambda)
     kp = np.r_[[KP_POSITION] * n, [KP_ORIENTATION] * (cmd.size - n)]
     if vic:
         kp = kp * (0.5 + (gains + 1) * 0.75)

@@ -161,7 +161,7 @@ def test_full_osc_moves_object_along_the_commanded_line_at_full_speed(task_name)
 def test_nullspace_term_restores_posture_while_hand_holds(env):
     _set_rest(env)
     task, physics = env.task, env.physics
-    task._task_inertia(physics)
+    task.controller.update_dynamics()
     null_dir = np.linalg.svd(task.controller.J)[2][-1]  # the 7-dof arm's 1-d null space
     _set_rest(env, Q_REST + 0.3 * null_dir)
     hold = task.pose.copy()

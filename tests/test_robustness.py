@@ -37,10 +37,10 @@ def _velocity_jumps(task_name, push, steps=5, **kw):
     a = np.zeros(t.action_dim)
     jumps = []
     for _ in range(steps):
-        t._task_inertia(ph)  # the Franka twist uses the control step's Jacobian
-        v0 = t._task_velocity(ph).copy()
+        t.controller.update_dynamics()  # the Franka twist uses the control step's Jacobian
+        v0 = t.controller.task_velocity().copy()
         t.before_step(ph, a, env.random_state)
-        jumps.append(t._task_velocity(ph) - v0)
+        jumps.append(t.controller.task_velocity() - v0)
         for _ in range(t._n_sub):
             t.before_substep(ph, a, env.random_state)
             mujoco.mj_step(m, d)

@@ -185,20 +185,22 @@ def test_vic_gains_stay_in_range_and_kd_is_critical(task):
         assert ((td["force_normalised"] >= 0) & (td["force_normalised"] <= 1)).all()
         contact |= bool(td["force"].abs().sum() > 0)
         if nominal is None:
-            nominal = [t._kp_nominal.copy() for t in tasks_of(env)]
+            nominal = [t.controller.kp_nominal.copy() for t in tasks_of(env)]
             for t_obj in tasks_of(env):
+                c = t_obj.controller
                 kp_ref = (np.full(6, 150.0) if task.startswith("franka")
-                          else t_obj._kp_force / np.diag(t_obj._Lambda))  # Kp 100 N/m, 25 Nm/rad
-                np.testing.assert_allclose(t_obj._kp_nominal, kp_ref)
+                          else c.kp_force / np.diag(c.Lambda))  # Kp 100 N/m, 25 Nm/rad
+                np.testing.assert_allclose(c.kp_nominal, kp_ref)
         for i, task_obj in enumerate(tasks_of(env)):
-            np.testing.assert_array_equal(task_obj._kp_nominal, nominal[i])  # VIC never moves Kp
-            r = task_obj._kp / task_obj._kp_nominal
+            c = task_obj.controller
+            np.testing.assert_array_equal(c.kp_nominal, nominal[i])  # VIC never moves Kp
+            r = c.kp / c.kp_nominal
             assert (r >= 0.5 - 1e-12).all() and (r <= 2.0 + 1e-12).all(), r
-            np.testing.assert_allclose(task_obj._kd, 2 * np.sqrt(task_obj._kp), rtol=1e-12)
+            np.testing.assert_allclose(c.kd, 2 * np.sqrt(c.kp), rtol=1e-12)
             if not task.startswith("franka"):
                 # In force units (Kp_f = m kp, Kd_f = m kd): Kd_f = 2 sqrt(M Kp_f).
-                m = np.diag(task_obj._Lambda)
-                np.testing.assert_allclose(m * task_obj._kd, 2 * np.sqrt(m * m * task_obj._kp), rtol=1e-12)
+                m = np.diag(c.Lambda)
+                np.testing.assert_allclose(m * c.kd, 2 * np.sqrt(m * m * c.kp), rtol=1e-12)
             ratios.append(r)
     ratios = np.concatenate(ratios)
     assert ratios.min() == pytest.approx(0.5) and ratios.max() == pytest.approx(2.0)
@@ -210,7 +212,7 @@ def test_vic_gains_stay_in_range_and_kd_is_critical(task):
     td["action"] = torch.ones(1, env_info(env0)["command_dim"])
     env0.step(td)
     (t0,) = tasks_of(env0)
-    np.testing.assert_array_equal(t0._kp, t0._kp_nominal)
+    np.testing.assert_array_equal(t0.controller.kp, t0.controller.kp_nominal)
     env.close(), env0.close()
 
 

@@ -10,16 +10,16 @@ Workspace: every coordinate of the box centre is limited to [-1, 1] by the slide
 ranges (no wall geoms: no extra collision pairs). In 3D the floor (under the fixture) is the
 lower bound outside the hole.
 
-Frames: MuJoCo's ball-joint qvel and generalised forces are in the box (body) frame, the
-actions in the world frame. The task Jacobian J = blockdiag(I, R) maps qvel to the world
-twist (v, omega = R omega_body) and J^T maps the world wrench back (tau_body = R^T tau).
+Control: ``msvf_rl.control.FreeBodyController`` on the box's joints (generalised forces
+``J^T F`` with J = blockdiag(I, R): the ball joint's qvel and forces are in the box frame, the
+actions in the world frame), gains Kp in force units normalised by the box's mass/inertia.
 """
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
+from msvf_rl.control import ActionLayout, FreeBodyController
 from msvf_rl.envs import entities
 from msvf_rl.envs.task_base import InsertionTask, euler_xyz_to_quat
 from msvf_rl.geometry import wrap_angle
@@ -94,18 +94,13 @@ class BoxInsertion(InsertionTask):
             self.joints.append(frame.add("joint", type="ball", name="rot"))
         self.dim = dim
         n_rot = 1 if dim == 2 else 3
+        layout = ActionLayout("R2xSO2" if dim == 2 else "R3xSO3", limits or defaults["limits"],
+                              vic=vic, learn_rotation=learn_rotation)
         super().__init__(
-            manifold="R2xSO2" if dim == 2 else "R3xSO3",
-            limits=limits or defaults["limits"],
+            controller=FreeBodyController(layout, kp_force=[kp[0]] * dim + [kp[1]] * n_rot),
             max_steps=max_steps or defaults["max_steps"],
             start_region=region, max_force=defaults["max_force"],
-            kp_force=[kp[0]] * dim + [kp[1]] * n_rot,
-            vic=vic, learn_rotation=learn_rotation,
             control_timestep=control_timestep, physics_timestep=physics_timestep, push=push)
-
-        self._xdot = np.zeros(self.task_dim)
-        self._tmp3 = np.zeros(3)
-        self._qinv = np.zeros(4)
 
     @property
     def root_entity(self):
@@ -123,11 +118,8 @@ class BoxInsertion(InsertionTask):
         self._qpos = d.qpos[qa:qa + nq]
         self._qvel = d.qvel[da:da + self.task_dim]
         self._qfrc = d.qfrc_applied[da:da + self.task_dim]
-        body = physics.bind(self.box.body)
-        self._object_body_id = int(body.element_id)
-        inertia = np.asarray(body.inertia, dtype=np.float64)
-        rot_inertia = [inertia[2]] if self.dim == 2 else list(inertia)
-        self._Lambda_const = np.diag([float(body.mass)] * self.n_lin + rot_inertia)
+        self._object_body_id = int(physics.bind(self.box.body).element_id)
+        self.controller.bind(physics.model.ptr, d, qa, da, self._object_body_id)
 
     def object_pose(self, physics):
         pose = self._qpos.copy()
@@ -136,36 +128,6 @@ class BoxInsertion(InsertionTask):
         elif pose[3] < 0:  # one hemisphere (w >= 0), like the geometry package and Franka
             pose[3:] = -pose[3:]
         return pose
-
-    def _task_inertia(self, physics):
-        return self._Lambda_const
-
-    def _task_velocity(self, physics):
-        if self.dim == 2:
-            return self._qvel
-        xd, qv = self._xdot, self._qvel
-        xd[:3] = qv[:3]
-        mujoco.mju_rotVecQuat(self._tmp3, qv[3:], self._qpos[3:])
-        xd[3:] = self._tmp3
-        return xd
-
-    def _apply_task_force(self, physics, wrench):
-        if self.dim == 2:
-            self._qfrc[:] = wrench
-            return
-        self._qfrc[:3] = wrench[:3]
-        mujoco.mju_negQuat(self._qinv, self._qpos[3:])
-        mujoco.mju_rotVecQuat(self._tmp3, wrench[3:], self._qinv)
-        self._qfrc[3:] = self._tmp3
-
-    def _add_task_velocity(self, physics, dv):
-        if self.dim == 2:
-            self._qvel += dv
-            return
-        self._qvel[:3] += dv[:3]
-        mujoco.mju_negQuat(self._qinv, self._qpos[3:])  # ball-joint qvel is in the box frame
-        mujoco.mju_rotVecQuat(self._tmp3, dv[3:], self._qinv)
-        self._qvel[3:] += self._tmp3
 
     def _sample_start(self, physics, random_state):
         r = self.start_region

@@ -4,11 +4,11 @@ The Panda (``msvf_rl.envs.panda``) stands on a box stand at (-0.65, 0, base_z) a
 object rigidly: the object is a child body of the hand, so it cannot slip. The controlled
 frame is the object frame, defined so that "fully inserted" is the identity pose at the world
 origin (docs/ARCHITECTURE.md): the policy commands a world-frame twist-like error (v, omega)
-of the object, and the OSC of the task base turns it into ``F = Lambda (kp a - kd xdot)`` with
-Lambda, J and the null-space projector of the object's Jacobian. Kp 150 per task dimension on
-accelerations, Kd = 2 sqrt(Kp), null-space Kp 10 / Kd 2 sqrt(10) towards ``Q_REST`` (thesis
-appendix A). Lambda, J and N are evaluated once per control step, the velocity and the
-null-space error every substep (``OperationalSpaceController``). By default the motors clip
+of the object, and ``msvf_rl.control.OperationalSpaceController`` turns it into
+``F = Lambda (kp a - kd xdot)`` with Lambda, J and the null-space projector of the object's
+Jacobian. Kp 150 per task dimension on accelerations, Kd = 2 sqrt(Kp), null-space Kp 10 /
+Kd 2 sqrt(10) towards ``Q_REST`` (thesis appendix A). Lambda, J and N are evaluated once per
+control step, the velocity and the null-space error every substep. By default the motors clip
 each joint's torque and the joint damping (1 Nm s/rad, ``panda.py``) is left uncompensated,
 as in robosuite's and IsaacGym's OSC; ``full_osc=True`` (``env.full_osc=true``) also cancels
 Coriolis forces, the damping and the task-space ``Jdot qdot`` term and scales the torques
@@ -42,13 +42,15 @@ from __future__ import annotations
 import numpy as np
 from dm_control import mjcf
 
+from msvf_rl.control import ActionLayout, OperationalSpaceController
 from msvf_rl.envs.entities import CONTACT, CONTROL_TIMESTEP, InsertionArena, StaticGeoms, box_geom
 from msvf_rl.envs.panda import (
+    JOINT_DAMPING,
     Q_REST,
     ROBOT_CONAFFINITY,
     ROBOT_CONTYPE,
     TCP_OFFSET,
-    OperationalSpaceController,
+    TORQUE_LIMITS,
     Panda,
 )
 from msvf_rl.envs.task_base import InsertionTask
@@ -169,6 +171,16 @@ def _held_contact():
     return dict(contype=ROBOT_CONTYPE, conaffinity=ROBOT_CONAFFINITY, density=DENSITY)
 
 
+def panda_controller(*, vic: bool = False, learn_rotation: bool = True,
+                     full_osc: bool = False) -> OperationalSpaceController:
+    """The (unbound) OSC of the Franka tasks: Kp 150, null-space Kp 10 towards ``Q_REST``, the
+    Panda's torque limits and joint damping, command limits ``LIMITS``."""
+    return OperationalSpaceController(
+        ActionLayout("R3xSO3", LIMITS, vic=vic, learn_rotation=learn_rotation), kp=KP,
+        q_rest=Q_REST, torque_limits=TORQUE_LIMITS, joint_damping=JOINT_DAMPING, kp_null=KP_NULL,
+        full_dynamics=full_osc)
+
+
 class FrankaInsertionTask(InsertionTask):
     """Panda + held object + fixture; ``scene`` is "box" or "ubongo".
 
@@ -187,7 +199,6 @@ class FrankaInsertionTask(InsertionTask):
             raise ValueError(f"clearance must be in (0, {HOLE_WIDTH}), got {clearance!r}")
         self.scene = scene
         self.clearance = float(clearance)
-        self.full_osc = bool(full_osc)
         if scene == "box":
             width = HOLE_WIDTH - clearance
             offset, floor = PEG_OFFSET, -PEG_LENGTH / 2
@@ -225,10 +236,9 @@ class FrankaInsertionTask(InsertionTask):
                                  f"got {key!r}: {(lo, hi)!r}")
             region[key] = (lo, hi)
         super().__init__(
-            manifold="R3xSO3", limits=LIMITS,
+            controller=panda_controller(vic=vic, learn_rotation=learn_rotation, full_osc=full_osc),
             max_steps=MAX_STEPS if max_steps is None else max_steps,
-            start_region=region, max_force=max_force, kp_normalised=np.full(6, KP),
-            vic=vic, learn_rotation=learn_rotation,
+            start_region=region, max_force=max_force,
             control_timestep=CONTROL_TIMESTEP, physics_timestep=physics_timestep, push=push)
 
     @property
@@ -256,9 +266,8 @@ class FrankaInsertionTask(InsertionTask):
         site = self._panda.mjcf_model.find("site", "object")
         self._site_id = int(physics.bind(site).element_id)
         self._object_body_id = int(m.site_bodyid[self._site_id])
-        self.controller = OperationalSpaceController(
-            m, self._site_id, self._dof_ids, self._qpos_ids, q_rest=Q_REST, kp_null=KP_NULL,
-            full_dynamics=self.full_osc)
+        self.controller.bind(m, physics.data.ptr, self._site_id, self._dof_ids, self._qpos_ids,
+                             self._act_ids)
 
     def object_pose(self, physics) -> np.ndarray:
         d = physics.data.ptr
@@ -266,24 +275,6 @@ class FrankaInsertionTask(InsertionTask):
         if pose[3] < 0:  # same hemisphere as the geometry package's quaternions (w >= 0)
             pose[3:] = -pose[3:]
         return pose
-
-    def _task_inertia(self, physics) -> np.ndarray:
-        self.controller.update_dynamics(physics.model.ptr, physics.data.ptr)
-        return self.controller.Lambda
-
-    def _task_velocity(self, physics) -> np.ndarray:
-        return self.controller.twist(physics.data.ptr)
-
-    def _apply_task_force(self, physics, wrench: np.ndarray) -> None:
-        d = physics.data.ptr
-        d.ctrl[self._act_ids] = self.controller.actuator_torques(physics.model.ptr, d, wrench)
-
-    def _add_task_velocity(self, physics, dv: np.ndarray) -> None:
-        # Joint-space push: the minimum-norm joint velocity change with J dq = dv (J of this
-        # control step, full row rank away from singularities): the held object's twist
-        # changes by dv, the null space is left alone.
-        d = physics.data.ptr
-        d.qvel[self._dof_ids] += np.linalg.lstsq(self.controller.J, dv, rcond=None)[0]
 
     def _sample_start(self, physics, random_state) -> None:
         lo, hi = self.start_region["joint_noise"]

@@ -1,4 +1,4 @@
-"""Franka Emika Panda as a composer entity, plus its operational-space controller.
+"""Franka Emika Panda as a composer entity (its controller: ``msvf_rl.control.OperationalSpaceController``).
 
 The model is derived at first use from the installed ``example-robot-data`` package (nothing of
 the robot is vendored): MuJoCo's URDF importer reads ``panda.urdf`` (collision STL meshes, the
@@ -36,8 +36,6 @@ from pathlib import Path
 import mujoco
 import numpy as np
 from dm_control import composer, mjcf
-
-from msvf_rl.control.osc import nullspace_torques, opspace_matrices, saturate_torques, task_space_force
 
 # Thesis appendix A: rest pose = initial pose of the Franka tasks.
 Q_REST = np.array([-0.1692, 0.4817, 0.1881, -1.8218, -0.1215, 2.3025, 0.8042])
@@ -248,132 +246,3 @@ class Panda(composer.Entity):
     @property
     def tcp_site(self):
         return self._model.find("site", "tcp")
-
-
-class OperationalSpaceController:
-    """OSC with null-space posture control for a 7-dof arm, on a raw ``MjModel``/``MjData``.
-
-        tau = J^T Lambda (kp * a - kd * xdot) + N^T M (kp_null (q_rest - q) - kd_null qdot)
-
-    clipped per joint to the torque limits by the motors (robosuite's and IsaacGym's OSC), or
-    with ``full_dynamics``
-
-        tau = c + s (J^T Lambda (kp * a - kd * xdot - Jdot qdot) + N^T M (...))
-
-    with J the 6x7 world-frame Jacobian (linear; angular) of ``site_id`` -- the held object's
-    frame -- so that ``a`` is a world-frame twist-like error (v, omega) and ``xdot = J qdot``
-    the object's world twist. The gains are mass-normalised (Lambda turns them into forces), so
-    the critical damping is ``kd = 2 sqrt(kp)``. ``c`` cancels the joint-space Coriolis and
-    centrifugal forces and the joint damping; ``Jdot qdot`` is the task-space part of the same
-    effect (Khatib's mu term); ``s`` scales the control torques down uniformly to the Panda's
-    torque limits (``saturate_torques``), so a saturated command keeps its direction.
-
-    Why both exist (measured on franka_box, docs/benchmarks.md): a 0.36 m move commanded in
-    one step asks the shoulder for 3x its limit and reaches 2 m/s; the default controller then
-    leaves the commanded line by 3.9 cm (the linear nominal lands on the rim: 0/100
-    insertions), the full one by 3.8 mm (12/100). But cancelling the joint damping also lets
-    PPO's exploration noise fling the arm (mean reward under N(0, 0.6) command noise -0.171 vs
-    -0.125), and msvf_residual learned far slower with it (success 0.005 vs 0.408 after 100
-    epochs, one seed each). The default is the OSC of robosuite and of IsaacGym's Franka
-    examples; the thesis states only its gains (appendix A), not these terms.
-
-    Speed-up: ``update_dynamics`` computes J, M, Lambda and N once per control step;
-    ``twist``/``joint_torques`` run every physics substep and re-evaluate only the velocity
-    and posture-error terms with the control step's matrices. Measured on franka_box under
-    noisy nominal commands (object speeds up to 2.6 m/s), against matrices recomputed every
-    substep: torque difference median 2 %, 95th percentile 25 % (fast swings, where J changes
-    within 20 ms); recomputing per substep makes the env 3x slower (~650 vs ~1900 steps/s).
-    Refreshing only J per substep is worse than both (J and N must match).
-    """
-
-    def __init__(
-        self,
-        model: mujoco.MjModel,
-        site_id: int,
-        dof_ids: np.ndarray,
-        qpos_ids: np.ndarray,
-        q_rest: np.ndarray = Q_REST,
-        kp_null: float = 10.0,
-        kd_null: float | None = None,
-        damping: float = 1e-4,
-        torque_limits: np.ndarray = TORQUE_LIMITS,
-        joint_damping: float = JOINT_DAMPING,
-        full_dynamics: bool = False,
-    ):
-        self.site_id = int(site_id)
-        self.dof_ids = np.asarray(dof_ids, dtype=np.int64)
-        # The per-substep terms index qvel and the Jacobians with this: a slice (a view, no
-        # copy) when the arm's dofs are contiguous, as they are in every task here.
-        lo = int(self.dof_ids[0])
-        contiguous = np.array_equal(self.dof_ids, np.arange(lo, lo + len(self.dof_ids)))
-        self._dofs = slice(lo, lo + len(self.dof_ids)) if contiguous else self.dof_ids
-        self.qpos_ids = np.asarray(qpos_ids, dtype=np.int64)
-        self.q_rest = np.asarray(q_rest, dtype=np.float64).copy()
-        self.kp_null = float(kp_null)
-        self.kd_null = 2.0 * np.sqrt(kp_null) if kd_null is None else float(kd_null)
-        self.damping = damping
-        self.torque_limits = np.asarray(torque_limits, dtype=np.float64)
-        self.joint_damping = float(joint_damping)
-        self.full_dynamics = bool(full_dynamics)
-        self._jacp = np.zeros((3, model.nv))
-        self._jacr = np.zeros((3, model.nv))
-        self._jdd = np.zeros((6, model.nv))  # (linear; angular) Jdot
-        self._site_body = int(model.site_bodyid[self.site_id])
-        self._M_full = np.zeros((model.nv, model.nv))
-        self.J = np.zeros((6, len(self.dof_ids)))
-        self.M = np.eye(len(self.dof_ids))
-        self.Lambda = np.eye(6)
-        self.N = np.eye(len(self.dof_ids))
-
-    def jacobian(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self.site_id)
-        J = np.empty((6, len(self.dof_ids)))
-        J[:3] = self._jacp[:, self.dof_ids]
-        J[3:] = self._jacr[:, self.dof_ids]
-        return J
-
-    def update_dynamics(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        """J, M, Lambda, N at the current state (needs kinematics and mj_crb, i.e. a prior
-        mj_forward/mj_step)."""
-        self.J = self.jacobian(model, data)
-        mujoco.mj_fullM(model, data, self._M_full)  # MuJoCo 4: takes d (MjData.qM is gone)
-        self.M = self._M_full[np.ix_(self.dof_ids, self.dof_ids)]
-        self.Lambda, _, self.N = opspace_matrices(self.M, self.J, self.damping)
-
-    def twist(self, data: mujoco.MjData) -> np.ndarray:
-        """World-frame (v, omega) of the controlled site, with the control step's Jacobian."""
-        return self.J @ data.qvel[self.dof_ids]
-
-    def joint_torques(self, data: mujoco.MjData, wrench: np.ndarray) -> np.ndarray:
-        """``J^T F`` for the world-frame task wrench ``F`` plus the null-space posture term."""
-        tau_null = nullspace_torques(
-            self.M, self.N, data.qpos[self.qpos_ids], data.qvel[self.dof_ids], self.q_rest,
-            self.kp_null, self.kd_null,
-        )
-        return self.J.T @ wrench + tau_null
-
-    def task_bias_acceleration(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-        """``Jdot qdot``: the site's (linear; angular) acceleration at zero joint acceleration."""
-        mujoco.mj_jacDot(model, data, self._jdd[:3], self._jdd[3:], data.site_xpos[self.site_id], self._site_body)
-        return self._jdd[:, self._dofs] @ data.qvel[self._dofs]
-
-    def bias_torques(self, data: mujoco.MjData) -> np.ndarray:
-        """Coriolis/centrifugal forces (``qfrc_bias`` less the gravity ``gravcomp`` cancels) and
-        the joint damping, cancelled."""
-        i = self._dofs
-        return data.qfrc_bias[i] - data.qfrc_gravcomp[i] + self.joint_damping * data.qvel[i]
-
-    def actuator_torques(self, model: mujoco.MjModel, data: mujoco.MjData, wrench: np.ndarray) -> np.ndarray:
-        """Motor torques for the task wrench ``wrench = Lambda (kp a - kd xdot)``: with
-        ``full_dynamics`` the ``Jdot qdot`` term subtracted, dynamics compensated, scaled to
-        the torque limits; else ``J^T F`` + null space, clipped per joint by the motors."""
-        if not self.full_dynamics:
-            return self.joint_torques(data, wrench)
-        wrench = wrench - self.Lambda @ self.task_bias_acceleration(model, data)
-        return saturate_torques(self.joint_torques(data, wrench), self.bias_torques(data), self.torque_limits)
-
-    def torques(
-        self, model: mujoco.MjModel, data: mujoco.MjData, a: np.ndarray, kp: np.ndarray, kd: np.ndarray
-    ) -> np.ndarray:
-        """Motor torques for the task command ``a`` (6,) with per-dimension gains (6,)."""
-        return self.actuator_torques(model, data, task_space_force(self.Lambda, kp, kd, a, self.twist(data)))

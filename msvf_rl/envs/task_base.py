@@ -1,14 +1,14 @@
 """Shared composer-task logic of every insertion task (box and Franka).
 
-A task subclass supplies the object/robot specifics (``_bind``, ``object_pose``,
-``_task_inertia``, ``_task_velocity``, ``_apply_task_force``, ``_sample_start``, the
-``object_geoms``); this base owns:
+A task subclass builds the scene and its controller (``msvf_rl.control``: a
+``FreeBodyController`` or the arm's ``OperationalSpaceController``, which own the action
+layout, norm clipping, VIC, the gains, the linear rotation controller of
+``learn_rotation=False`` and ``F = Lambda (kp a - kd xdot)``), and supplies ``_bind`` (ids,
+array views, ``controller.bind``), ``object_pose``, ``_sample_start`` and the ``object_geoms``;
+this base owns:
 
-- the action layout ``[command (C), gains (G)]`` (docs/ARCHITECTURE.md), norm clipping of the
-  linear and angular command parts, variable impedance, and the linear rotation controller
-  used when ``learn_rotation=False``;
-- OSC ``F = Lambda (kp a - kd xdot)`` recomputed in ``before_substep`` from the current
-  velocity, with mass-normalised gains ``kp`` and ``kd = 2 sqrt(kp)`` (``msvf_rl.control``);
+- the controller's schedule: ``controller.set_command(action, pose)`` in ``before_step``,
+  ``controller.apply()`` in ``before_substep``;
 - the net contact wrench on the object body (world frame, torque about the body origin),
   accumulated in ``after_substep`` and averaged over the control step; substeps without
   contacts cost nothing. The object must not be driven through ``xfrc_applied`` (it would
@@ -20,8 +20,8 @@ A task subclass supplies the object/robot specifics (``_bind``, ``object_pose``,
 - the optional mid-episode push (robustness tests), task option
   ``push={"step": k, "impulse": dv}``: once per episode, before control step ``k`` (0-based,
   i.e. after ``k`` steps), the object's world-frame task velocity (v, omega) is changed by
-  ``dv`` (m/s and rad/s; task_dim entries: 2D vx, vy, wz; 3D v, omega), through the
-  subclass hook ``_add_task_velocity`` (box tasks: the object joints' qvel; Franka: the
+  ``dv`` (m/s and rad/s; task_dim entries: 2D vx, vy, wz; 3D v, omega), through
+  ``controller.add_task_velocity`` (box tasks: the object joints' qvel; Franka: the
   minimum-norm joint velocity change with J dq = dv). The controller then sees the changed
   velocity from the first substep on. An episode that ends before step ``k`` is not pushed.
 
@@ -42,8 +42,7 @@ from dm_control.composer.observation import observable
 from dm_control.rl import control as rl_control
 from dm_env import specs
 
-from msvf_rl.control import clip_by_norm, stiffness_from_action, task_space_force
-from msvf_rl.geometry import wrap_angle
+from msvf_rl.control import ImpedanceController, rotation_error
 
 SUCCESS_POSITION = 0.025
 SUCCESS_ROTATION = np.deg2rad(5.0)
@@ -53,18 +52,6 @@ _INSTABILITY_WARNINGS = np.array([
     int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADCTRL)])
 
 _YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])  # cross product by index
-_POS_DIM = {"R2xSO2": 2, "R3xSO3": 3}
-_ROT_DIM = {"R2xSO2": 1, "R3xSO3": 3}
-
-
-def rotation_error(pose: np.ndarray, manifold: str) -> np.ndarray:
-    """Rotation part of the goal-frame tangent (identity goal): 2D [wrap(theta)], 3D the
-    rotation vector of the object quaternion (short way, angle in [0, pi])."""
-    if manifold == "R2xSO2":
-        return np.array([wrap_angle(pose[2], validate=False)])
-    rv = np.empty(3)
-    mujoco.mju_quat2Vel(rv, np.ascontiguousarray(pose[3:7], dtype=np.float64), 1.0)
-    return rv
 
 
 def euler_xyz_to_quat(angles) -> np.ndarray:
@@ -74,46 +61,47 @@ def euler_xyz_to_quat(angles) -> np.ndarray:
     return q
 
 
+def _layout_attribute(name: str) -> property:
+    return property(lambda self: getattr(self.controller.layout, name),
+                    doc=f"``controller.layout.{name}`` (msvf_rl.control.ActionLayout)")
+
+
 class InsertionTask(composer.Task, abc.ABC):
     """Base class of the insertion tasks; see the module docstring.
 
-    Subclasses build their scene (``root_entity``) before calling this ``__init__``: it sets
-    the physics and control timesteps on the root entity's MJCF.
+    Subclasses build their scene (``root_entity``) and controller before calling this
+    ``__init__``: it sets the physics and control timesteps on the root entity's MJCF.
 
     Args:
-      manifold: full pose manifold of the object, "R2xSO2" or "R3xSO3".
-      kp_force: nominal stiffness per task dimension in force units (the box tasks) --
-        converted to mass-normalised gains with the diagonal of the task inertia; or pass
-        ``kp_normalised`` directly (the Franka tasks: Kp 150 on accelerations).
-      limits: (linear, angular) maxima of the command norms.
+      controller: the task's ``msvf_rl.control.ImpedanceController`` (unbound; ``_bind`` binds
+        it). Its ``layout`` is the task's action layout and pose manifold (the layout
+        attributes ``manifold_full``, ``n_lin``, ``command_dim``, ``lin_limit``, ... read it).
       start_region: {name: (low, high)} uniform start ranges, names defined by the subclass.
       max_force: per-component maximum of the wrench used by ``ForceNormalisation``.
       push: None, or ``{"step": k, "impulse": dv}`` (see the module docstring).
     """
 
-    def __init__(self, *, manifold, limits, max_steps, start_region, max_force,
-                 kp_force=None, kp_normalised=None, vic=False, learn_rotation=True,
+    manifold_full = _layout_attribute("manifold")
+    n_lin = _layout_attribute("n_lin")
+    n_rot = _layout_attribute("n_rot")
+    task_dim = _layout_attribute("task_dim")
+    command_dim = _layout_attribute("command_dim")
+    gain_dim = _layout_attribute("gain_dim")
+    action_dim = _layout_attribute("action_dim")
+    lin_limit = _layout_attribute("lin_limit")
+    ang_limit = _layout_attribute("ang_limit")
+    vic = _layout_attribute("vic")
+    learn_rotation = _layout_attribute("learn_rotation")
+
+    def __init__(self, *, controller: ImpedanceController, max_steps, start_region, max_force,
                  control_timestep, physics_timestep, max_start_attempts=1000, push=None):
-        if manifold not in _POS_DIM:
-            raise ValueError(f"manifold must be one of {sorted(_POS_DIM)}, got {manifold!r}")
-        if (kp_force is None) == (kp_normalised is None):
-            raise ValueError("give exactly one of kp_force and kp_normalised")
-        self.manifold_full = manifold
-        self.n_lin = _POS_DIM[manifold]
-        self.n_rot = _ROT_DIM[manifold]
-        self.task_dim = self.n_lin + self.n_rot
-        self.vic = bool(vic)
-        self.learn_rotation = bool(learn_rotation)
-        self.command_dim = self.task_dim if self.learn_rotation else self.n_lin
-        self.gain_dim = self.task_dim if self.vic else 0
-        self.action_dim = self.command_dim + self.gain_dim
-        self.lin_limit, self.ang_limit = (float(v) for v in limits)
+        if not isinstance(controller, ImpedanceController):
+            raise TypeError(f"controller must be a msvf_rl.control.ImpedanceController, got "
+                            f"{type(controller).__name__}")
+        self.controller = controller
         self.max_steps = int(max_steps)
         self.start_region = {k: (float(lo), float(hi)) for k, (lo, hi) in start_region.items()}
         self.max_force = np.asarray(max_force, dtype=np.float64)
-        self._kp_force = None if kp_force is None else np.asarray(kp_force, dtype=np.float64)
-        self._kp_nominal = (None if kp_normalised is None
-                            else np.asarray(kp_normalised, dtype=np.float64))
         self.max_start_attempts = int(max_start_attempts)
         self._push_step, self._push_dv = self._parse_push(push)
         self.p_max = np.sqrt(self.n_lin) * 1.0  # workspace [-1, 1]^n
@@ -121,13 +109,8 @@ class InsertionTask(composer.Task, abc.ABC):
                            physics_timestep=physics_timestep)
         self._n_sub = self.physics_steps_per_control_step
 
-        D = self.task_dim
-        self._cmd = np.zeros(D)
-        self._kp = np.zeros(D)
-        self._kd = np.zeros(D)
-        self._Lambda = np.eye(D)
         self._ext_sum = np.zeros(6)  # cfrc_ext layout: (torque, force)
-        self.force = np.zeros(D)
+        self.force = np.zeros(self.task_dim)
         self.pose = None
         self.success = False
         self.reward = -1.0
@@ -153,36 +136,17 @@ class InsertionTask(composer.Task, abc.ABC):
         if dv.shape != (self.task_dim,) or not np.isfinite(dv).all():
             raise ValueError(f"push['impulse'] must be {self.task_dim} finite numbers (velocity "
                              f"change (v, omega) of a {self.manifold_full} task), got {push['impulse']!r}")
-        if type(self)._add_task_velocity is InsertionTask._add_task_velocity:
-            raise ValueError(f"{type(self).__name__} does not support the push option")
         return int(step), dv
-
-    def _add_task_velocity(self, physics, dv: np.ndarray) -> None:
-        """Change the object's world-frame task velocity by ``dv`` (D,) (the push option);
-        called in ``before_step`` after ``_task_inertia``. Subclasses that support pushes
-        override it."""
-        raise NotImplementedError
 
     # ------------------------------------------------------------------ subclass interface
     @abc.abstractmethod
     def _bind(self, physics):
-        """Cache ids and array views for ``physics`` (called from ``after_compile``)."""
+        """Cache ids and array views for ``physics`` and bind ``self.controller`` to its
+        ``MjModel``/``MjData`` (called from ``after_compile``)."""
 
     @abc.abstractmethod
     def object_pose(self, physics) -> np.ndarray:
         """Object pose in the layout of the env's ``pose`` key (a new array)."""
-
-    @abc.abstractmethod
-    def _task_inertia(self, physics) -> np.ndarray:
-        """Task-space inertia Lambda (D, D); called once per control step."""
-
-    @abc.abstractmethod
-    def _task_velocity(self, physics) -> np.ndarray:
-        """World-frame task velocity (v, omega) of the object, (D,)."""
-
-    @abc.abstractmethod
-    def _apply_task_force(self, physics, wrench: np.ndarray) -> None:
-        """Apply the world-frame task wrench (D,) as generalised forces (J^T F, + null space)."""
 
     @abc.abstractmethod
     def _sample_start(self, physics, random_state) -> None:
@@ -243,33 +207,14 @@ class InsertionTask(composer.Task, abc.ABC):
         return bool((d.contact.dist[:n][mine] < -1e-6).any())
 
     def before_step(self, physics, action, random_state):
-        a = np.asarray(action, dtype=np.float64)
-        nl, C, D = self.n_lin, self.command_dim, self.task_dim
-        self._cmd[:nl] = clip_by_norm(a[:nl], self.lin_limit)
-        if self.learn_rotation:
-            rot_cmd = a[nl:D]
-        else:
-            rot_cmd = -rotation_error(self.pose, self.manifold_full)
-        self._cmd[nl:] = clip_by_norm(rot_cmd, self.ang_limit)
-        self._Lambda = self._task_inertia(physics)
+        self.controller.set_command(action, self.pose)
         if self.steps == self._push_step:
-            self._add_task_velocity(physics, self._push_dv)
-        if self._kp_nominal is None:
-            self._kp_nominal = self._kp_force / np.diag(self._Lambda)
-        if self.vic:
-            self._kp[:] = stiffness_from_action(a[C:C + D], self._kp_nominal)
-        else:
-            self._kp[:] = self._kp_nominal
-        # kd = 2 sqrt(kp) on mass-normalised gains is 2 sqrt(m Kp) in force units.
-        np.sqrt(self._kp, out=self._kd)
-        self._kd *= 2.0
+            self.controller.add_task_velocity(self._push_dv)
         self._ext_sum[:] = 0.0
         self.max_penetration = 0.0
 
     def before_substep(self, physics, action, random_state):
-        wrench = task_space_force(self._Lambda, self._kp, self._kd, self._cmd,
-                                  self._task_velocity(physics))
-        self._apply_task_force(physics, wrench)
+        self.controller.apply()
 
     def after_substep(self, physics, random_state):
         d = self._d

@@ -190,8 +190,9 @@ class InsertionEnv(EnvBase):
     def get_runtime_state(self) -> dict:
         """Everything a training checkpoint needs to continue these episodes exactly: per
         env the MuJoCo integration state (incl. warm start), the composer random state and
-        the task's numeric attributes (pose, outcome, step count, ...), plus the batch
-        buffers. Derived MuJoCo quantities are recomputed on restore (see control_step)."""
+        the numeric attributes of the task (pose, outcome, step count, ...) and of its
+        controller (command, gains, held dynamics), plus the batch buffers. Derived MuJoCo
+        quantities are recomputed on restore (see control_step)."""
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         envs = []
         for env in self._envs:
@@ -202,6 +203,7 @@ class InsertionEnv(EnvBase):
                 "physics": state,
                 "random": env.random_state.get_state(),
                 "task": _numeric_attributes(env.task),
+                "controller": _numeric_attributes(env.task.controller),
                 "reset_next_step": env._reset_next_step,
             })
         return {"task": self.task_name, "seed": self._seeded_with, "envs": envs,
@@ -229,8 +231,8 @@ class InsertionEnv(EnvBase):
             mujoco.mj_setState(m, d, np.asarray(s["physics"], dtype=np.float64), spec)
             mujoco.mj_forward(m, d)
             env.random_state.set_state(s["random"])
-            for k, v in s["task"].items():
-                setattr(env.task, k, copy.deepcopy(v))
+            _restore_attributes(env.task, s["task"])
+            _restore_attributes(env.task.controller, s.get("controller", {}))
             env._reset_next_step = s["reset_next_step"]
         for k, v in state["buffers"].items():
             getattr(self, k)[...] = v
@@ -272,10 +274,23 @@ class InsertionEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
-def _numeric_attributes(task) -> dict:
-    """The task's plain numeric state (arrays it owns and scalars). Left out: references to
-    MuJoCo objects, entities and callables, and arrays that are views (``base`` set), such
-    as a task's windows into ``MjData``: those follow the restored physics by themselves."""
-    return {k: copy.deepcopy(v) for k, v in vars(task).items()
+def _numeric_attributes(obj) -> dict:
+    """The plain numeric state of a task or controller (arrays it owns and scalars). Left out:
+    references to MuJoCo objects, entities and callables, and arrays that are views (``base``
+    set), such as a task's windows into ``MjData``: those follow the restored physics by
+    themselves."""
+    return {k: copy.deepcopy(v) for k, v in vars(obj).items()
             if isinstance(v, (np.generic, bool, int, float))
             or (isinstance(v, np.ndarray) and v.base is None)}
+
+
+def _restore_attributes(obj, saved: dict) -> None:
+    """Set the saved attributes that ``obj`` still has. A state saved before the controller
+    moved out of the task (msvf_rl.control) holds task keys that are gone (``_cmd``, ``_kp``,
+    ``_Lambda``, ...) or are now read-only layout properties (``n_lin``, ``command_dim``,
+    ...): the controller recomputes all of those at the next control step, so they are
+    skipped."""
+    own = vars(obj)
+    for k, v in saved.items():
+        if k in own:
+            setattr(obj, k, copy.deepcopy(v))

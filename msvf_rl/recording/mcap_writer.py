@@ -282,11 +282,8 @@ def static_box_geoms(model: mujoco.MjModel) -> np.ndarray:
 
 
 def controller_gains(task) -> tuple[np.ndarray, np.ndarray]:
-    """(kp, kd) the task's OSC used in its last control step (mass-normalised).
-
-    Reads ``InsertionTask._kp``/``_kd``: the task exposes no public accessor for them yet.
-    """
-    return task._kp.copy(), task._kd.copy()
+    """(kp, kd) the task's controller used in its last control step (mass-normalised)."""
+    return task.controller.kp.copy(), task.controller.kd.copy()
 
 
 def object_frame(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
