@@ -309,6 +309,19 @@ def test_visuals_are_converted_once_into_the_cache(tmp_path, monkeypatch):
     assert panda.visual_parts()[1] == manifest
 
 
+def test_urdf_is_converted_once_per_process_and_each_panda_owns_its_model(monkeypatch):
+    from msvf_rl.envs import panda
+
+    panda._urdf_to_mjcf_xml()  # converted at most once before this test
+    monkeypatch.setattr(mujoco.MjSpec, "from_string", lambda *a: pytest.fail("URDF converted again"))
+    a, b = panda.Panda(finger_gap=0.01, visual=False), panda.Panda(finger_gap=0.03, visual=False)
+    # Two mutable MJCF models parsed from the one cached string: editing one leaves the other.
+    a.mjcf_model.find("joint", "joint1").damping = 5.0
+    assert b.mjcf_model.find("joint", "joint1").damping == JOINT_DAMPING
+    assert a.mjcf_model.find("body", "leftfinger").pos[1] == pytest.approx(0.005)
+    assert b.mjcf_model.find("body", "leftfinger").pos[1] == pytest.approx(0.015)
+
+
 def test_failed_conversion_falls_back_to_collision_meshes(tmp_path, monkeypatch):
     from msvf_rl.envs import panda
 

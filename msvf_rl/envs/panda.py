@@ -24,6 +24,7 @@ URDF inertials and joint ranges) and PyMJCF edits the result:
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import json
 import os
@@ -139,9 +140,13 @@ def visual_parts() -> tuple[Path, dict] | None:
     return final, json.loads((final / "manifest.json").read_text())
 
 
+@functools.lru_cache(maxsize=1)
 def _urdf_to_mjcf_xml() -> str:
     """The URDF through MuJoCo's importer. Visual tags are dropped first because MuJoCo cannot
-    decode DAE; ``fusestatic=false`` keeps link0/hand as bodies we can attach to."""
+    decode DAE; ``fusestatic=false`` keeps link0/hand as bodies we can attach to.
+
+    Converted once per process: the result is a string (immutable), and each ``Panda`` parses
+    its own mutable MJCF model from it."""
     root = description_dir()
     urdf = (root / "urdf" / "panda.urdf").read_text()
     urdf = re.sub(r"<visual>.*?</visual>", "", urdf, flags=re.S)
