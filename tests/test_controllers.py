@@ -70,7 +70,7 @@ def test_free_body_moves_along_the_clipped_command_at_the_steady_speed():
 
 
 def test_free_body_clipping_bounds_both_norms_and_keeps_small_commands():
-    c, m, d = _free_body("R3xSO3", limits=(0.7, 0.5))
+    c, _, _ = _free_body("R3xSO3", limits=(0.7, 0.5))
     rng = np.random.default_rng(0)
     for _ in range(50):
         a = rng.normal(0.0, 2.0, 6)
@@ -85,7 +85,7 @@ def test_free_body_clipping_bounds_both_norms_and_keeps_small_commands():
 
 
 def test_free_body_vic_maps_gain_actions_onto_the_stiffness_range():
-    c, m, d = _free_body("R2xSO2", vic=True, mass=2.0)
+    c, m, _ = _free_body("R2xSO2", vic=True, mass=2.0)
     np.testing.assert_allclose(c.kp_nominal, [50.0, 50.0, 25.0 / m.body_inertia[1][2]])  # Kp / m
     c.set_command(np.r_[0.0, 0.0, 0.0, -1.0, 1.0, 0.0], None)
     np.testing.assert_allclose(c.kp / c.kp_nominal, [0.5, 2.0, 1.25])
@@ -96,7 +96,7 @@ def test_free_body_vic_maps_gain_actions_onto_the_stiffness_range():
 
 def test_free_body_rotation_controller_and_world_frame_torque():
     # learn_rotation=False: the rotation command is -rotation_error(pose), clipped.
-    c, m, d = _free_body("R3xSO3", learn_rotation=False, limits=(0.7, 0.3))
+    c, _, d = _free_body("R3xSO3", learn_rotation=False, limits=(0.7, 0.3))
     q = np.empty(4)
     mujoco.mju_axisAngle2Quat(q, np.array([0.0, 0.6, 0.8]), 0.4)
     d.qpos[3:7] = q

@@ -168,3 +168,32 @@ def test_parallel_env_two_workers():
         assert not torch.equal(roll["pose"][0, :, 0], roll["pose"][1, :, 0])
     finally:
         penv.close()
+
+
+@pytest.mark.parametrize("old_layout", [False, True])
+def test_runtime_state_restores_task_and_controller_exactly(old_layout):
+    """A restored env continues bit-identically; a state saved before the controller moved out
+    of the task (controller keys on the task, no "controller" entry) restores too."""
+    def run(env, td, steps, seed):
+        gen, out = torch.Generator().manual_seed(seed), []
+        for _ in range(steps):
+            td["action"] = -td["x_hat"] + 0.3 * torch.randn(td["x_hat"].shape, generator=gen)
+            td["action"] = torch.cat([td["action"], torch.randn(td["action"].shape, generator=gen)], -1)
+            result, td = env.step_and_maybe_reset(td)
+            out.append(result["next"].select("pose", "force", "reward", "done").clone())
+        return td, torch.stack(out)
+
+    env = make_env("box3d", 2, 0, vic=True, max_steps=15)
+    td, _ = run(env, env.reset(), 8, seed=1)
+    state = env.base_env.get_runtime_state()
+    assert state["envs"][0]["controller"]["kp"].shape == (6,)
+    _, expected = run(env, td.clone(), 12, seed=2)
+    if old_layout:
+        for s in state["envs"]:
+            c = s.pop("controller")
+            s["task"].update(_cmd=c["command"], _kp=c["kp"], _kd=c["kd"], n_lin=3, command_dim=6, vic=True)
+    fresh = make_env("box3d", 2, 0, vic=True, max_steps=15)
+    fresh.base_env.set_runtime_state(state)
+    _, got = run(fresh, td.clone(), 12, seed=2)
+    assert (got == expected).all()
+    env.close(), fresh.close()
