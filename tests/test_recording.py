@@ -69,7 +69,8 @@ def make_cfg(env="box2d", vic=True, method="msvf_residual", steps=STEPS):
 
 def make_run_dir(path: Path, **kw) -> Path:
     """A run directory as msvf_rl.train writes it: config.yaml and policy/epoch_0.pt."""
-    from msvf_rl.training.ppo import CHECKPOINT_FORMAT, build_env, build_models, env_info
+    from msvf_rl.build import build_env, build_models, env_info
+    from msvf_rl.training.checkpoint import CHECKPOINT_FORMAT
     from msvf_rl.training.run_files import atomic_torch_save, write_run_metadata
 
     cfg = make_cfg(**kw)
@@ -118,7 +119,7 @@ def test_mcap_writer_round_trip(tmp_path):
 # ----------------------------------------------------------------------------- an episode set
 def test_record_episodes_box2d(tmp_path):
     from msvf_rl.recording import record_episodes
-    from msvf_rl.training.ppo import build_env, build_models, env_info
+    from msvf_rl.build import build_env, build_models, env_info
 
     cfg = make_cfg(vic=True)
     env = build_env(cfg, num_envs=1, seed=3)
@@ -173,9 +174,10 @@ def test_record_episodes_box2d(tmp_path):
 
 
 # ----------------------------------------------------------------------------- plots
+@pytest.mark.slow
 def test_plots_from_callables_and_actor(tmp_path):
     from msvf_rl.recording.plots import plot_gains, plot_vector_fields, policy_fields
-    from msvf_rl.training.ppo import build_models
+    from msvf_rl.build import build_models
 
     info = dict(manifold="R2xSO2", command_dim=3, gain_dim=3, max_steps=STEPS, pose_dim=3, force_dim=3,
                 has_quaternion=False)
@@ -194,6 +196,7 @@ def test_plots_from_callables_and_actor(tmp_path):
     assert (tmp_path / "g.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_plot_commands_on_a_run_dir(tmp_path):
     from msvf_rl.record import plot_fields_run, plot_gains_run
     from msvf_rl.training.config import ConfigError, RecordConfig
@@ -208,6 +211,7 @@ def test_plot_commands_on_a_run_dir(tmp_path):
 
 
 # ----------------------------------------------------------------------------- command line
+@pytest.mark.slow
 def test_record_command_writes_mcap_and_video(tmp_path):
     """One tiny offscreen render (MUJOCO_GL=egl, else osmesa)."""
     import imageio.v2 as imageio
@@ -226,6 +230,7 @@ def test_record_command_writes_mcap_and_video(tmp_path):
     assert frames[0].shape == (240, 320, 3) and frames[0].std() > 0  # not a blank image
 
 
+@pytest.mark.slow
 def test_sigint_leaves_a_readable_recording(tmp_path):
     run = make_run_dir(tmp_path / "run", vic=False, steps=300)
     out = tmp_path / "interrupted.mcap"

@@ -28,10 +28,10 @@ import mujoco
 import numpy as np
 
 from msvf_rl.control.osc import clip_by_norm, stiffness_from_action, task_space_force
-from msvf_rl.geometry import wrap_angle
+from msvf_rl.geometry import POSITION_DIM, ROTATION_DIM, wrap_angle
 
-POSITION_DIM = {"R2xSO2": 2, "R3xSO3": 3}
-ROTATION_DIM = {"R2xSO2": 1, "R3xSO3": 3}
+# The full pose manifolds of an object (a rotation part always).
+OBJECT_MANIFOLDS = ("R2xSO2", "R3xSO3")
 
 
 def rotation_error(pose: np.ndarray, manifold: str) -> np.ndarray:
@@ -67,8 +67,8 @@ class ActionLayout:
     ang_limit: float = field(init=False)
 
     def __post_init__(self):
-        if self.manifold not in POSITION_DIM:
-            raise ValueError(f"manifold must be one of {sorted(POSITION_DIM)}, got {self.manifold!r}")
+        if self.manifold not in OBJECT_MANIFOLDS:
+            raise ValueError(f"manifold must be one of {list(OBJECT_MANIFOLDS)}, got {self.manifold!r}")
         lin, ang = (float(v) for v in self.limits)
         if not (lin > 0 and ang > 0):
             raise ValueError(f"limits must be two norms > 0 (linear, angular), got {self.limits!r}")
