@@ -185,7 +185,7 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
 
 @pytest.mark.slow
 def test_evaluate_start_region_override_writes_tagged_json(tiny_grid):
-    from msvf_rl.evaluate import evaluate_run
+    from msvf_rl.training.evaluation import evaluate_run
 
     run = tiny_grid[0] / "runs" / "box2d_baseline" / "mlp" / "seed_0"
     ecfg = OmegaConf.merge(OmegaConf.structured(EvaluateConfig), {
@@ -202,7 +202,7 @@ def test_evaluate_start_region_override_writes_tagged_json(tiny_grid):
 
 @pytest.mark.slow
 def test_evaluate_noise_scale_writes_its_own_result_and_rejects_bad_values(tiny_grid):
-    from msvf_rl.evaluate import evaluate_run
+    from msvf_rl.training.evaluation import evaluate_run
 
     run = tiny_grid[0] / "runs" / "box2d_baseline" / "mlp" / "seed_0"
     plain = json.loads((run / "eval" / "epoch_2.json").read_text())

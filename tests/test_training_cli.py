@@ -275,7 +275,7 @@ def test_ctrl_c_ends_with_one_line_and_an_intact_checkpoint(tmp_path):
 
 
 def test_evaluate_epoch_last_and_n(tmp_path):
-    from msvf_rl.evaluate import select_epoch
+    from msvf_rl.training.evaluation import select_epoch
     from msvf_rl.training.config import ConfigError
     from msvf_rl.training.run_files import CheckpointError
 

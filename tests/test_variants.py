@@ -381,7 +381,7 @@ def test_variant_trains(task, variant, method, tmp_path):
 def test_deterministic_evaluation_and_gains_plot(tmp_path):
     """``python -m msvf_rl.evaluate ... deterministic=true`` path on a vic run: the action is
     the mean, the result file is epoch_N_det.json; the gains plot of the same run."""
-    from msvf_rl.evaluate import evaluate_run
+    from msvf_rl.training.evaluation import evaluate_run
     from msvf_rl.record import plot_gains_run
     from msvf_rl.training.config import RecordConfig
 

@@ -8,12 +8,20 @@ tables 5.1/5.2.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
+import sys
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from msvf_rl.training.config import ConfigError, TrainConfig, validate_config
+from msvf_rl.training.run_files import (CheckpointError, atomic_write_text, load_checkpoint, load_run_config,
+                                        result_path, snapshots)
 
 
 @dataclass
@@ -114,3 +122,145 @@ def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int
             raise RuntimeError(f"evaluation did not finish {episodes} episodes within the step limit {max_steps}")
     return EpisodeStats.from_rounds(steps, success, deterministic=deterministic, max_steps=max_steps,
                                     unstable=unstable)
+
+
+# ----------------------------------------------------------------------------- evaluating a run's snapshots
+EVALUATE_PROG = "msvf_rl.evaluate"
+# noise_dims: the dims without noise get their std times this (under 1e-6 m/s: the mean action
+# in effect; a zero std is not a valid Normal).
+MEAN_ACTION_STD_FACTOR = 1e-6
+EVAL_ENV_OVERRIDES = ("start_region", "max_steps", "push")
+
+
+def select_epoch(epoch, snaps: dict, run_dir) -> int:
+    """``epoch=N`` or ``epoch=last`` (the latest snapshot, whatever the run's length)."""
+    if str(epoch) == "last":
+        return max(snaps)
+    try:
+        n = int(str(epoch))
+    except ValueError:
+        raise ConfigError(f"epoch={epoch} is not valid; give a snapshot epoch (available: {list(snaps)}) "
+                          "or epoch=last") from None
+    if n not in snaps:
+        raise CheckpointError(f"epoch={n} has no snapshot in {run_dir}; available: {list(snaps)} (or epoch=last)")
+    return n
+
+
+def evaluation_config(run_dir: Path, ecfg):
+    """The run's training config with the evaluation's env overrides (clearance, start region,
+    step limit) applied and validated; returns it and the push option (or None)."""
+    cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), load_run_config(run_dir))
+    if ecfg.clearance is not None:
+        cfg.clearance = ecfg.clearance
+    overrides = OmegaConf.to_container(ecfg.env, resolve=True)
+    for key in overrides:
+        if key not in EVAL_ENV_OVERRIDES:
+            raise ConfigError(f"env.{key} is not an evaluation override; "
+                              f"valid: {', '.join('env.' + k for k in EVAL_ENV_OVERRIDES)}")
+    push = overrides.get("push")
+    if push is not None and (not isinstance(push, dict) or set(push) != {"step", "impulse"}):
+        raise ConfigError(f"env.push={push!r} is not valid; give env.push.step=<control step> and "
+                          "env.push.impulse=[velocity change per task dim]")
+    if "start_region" in overrides:
+        cfg.env.start_region = overrides["start_region"]
+    if "max_steps" in overrides:
+        cfg.env.max_steps = overrides["max_steps"]
+    validate_config(cfg)
+    return cfg, push
+
+
+def noise_settings(ecfg) -> tuple[float, list[int] | None]:
+    """(noise_scale, noise_dims) of an evaluation config, validated."""
+    noise = float(ecfg.noise_scale)
+    if not (math.isfinite(noise) and noise > 0):
+        raise ConfigError(f"noise_scale={ecfg.noise_scale} is not valid; it must be a finite number > 0 "
+                          "(deterministic=true evaluates the mean action)")
+    if ecfg.deterministic and noise != 1.0:
+        raise ConfigError(f"noise_scale={ecfg.noise_scale} has no effect with deterministic=true; "
+                          "give one of them")
+    dims = None if ecfg.noise_dims is None else list(ecfg.noise_dims)
+    if dims is not None and (ecfg.deterministic or not ecfg.tag):
+        raise ConfigError(f"noise_dims={dims} needs deterministic=false and a tag=<name> for its result file")
+    return noise, dims
+
+
+def std_factors(noise: float, dims: list[int] | None, action_dim: int):
+    """The action-std multiplier: ``noise`` on every dim, or only on ``dims`` (the others take
+    the mean action in effect)."""
+    if dims is None:
+        return noise
+    if not dims or any(not 0 <= d < action_dim for d in dims):
+        raise ConfigError(f"noise_dims={dims} is not valid; give action dimensions in 0..{action_dim - 1}")
+    return [noise if d in dims else MEAN_ACTION_STD_FACTOR for d in range(action_dim)]
+
+
+def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
+    """Evaluate the snapshots of ``run_dir`` (all, or ``ecfg.epoch``) and write one result file
+    each (``run_files.result_path``); returns the results. ``ecfg``: an ``EvaluateConfig``."""
+    from msvf_rl.build import build_env, build_models, env_info
+    from msvf_rl.modules import scale_action_std
+
+    run_dir = Path(run_dir)
+    cfg, push = evaluation_config(run_dir, ecfg)
+    noise, dims = noise_settings(ecfg)
+    snaps = snapshots(run_dir)
+    if not snaps:
+        raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
+    if ecfg.epoch is not None:
+        epoch = select_epoch(ecfg.epoch, snaps, run_dir)
+        snaps = {epoch: snaps[epoch]}
+    # Load every snapshot first: a corrupt file fails before any result is written.
+    states = {e: load_checkpoint(p, required=("format", "actor")) for e, p in snaps.items()}
+    try:
+        env = build_env(cfg, num_envs=min(ecfg.num_envs, ecfg.episodes), seed=ecfg.seed,
+                        **({} if push is None else {"push": push}))
+    except ValueError as exc:  # e.g. a push impulse of the wrong length for the task
+        raise ConfigError(str(exc)) from exc
+    info = env_info(env)
+    actor, _, _ = build_models(cfg, info)
+    results = []
+    try:
+        factors = std_factors(noise, dims, info["command_dim"] + info["gain_dim"])
+        for epoch, state in states.items():
+            actor.load_state_dict(state["actor"])
+            if factors != 1.0:
+                scale_action_std(actor, factors)
+            env.set_seed(ecfg.seed)  # every snapshot sees the same start states
+            torch.manual_seed(ecfg.seed)
+            # A bar on a terminal only: scripts that capture the output (the experiments runner)
+            # get the one result line per snapshot.
+            stats = run_episodes(env, actor, ecfg.episodes, ecfg.deterministic, info["max_steps"],
+                                 progress=f"{EVALUATE_PROG} epoch {epoch}" if sys.stderr.isatty() else None)
+            res = _result_record(epoch, stats, run_dir, cfg, ecfg, push, noise, dims)
+            atomic_write_text(result_path(run_dir, epoch, ecfg.deterministic, ecfg.tag, noise),
+                              json.dumps(res, indent=2))
+            print(f"{EVALUATE_PROG}: epoch {epoch}: success {res['success_rate']:.3f}, mean steps "
+                  f"{res['mean_steps']:.2f} ({res['episodes']} episodes{', deterministic' if ecfg.deterministic else ''}"
+                  f"{f', action std x {noise:g}' if noise != 1.0 else ''}"
+                  f"{f', noise only on dims {dims}' if dims is not None else ''})")
+            results.append(res)
+    finally:
+        env.close()
+    return results
+
+
+def _result_record(epoch: int, stats: EpisodeStats, run_dir: Path, cfg, ecfg, push, noise: float, dims) -> dict:
+    return {
+        "epoch": epoch,
+        **stats.to_dict(),
+        "run": str(run_dir),
+        "env": cfg.env.name,
+        "method": cfg.policy.method,
+        "seed": cfg.seed,
+        "clearance": cfg.clearance,
+        "start_region": OmegaConf.to_container(cfg.env.start_region),
+        "push": push,
+        "noise_scale": noise,
+        "noise_dims": dims,
+        "eval_seed": ecfg.seed,
+        # Results without this field ran one episode per env per round (same estimator, but
+        # starts after the first round depended on episode lengths).
+        "protocol": "back_to_back",
+        "tag": ecfg.tag,
+        "command": f"python -m {EVALUATE_PROG} " + " ".join(sys.argv[1:]),
+    }
