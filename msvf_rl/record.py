@@ -53,10 +53,10 @@ def output_paths(run_dir: Path, epoch: int, out: str | None, video: bool) -> tup
 
 
 def record_run(run_dir: Path, rcfg, prog: str = PROG) -> tuple[Path, Path | None]:
-    from msvf_rl.recording import load_policy, record_episodes
+    from msvf_rl.recording import load_run_in_env, record_episodes
     from msvf_rl.recording.video import TASK_CAMERAS
 
-    pol = load_policy(run_dir, rcfg.epoch, seed=rcfg.seed)
+    pol = load_run_in_env(run_dir, rcfg.epoch, seed=rcfg.seed)
     mcap, vid = output_paths(run_dir, pol.epoch, rcfg.out, rcfg.video)
     print(f"{prog}: recording {rcfg.episodes} episode(s) of epoch {pol.epoch} to {mcap}", flush=True)
     try:
@@ -73,11 +73,11 @@ def record_run(run_dir: Path, rcfg, prog: str = PROG) -> tuple[Path, Path | None
 
 
 def plot_fields_run(run_dir: Path, rcfg, prog: str = "msvf_rl.plot_fields") -> Path:
-    from msvf_rl.recording import composer_env, load_policy, record_episodes
+    from msvf_rl.recording import composer_env, load_run_in_env, record_episodes
     from msvf_rl.recording.mcap_writer import geom_boxes, static_box_geoms
     from msvf_rl.recording.plots import plot_vector_fields, policy_fields
 
-    pol = load_policy(run_dir, rcfg.epoch, seed=rcfg.seed)
+    pol = load_run_in_env(run_dir, rcfg.epoch, seed=rcfg.seed)
     try:
         if pol.info["pose_dim"] != 3:
             raise ConfigError(f"plot_fields needs a 2-D task (env=box2d); {run_dir} is env={pol.cfg.env.name}")
@@ -97,10 +97,10 @@ def plot_fields_run(run_dir: Path, rcfg, prog: str = "msvf_rl.plot_fields") -> P
 
 
 def plot_gains_run(run_dir: Path, rcfg, prog: str = "msvf_rl.plot_gains") -> Path:
-    from msvf_rl.recording import load_policy, record_episodes
+    from msvf_rl.recording import load_run_in_env, record_episodes
     from msvf_rl.recording.plots import plot_gains
 
-    pol = load_policy(run_dir, rcfg.epoch, seed=rcfg.seed)
+    pol = load_run_in_env(run_dir, rcfg.epoch, seed=rcfg.seed)
     try:
         if pol.info["gain_dim"] == 0:
             raise ConfigError(f"plot_gains needs a run trained with vic=true; {run_dir} has vic=false")

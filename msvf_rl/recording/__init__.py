@@ -6,6 +6,6 @@ Importing this package imports neither torchrl nor mujoco (rendering must choose
 before mujoco is imported; ``msvf_rl.recording.video.configure_headless_gl``).
 """
 
-from msvf_rl.recording.episodes import EpisodeTrace, LoadedPolicy, composer_env, load_policy, record_episodes
+from msvf_rl.recording.episodes import EpisodeTrace, RunInEnv, composer_env, load_run_in_env, record_episodes
 
-__all__ = ["EpisodeTrace", "LoadedPolicy", "composer_env", "load_policy", "record_episodes"]
+__all__ = ["EpisodeTrace", "RunInEnv", "composer_env", "load_run_in_env", "record_episodes"]

@@ -1,6 +1,6 @@
 """Episodes of a trained policy, one after the other, feeding every recording consumer.
 
-``load_policy`` builds a run's env and actor from its ``config.yaml`` and a policy snapshot
+``load_run_in_env`` builds a run's env and actor from its ``config.yaml`` and a policy snapshot
 (through :mod:`msvf_rl.build`, as training does); ``record_episodes`` runs episodes one after
 the other in a single env and feeds every consumer from that one loop: the MCAP file
 (``mcap_writer``), the video (``video``) and the returned ``EpisodeTrace`` arrays the plots
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["EpisodeTrace", "LoadedPolicy", "composer_env", "load_policy", "record_episodes"]
+__all__ = ["EpisodeTrace", "RunInEnv", "composer_env", "load_run_in_env", "record_episodes"]
 
 _OBS_KEYS = ("pose", "x_hat", "force", "force_normalised")
 _POLICY_KEYS = ("action", "loc", "scale", "nominal", "residual")
@@ -51,7 +51,10 @@ class EpisodeTrace:
 
 
 @dataclass
-class LoadedPolicy:
+class RunInEnv:
+    """A run's snapshot with a seeded env to run it in (``msvf_rl.load_policy`` gives the policy
+    alone, without an env)."""
+
     cfg: object
     env: object
     actor: torch.nn.Module
@@ -63,7 +66,7 @@ class LoadedPolicy:
         self.env.close()
 
 
-def load_policy(run_dir: str | Path, epoch: int | None = None, seed: int = 0, num_envs: int = 1) -> LoadedPolicy:
+def load_run_in_env(run_dir: str | Path, epoch: int | None = None, seed: int = 0, num_envs: int = 1) -> RunInEnv:
     """The env (``num_envs`` copies, seeded) and actor of a run's snapshot (default: the latest)."""
     from msvf_rl.build import build_env, env_info, load_actor
     from msvf_rl.training.run_files import load_run_snapshot
@@ -73,7 +76,7 @@ def load_policy(run_dir: str | Path, epoch: int | None = None, seed: int = 0, nu
     env = build_env(cfg, num_envs=num_envs, seed=seed)
     info = env_info(env)
     actor = load_actor(cfg, info, state["actor"])
-    return LoadedPolicy(cfg, env, actor, info, epoch, run_dir)
+    return RunInEnv(cfg, env, actor, info, epoch, run_dir)
 
 
 def composer_env(env, index: int = 0):
