@@ -98,8 +98,10 @@ def test_other_write_errors_are_not_called_disk_full(tmp_path):
     assert not isinstance(exc.value, DiskFullError)
 
 
-ARCHIVED_CHECKPOINT_RUN = (Path(__file__).resolve().parents[1]
-                           / "docs/results/ablation/box3d_linear_limited/linear_residual/seed_0")
+# A checkpoint.pt (and config.yaml) of an ablation run trained at 8a1780b, before the critic became
+# torchrl's MLP; env state and carrier stripped to keep it small. Kept under tests/ because the
+# archive drops a run's checkpoint once the run is complete.
+ARCHIVED_CHECKPOINT_RUN = Path(__file__).resolve().parent / "data/old_critic_run"
 
 
 def test_archived_checkpoint_resumes_into_todays_models():
