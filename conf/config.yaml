@@ -5,6 +5,7 @@ defaults:
   - policy: msvf_residual
   - ppo: thesis
   - _self_
+  - algo: ppo   # after _self_: algo=sac sets its own num_envs/epochs/eval_every defaults
 
 seed: 0
 device: cpu          # cpu | cuda | auto
@@ -24,6 +25,6 @@ hydra:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.name}_${policy.method}_s${seed}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${env.name}_${policy.method}_vic${vic}_s${seed}
+    subdir: ${env.name}_${algo.name}_${policy.method}_vic${vic}_s${seed}
   job:
     chdir: false

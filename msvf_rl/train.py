@@ -17,7 +17,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail, quote_override
-from msvf_rl.training.config import ConfigError, TrainConfig, register_configs, validate_config
+from msvf_rl.training.config import ConfigError, TrainConfig, check_algo_overrides, register_configs, validate_config
 from msvf_rl.training.run_files import CheckpointError, DiskFullError, load_checkpoint, load_run_config
 
 PROG = "msvf_rl.train"
@@ -65,7 +65,7 @@ def precheck(argv: list[str]) -> list[str]:
     folder behind. Returns extra overrides: a resume writes into the run it resumes (its Hydra
     log appended to <run>/train.log, its .hydra/ left as the original run wrote it) instead
     of a new, empty outputs/<time>_... folder."""
-    check_overrides(PROG, argv, TrainConfig, groups=("env", "policy", "ppo", "experiment"))
+    check_overrides(PROG, argv, TrainConfig, groups=("env", "policy", "ppo", "algo", "experiment"))
     cfg = check_composition(PROG, argv, "config")
     if cfg is None:  # a sweep (-m): each job checks its own configuration
         return []
@@ -76,6 +76,8 @@ def precheck(argv: list[str]) -> list[str]:
             if fixed:  # once ignored without a word
                 raise ConfigError(f"resume= continues {cfg.resume} with its own configuration: {', '.join(fixed)} "
                                   f"cannot change (only {', '.join(RESUME_OVERRIDES)} may be given)")
+        else:
+            check_algo_overrides(cfg, _override_keys(argv))
         validate_config(cfg)
         if not cfg.resume and any(cfg.policy.get(k) for k in ("nominal_init", "freeze_nominal", "bc_init")):
             from msvf_rl.training.pretrain import prior_config
@@ -115,6 +117,7 @@ def main(cfg) -> float | None:
             run_dir = Path(cfg.resume)
         else:
             run_dir = Path(HydraConfig.get().runtime.output_dir)
+            check_algo_overrides(cfg, {o.split("=", 1)[0] for o in HydraConfig.get().overrides.task})
         validate_config(cfg)
         if not cfg.resume:  # a resumed run's config already holds its prior's MSVF options
             from msvf_rl.training.pretrain import prior_config
@@ -123,11 +126,16 @@ def main(cfg) -> float | None:
     except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
     tb = f"; tensorboard --logdir {run_dir / 'tensorboard'}" if cfg.tensorboard else ""
-    print(f"{PROG}: {'resuming' if cfg.resume else 'training'} {cfg.env.name}/{cfg.policy.method} seed {cfg.seed}, "
+    print(f"{PROG}: {'resuming' if cfg.resume else 'training'} {cfg.env.name}/{cfg.policy.method} seed {cfg.seed} "
+          f"with {cfg.algo.name}, "
           f"{cfg.epochs} epochs, threads={cfg.threads}, in {run_dir}{tb}", flush=True)
     try:
         from msvf_rl.training.checkpoint import load_resume_state  # heavy imports after the checks
-        from msvf_rl.training.ppo import train
+
+        if cfg.algo.name == "sac":
+            from msvf_rl.training.sac import train
+        else:
+            from msvf_rl.training.ppo import train
 
         if cfg.resume:
             resume_state = load_resume_state(run_dir)

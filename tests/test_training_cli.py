@@ -66,6 +66,9 @@ def error_line(proc) -> str:
         ("epochs=-1", ["epochs=-1", "> 0"]),
         ("policy.residual_output=velocity", ["residual_output='velocity'", "both, gains"]),
         ("env.full_osc=true", ["env.full_osc=true", "env='box2d'", "franka_box"]),
+        ("algo=td3", ["algo/td3", "ppo", "sac"]),
+        ("sac.utd=1", ["'sac.utd'", "did you mean 'sac.utd_ratio'"]),
+        ("sac.batch_size=x", ["sac.batch_size=x", "Integer"]),
     ],
 )
 def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
@@ -85,6 +88,7 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
         ("threads=-2", "threads=-2 is not valid; it must be >= 0"),
         ("device=cuda", "device=cuda but torch.cuda.is_available() is False"),
         ("resume=missing_run", "resume=missing_run does not exist"),
+        ("sac.batch_size=64", "sac.batch_size: sac settings, but algo=ppo trains with the ppo.* settings"),
     ],
 )
 def test_bad_value_fails_fast_and_creates_no_directory(override, must_contain, tmp_path):

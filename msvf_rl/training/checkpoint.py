@@ -58,9 +58,11 @@ def save_snapshot(run_dir: Path, epoch: int, actor, info: dict) -> None:
                       Path(run_dir) / "policy" / f"epoch_{epoch}.pt")
 
 
-def save_checkpoint(run_dir: Path, *, epoch: int, frames: int, elapsed: float, actor, critic, optim, env,
-                    collector, info: dict) -> None:
-    """``checkpoint.pt``: everything a resume needs (module docstring)."""
+def save_checkpoint(run_dir: Path, *, epoch: int, frames: int, elapsed: float, actor, env, collector, info: dict,
+                    **learner) -> None:
+    """``checkpoint.pt``: everything a resume needs (module docstring). ``learner``: the
+    algorithm's own state, as state dicts and plain values (PPO: ``critic``, ``optim``; SAC:
+    ``algo``, ``loss``, ``optim``, ``updates``)."""
     atomic_torch_save(
         {
             "format": CHECKPOINT_FORMAT,
@@ -68,8 +70,7 @@ def save_checkpoint(run_dir: Path, *, epoch: int, frames: int, elapsed: float, a
             "frames": frames,
             "elapsed": elapsed,
             "actor": actor.state_dict(),
-            "critic": critic.state_dict(),
-            "optim": optim.state_dict(),
+            **learner,
             "env_runtime": runtime_state(env),
             "carrier": collector._carrier.clone(),
             "torch_rng": torch.get_rng_state(),

@@ -54,7 +54,8 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
         if any(key.startswith(k + ".") for k, tp in keys.items() if getattr(tp, "__origin__", None) is dict):
             continue
         valid = sorted(set(groups) | {k for k in keys if "." not in k})
-        hint = difflib.get_close_matches(key, list(keys) + list(groups), n=1)
+        # a truncated key (sac.utd) means the key it begins; otherwise the closest spelling
+        hint = [k for k in keys if k.startswith(key)][:1] or difflib.get_close_matches(key, list(keys) + list(groups), n=1)
         maybe = f" (did you mean {hint[0]!r}?)" if hint else ""
         fail(prog, f"unknown option {key!r}{maybe}; valid options: {', '.join(valid)} (and their sub-keys, e.g. ppo.lr_actor)")
 

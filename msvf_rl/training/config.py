@@ -80,11 +80,61 @@ class PPOConfig:
     max_grad_norm: float = 1.0
 
 
+ALGOS = ("ppo", "sac")
+SAC_STORAGES = ("memory", "memmap")
+
+
+@dataclass
+class AlgoConfig:
+    """Which learner trains the policy (``algo=ppo``/``algo=sac``, conf/algo/): PPO's settings
+    are the ``ppo:`` node, SAC's the ``sac:`` node; the other algorithm's node is unused and may
+    not be overridden (``check_algo_overrides``)."""
+
+    name: str = "ppo"
+
+
+@dataclass
+class SACConfig:
+    """Soft actor-critic (``algo=sac``, msvf_rl/training/sac.py). One epoch collects
+    ``num_envs * horizon`` frames, then takes ``round(utd_ratio * frames)`` gradient steps on
+    minibatches of ``batch_size`` drawn from the replay buffer (none before ``warmup_frames``
+    frames are in it)."""
+
+    horizon: int = 100
+    gamma: float = 0.99
+    # n-step returns (training/sac.py n_step); the discount of each sample is gamma^k with k
+    # its actual look-ahead (shorter at episode ends and at a batch's end).
+    n_steps: int = 1
+    batch_size: int = 256
+    utd_ratio: float = 0.25
+    buffer_size: int = 1_000_000
+    # memory: LazyTensorStorage; memmap: LazyMemmapStorage in <run_dir>/replay_memmap (large buffers).
+    storage: str = "memory"
+    warmup_frames: int = 5_000
+    lr_actor: float = 3e-4
+    lr_critic: float = 3e-4
+    lr_alpha: float = 3e-4
+    alpha_init: float = 0.05
+    # null: -action_dim + sum(log half-width) (SAC's usual -action_dim for actions scaled to
+    # [-1, 1]; here the action keeps the env's units, so the log half-widths shift it).
+    target_entropy: Optional[float] = None
+    tau: float = 0.005  # soft target update (torchrl SoftUpdate)
+    q_hidden: List[int] = field(default_factory=lambda: [128, 128])
+    max_grad_norm: float = 10.0
+    fix_center_coef: float = 1.0  # the MSVF fix-center loss (thesis 4.2.2), as ppo.fix_center_coef
+    # Demonstrations (python -m msvf_rl.demos) sampled beside the online data: demo_ratio of
+    # every minibatch comes from them.
+    demos: Optional[str] = None
+    demo_ratio: float = 0.25
+
+
 @dataclass
 class TrainConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
     seed: int = 0
     device: str = "cpu"
     vic: bool = False
@@ -183,6 +233,7 @@ def validate_config(cfg) -> None:
     _positive("ppo.minibatch_size", cfg.ppo.minibatch_size)
     _positive("ppo.lr_actor", cfg.ppo.lr_actor)
     _positive("ppo.lr_critic", cfg.ppo.lr_critic)
+    _validate_sac(cfg)
     if cfg.env.get("full_osc") and not registry.task(cfg.env.name).has_arm:
         arms = " or ".join(f"env={t}" for t in registry.task_names() if registry.task(t).has_arm)
         raise ConfigError(f"env.full_osc=true is a Franka controller option; env={cfg.env.name!r} has no "
@@ -202,6 +253,47 @@ def validate_config(cfg) -> None:
                                       gains=bool(cfg.vic), nominal_limit=bool(cfg.policy.get("nominal_limit")))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+
+
+def _validate_sac(cfg) -> None:
+    _choice("algo", cfg.algo.name, ALGOS)
+    if cfg.algo.name != "sac":
+        return
+    s = cfg.sac
+    _choice("sac.storage", s.storage, SAC_STORAGES)
+    for key in ("horizon", "n_steps", "batch_size", "buffer_size", "lr_actor", "lr_critic", "lr_alpha", "alpha_init",
+                "tau", "max_grad_norm"):
+        _positive(f"sac.{key}", s[key])
+    _positive("sac.utd_ratio", s.utd_ratio, allow_zero=True)
+    _positive("sac.warmup_frames", s.warmup_frames, allow_zero=True)
+    _positive("sac.fix_center_coef", s.fix_center_coef, allow_zero=True)
+    if not 0.0 < s.gamma <= 1.0:
+        raise ConfigError(f"sac.gamma={s.gamma!r} is not valid; it must be in (0, 1]")
+    if not 0.0 < s.tau <= 1.0:
+        raise ConfigError(f"sac.tau={s.tau!r} is not valid; it must be in (0, 1]")
+    if not s.q_hidden or any(h <= 0 for h in s.q_hidden):
+        raise ConfigError(f"sac.q_hidden={list(s.q_hidden)!r} is not valid; give layer widths > 0, e.g. [256, 256]")
+    if s.demos is not None:
+        if not 0.0 < s.demo_ratio < 1.0:
+            raise ConfigError(f"sac.demo_ratio={s.demo_ratio!r} is not valid; it must be in (0, 1) with sac.demos")
+        if cfg.force_obs:
+            raise ConfigError("sac.demos with force_obs=true: demonstrations hold no force observation "
+                              "(force_normalised); train without force_obs or without sac.demos")
+    if s.buffer_size < s.batch_size:
+        raise ConfigError(f"sac.buffer_size={s.buffer_size} is smaller than sac.batch_size={s.batch_size}")
+
+
+def check_algo_overrides(cfg, keys) -> None:
+    """An override of the other algorithm's settings (``ppo.*`` with ``algo=sac``, ``sac.*``
+    with ``algo=ppo``) would be silently ignored: refuse it, naming the node that applies."""
+    name = cfg.algo.name
+    if name not in ALGOS:
+        return  # validate_config names the valid choices
+    other = {"ppo": "sac", "sac": "ppo"}[name]
+    wrong = sorted(k for k in keys if k.lstrip("+~").split(".")[0] == other)
+    if wrong:
+        raise ConfigError(f"{', '.join(wrong)}: {other} settings, but algo={name} trains with the {name}.* "
+                          f"settings; drop them, or use algo={other}")
 
 
 def top_level_keys(schema=TrainConfig) -> list[str]:

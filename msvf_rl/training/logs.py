@@ -19,6 +19,8 @@ from msvf_rl.training.run_files import CSVLog, write_run_metadata
 
 # ClipPPOLoss's outputs averaged over the epoch's updates, in the order it returns them.
 PPO_LOSS_COLUMNS = ("loss_objective", "clip_fraction", "kl_approx", "entropy", "loss_entropy", "loss_critic")
+# SACLoss' outputs averaged over the epoch's updates (NaN in warm-up epochs).
+SAC_LOSS_COLUMNS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
 EVAL_COLUMNS = ("eval_success", "eval_steps")  # filled at snapshot epochs only
 
 
@@ -27,10 +29,13 @@ def metrics_columns(cfg) -> list[str]:
     row of a run (evaluated or not, resumed or not) has the same, complete header. A row with
     a key not listed here is an error of this function (CSVLog refuses it), never a lost column."""
     method = registry.method(cfg.policy.method)
-    cols = ["epoch", "frames", "success", "steps", "episodes", "unstable", "reward", *PPO_LOSS_COLUMNS]
-    if method.has_msvf and cfg.ppo.fix_center_coef > 0:
+    sac = cfg.algo.name == "sac"
+    cols = ["epoch", "frames", "success", "steps", "episodes", "unstable", "reward",
+            *(SAC_LOSS_COLUMNS if sac else PPO_LOSS_COLUMNS)]
+    if method.has_msvf and (cfg.sac if sac else cfg.ppo).fix_center_coef > 0:
         cols.append("loss_fix_center")
-    cols += ["log_std", "fps", "collect_s", "wall_s"]
+    cols += ["log_std", "updates", "buffer", "fps", "collect_s", "update_s", "wall_s"] if sac else \
+        ["log_std", "fps", "collect_s", "wall_s"]
     if method.nominal is not None:  # policies with a nominal (modules.prior_diagnostics)
         cols.append("prior_over_limit")
         if method.has_msvf:

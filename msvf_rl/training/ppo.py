@@ -305,7 +305,8 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
                 row.update(snapshot_and_evaluate(cfg, run_dir, progress.epoch, actor, info))
                 logs.csv.write(row)
                 save_checkpoint(run_dir, epoch=progress.epoch, frames=progress.frames, elapsed=progress.elapsed,
-                                actor=actor, critic=critic, optim=u.optim, env=env, collector=collector, info=info)
+                                actor=actor, env=env, collector=collector, info=info,
+                                critic=critic.state_dict(), optim=u.optim.state_dict())
                 logs.scalars(row, progress.epoch, ep)
     finally:
         logs.close()

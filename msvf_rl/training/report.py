@@ -73,6 +73,9 @@ def block_of(cfg) -> str:
         name = "baseline"
     if cfg.get("clearance") not in (None, 0.005):
         name += f"_c{cfg.clearance}"
+    algo = (cfg.get("algo") or {}).get("name", "ppo")  # runs written before algo= are PPO runs
+    if algo != "ppo":
+        name += f"_{algo}"  # a SAC run is never averaged with the PPO runs of its method
     return name
 
 
