@@ -1,16 +1,18 @@
 # @package _global_
 # Soft actor-critic with the same actor (nominal + residual): msvf_rl/training/sac.py.
-# One epoch = num_envs * sac.horizon frames (10 x 100 = 1,000), then utd_ratio * 1,000
-# gradient steps: epochs=300 is 300k env steps. The settings are documented in
+# One epoch = num_envs * sac.horizon frames (50 x 20 = 1,000), then utd_ratio * 1,000
+# gradient steps: epochs=300 is 300k env steps. utd_ratio 0.1 (a replay ratio of 26 samples
+# per env step) is a CPU compromise: one update costs ~30 ms with the linear nominal and
+# ~100 ms with the MSVF on one core (benchmarks/offpolicy.py reports the split). The settings are documented in
 # msvf_rl/training/config.py (SACConfig).
 algo:
   name: sac
 sac:
-  horizon: 100
+  horizon: 20
   gamma: 0.99
-  n_steps: 1
+  n_steps: 3
   batch_size: 256
-  utd_ratio: 0.25
+  utd_ratio: 0.1
   buffer_size: 1000000
   storage: memory      # memory | memmap (<run_dir>/replay_memmap)
   warmup_frames: 5000
@@ -25,7 +27,7 @@ sac:
   fix_center_coef: 1.0
   demos: null          # a demonstration dir (python -m msvf_rl.demos): mixed into every minibatch
   demo_ratio: 0.25
-num_envs: 10
+num_envs: 50
 epochs: 300
 eval_every: 25
 policy:

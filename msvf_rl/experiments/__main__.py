@@ -1,13 +1,14 @@
-"""``python -m msvf_rl.experiments grid|ablation [options]``: the reproduction grid
-(``benchmarks/reproduce.py``) or the prior ablation (``benchmarks/prior_ablation.py``)."""
+"""``python -m msvf_rl.experiments grid|ablation|offpolicy [options]``: the reproduction grid
+(``benchmarks/reproduce.py``), the prior ablation (``benchmarks/prior_ablation.py``) or SAC
+beside PPO (``benchmarks/offpolicy.py``)."""
 
 from __future__ import annotations
 
 import sys
 
-from msvf_rl.experiments.cli import ablation_main, grid_main
+from msvf_rl.experiments.cli import ablation_main, grid_main, offpolicy_main
 
-COMMANDS = {"grid": grid_main, "ablation": ablation_main}
+COMMANDS = {"grid": grid_main, "ablation": ablation_main, "offpolicy": offpolicy_main}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,7 +9,7 @@ import datetime
 import sys
 from pathlib import Path
 
-from msvf_rl.experiments import ablation
+from msvf_rl.experiments import ablation, offpolicy
 from msvf_rl.experiments.archive import archive_runs, restore_runs
 from msvf_rl.experiments.grid import GRID, expand, select, selection_words, unknown_words
 from msvf_rl.experiments.results import write_results
@@ -24,6 +24,9 @@ EPISODES = 1000
 ABLATION_ROOT = Path("outputs/ablation")
 ABLATION_ARCHIVE = Path("docs/results/ablation")
 ABLATION_OUT = Path("docs/results/prior_ablation.md")
+OFFPOLICY_ROOT = Path("outputs/offpolicy")
+OFFPOLICY_ARCHIVE = Path("docs/results/offpolicy")
+OFFPOLICY_OUT = Path("docs/results/offpolicy.md")
 
 GRID_USAGE = """Reproduce the thesis' comparison (tables 5.1 and 5.2) and test robustness beyond it.
 
@@ -185,6 +188,40 @@ def ablation_main(argv: list[str] | None = None, prog: str | None = None) -> int
     failures = [] if args.report_only else ablation.run_sitting(chosen, specs, args.root, args.archive, args.out,
                                                                  args.episodes, args.max_runs)
     atomic_write_text(args.out, ablation.markdown(specs))
+    print(f"wrote {args.out}")
+    for f in failures:
+        print("FAILED:", f)
+    return 1 if failures else 0
+
+
+def offpolicy_main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """``python benchmarks/offpolicy.py [options]`` (msvf_rl.experiments.offpolicy); returns the
+    exit status (1 if a run failed). ``--epochs 1000`` extends the runs to the 1M-step budget."""
+    p = argparse.ArgumentParser(prog=prog, description=offpolicy.__doc__.split("\n\n")[0])
+    p.add_argument("--root", type=Path, default=OFFPOLICY_ROOT)
+    p.add_argument("--archive", type=Path, default=OFFPOLICY_ARCHIVE)
+    p.add_argument("--out", type=Path, default=OFFPOLICY_OUT)
+    p.add_argument("--only", nargs="*", default=[])
+    p.add_argument("--epochs", type=int, default=offpolicy.EPOCHS)
+    p.add_argument("--max-runs", type=int, default=None)
+    p.add_argument("--episodes", type=int, default=offpolicy.EPISODES)
+    p.add_argument("--dry-run", action="store_true")
+    p.add_argument("--report-only", action="store_true")
+    args = p.parse_args(argv)
+    specs = offpolicy.offpolicy_runs(args.root, args.epochs)
+    bad = unknown_words(specs, args.only)
+    if bad:
+        p.error(f"--only: unknown word(s) {bad}; valid: {sorted(selection_words(specs))}")
+    restore_runs(args.root, specs, args.archive)
+    chosen = select(specs, args.only)
+    if args.dry_run:
+        for r in chosen:
+            state, have = state_of(r)
+            print(f"{r.id}: {state} ({have}/{r.epochs})  python -m msvf_rl.train {' '.join(r.overrides)}")
+        return 0
+    failures = [] if args.report_only else offpolicy.run_sitting(chosen, specs, args.root, args.archive, args.out,
+                                                                   args.episodes, args.max_runs)
+    atomic_write_text(args.out, offpolicy.markdown(specs))
     print(f"wrote {args.out}")
     for f in failures:
         print("FAILED:", f)

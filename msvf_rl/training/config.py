@@ -61,7 +61,7 @@ class PolicyConfig:
 
 @dataclass
 class PPOConfig:
-    horizon: int = 100
+    horizon: int = 20
     gamma: float = 0.995
     gae_lambda: float = 0.95
     clip_epsilon: float = 0.2
@@ -100,13 +100,13 @@ class SACConfig:
     minibatches of ``batch_size`` drawn from the replay buffer (none before ``warmup_frames``
     frames are in it)."""
 
-    horizon: int = 100
+    horizon: int = 20
     gamma: float = 0.99
     # n-step returns (training/sac.py n_step); the discount of each sample is gamma^k with k
     # its actual look-ahead (shorter at episode ends and at a batch's end).
-    n_steps: int = 1
+    n_steps: int = 3
     batch_size: int = 256
-    utd_ratio: float = 0.25
+    utd_ratio: float = 0.1
     buffer_size: int = 1_000_000
     # memory: LazyTensorStorage; memmap: LazyMemmapStorage in <run_dir>/replay_memmap (large buffers).
     storage: str = "memory"

@@ -1,0 +1,204 @@
+"""Off-policy vs PPO (issue #25): SAC with the same actor, beside the archived PPO grid runs.
+
+On ``box2d``, ``box3d`` and ``franka_box``, ``linear_residual`` and ``msvf_residual``, seeds
+``SEEDS``, ``algo=sac`` (conf/algo/sac.yaml: 1,000 env steps an epoch) with the nominal scaled
+into the velocity limits, snapshots every 25 epochs (25k env steps) with the training-time
+quick evaluation (100 episodes). 1,000-episode evaluations (eval seed 12345, as the grid's) of
+the snapshots at the budgets ``BUDGETS`` and, in order, of every snapshot whose quick evaluation
+reached ``SCREEN`` until one reaches 0.95 (the first >= 0.95 is searched among those; a
+snapshot screened out is not evaluated with 1,000 episodes).
+
+PPO's figures come from the grid's archived runs (docs/results/runs, trained on this kind of
+machine): the first 1,000-episode evaluation >= 0.95 among its snapshots every 50 epochs
+(500k env steps) and the wall time of that epoch from its metrics.csv. The grid kept no
+snapshot at 100k / 300k env steps, so PPO has no figure at those budgets.
+
+Runs are grid runs (``msvf_rl.experiments.grid``: block "offpolicy", same layout, resume and
+archive). The archive keeps results and snapshots, not the replay chunks (tens of MB): a SAC run
+resumes from its run directory under ``--root``, not from the archive.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+import traceback
+from pathlib import Path
+
+from msvf_rl.experiments.archive import archive_runs
+from msvf_rl.experiments.grid import Entry, RunSpec, expand
+from msvf_rl.experiments.state import eval_results, snapshots, state_of
+from msvf_rl.experiments.sweep import ensure_evaluated, ensure_trained
+from msvf_rl.training.report import mean_ci95
+from msvf_rl.training.run_files import atomic_write_text
+
+TASKS = ("box2d", "box3d", "franka_box")
+METHODS = ("linear_residual", "msvf_residual")
+SEEDS = (0, 1, 2)
+EPOCHS = 300
+FRAMES_PER_EPOCH = 1000  # conf/algo/sac.yaml: num_envs x sac.horizon (50 x 20)
+BUDGETS = (100, 300)  # epochs: 100k and 300k env steps (1M: --epochs 1000)
+SCREEN = 0.85
+EPISODES = 1000
+SAC = ("algo=sac", "policy.nominal_limit=true", "eval_every=25")
+PPO_ARCHIVE = Path("docs/results/runs")
+
+
+def offpolicy_entries(epochs: int = EPOCHS) -> list[Entry]:
+    return [Entry(f"{task}_sac", task, METHODS, SEEDS, epochs, "offpolicy", SAC) for task in TASKS]
+
+
+def offpolicy_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:
+    """Seed by seed, then task, then method: a partial set has every cell with seed 0 first."""
+    specs = expand(offpolicy_entries(epochs), root)
+    return sorted(specs, key=lambda r: (r.seed, TASKS.index(r.entry.env), METHODS.index(r.method)))
+
+
+def _quick(run_dir: Path, epoch: int) -> float:
+    path = run_dir / "eval" / f"train_epoch_{epoch}.json"
+    return json.loads(path.read_text())["success_rate"] if path.is_file() else math.nan
+
+
+def evaluate_offpolicy(r: RunSpec, episodes: int) -> None:
+    """The 1,000-episode evaluations of the module docstring."""
+    snaps = snapshots(r.dir)
+    for e in BUDGETS:
+        if e in snaps:
+            ensure_evaluated(r.dir, e, episodes)
+    for e in snaps:
+        if _quick(r.dir, e) >= SCREEN and ensure_evaluated(r.dir, e, episodes)["success_rate"] >= 0.95:
+            break
+
+
+def run_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archive: Path, out: Path,
+                episodes: int, max_runs: int | None) -> list[str]:
+    failures, trained = [], 0
+    for r in chosen:
+        state, have = state_of(r)
+        try:
+            if state != "done":
+                if max_runs is not None and trained >= max_runs:
+                    continue
+                t0 = time.time()
+                print(f"[{r.id}] {state} ({have}/{r.epochs}): training ...", flush=True)
+                ensure_trained(r.dir, r.overrides, r.epochs)
+                trained += 1
+                print(f"[{r.id}] trained, {(time.time() - t0) / 60:.1f} min", flush=True)
+            evaluate_offpolicy(r, episodes)
+        except Exception as exc:  # one failing run must not stop the sitting
+            failures.append(f"{r.id}: {exc}")
+            traceback.print_exc()
+        archive_runs(root, [r], archive)
+        atomic_write_text(out, markdown(specs))
+    return failures
+
+
+# ----------------------------------------------------------------------------- figures
+def _metrics(run_dir: Path) -> list[dict]:
+    path = run_dir / "metrics.csv"
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _float(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _evaluated(run_dir: Path) -> dict[int, dict]:
+    out = {}
+    for p in (run_dir / "eval").glob("epoch_*.json"):
+        stem = p.stem[len("epoch_"):]
+        if stem.isdigit():
+            out[int(stem)] = json.loads(p.read_text())
+    return out
+
+
+def run_figures(run_dir: Path, frames_per_epoch: int, budgets_frames: tuple[int, ...]) -> dict:
+    """first95_frames, first95_wall_min, success/steps at each budget (env steps), collect
+    and update seconds per 1k env steps (from metrics.csv)."""
+    rows = _metrics(run_dir)
+    by_epoch = {int(r["epoch"]): r for r in rows}
+    ev = _evaluated(run_dir)
+    out: dict = {"first95_frames": None, "first95_wall_min": None, "evaluated": sorted(ev)}
+    for e in sorted(ev):
+        if ev[e]["success_rate"] >= 0.95:
+            out["first95_frames"] = e * frames_per_epoch
+            out["first95_wall_min"] = _float(by_epoch.get(e, {}).get("wall_s")) / 60
+            break
+    for f in budgets_frames:
+        e = f // frames_per_epoch
+        if f % frames_per_epoch == 0 and e in ev:
+            out[f] = (ev[e]["success_rate"], ev[e]["mean_steps"])
+    if rows:
+        frames = _float(rows[-1]["frames"])
+        collect = sum(_float(r["collect_s"]) for r in rows)
+        wall = _float(rows[-1]["wall_s"])
+        # PPO's rows have no update_s: its epoch is collection, then the update
+        update = sum(_float(r["update_s"]) for r in rows) if "update_s" in rows[0] else wall - collect
+        out.update(collect_s_per_1k=collect / frames * 1000, update_s_per_1k=update / frames * 1000,
+                   wall_s_per_1k=wall / frames * 1000)
+        out["frames"] = int(frames)
+    return out
+
+
+def _cell(values: list[float], digits: int) -> str:
+    values = [v for v in values if v is not None and not math.isnan(v)]
+    if not values:
+        return "-"
+    m, ci = mean_ci95(values)
+    return f"{m:.{digits}f}" + ("" if math.isnan(ci) else f" ± {ci:.{digits}f}") + f" (n={len(values)})"
+
+
+def _ppo_dirs(task: str, method: str) -> list[Path]:
+    base = PPO_ARCHIVE / f"{task}_baseline" / method
+    return sorted(p for p in base.glob("seed_*") if p.is_dir())
+
+
+def markdown(specs: list[RunSpec]) -> str:
+    """The "Off-policy vs PPO" section of docs/benchmarks.md."""
+    budgets = tuple(e * FRAMES_PER_EPOCH for e in BUDGETS)
+    out = ["## Off-policy vs PPO (issue #25)", "",
+           f"`python benchmarks/offpolicy.py`: SAC (`{' '.join(SAC)}`, conf/algo/sac.yaml) on "
+           f"{', '.join(TASKS)} x {', '.join(METHODS)}, seeds {', '.join(map(str, SEEDS))}, beside the PPO runs of "
+           "the reproduction grid (docs/results/runs, thesis settings, trained on this kind of machine: one process, "
+           "`threads=1`). Success / steps: 1,000 stochastic episodes (eval seed 12345) for SAC and for PPO's "
+           "snapshots (every 50 epochs = 500k env steps; none at 100k / 300k, hence `-`). "
+           "First >= 0.95: env steps and training wall time (metrics.csv `wall_s`, evaluation not counted) "
+           f"at the first snapshot whose 1,000-episode success reached 0.95 (SAC: snapshots every 25k env steps, "
+           f"those with a quick 100-episode evaluation >= {SCREEN} evaluated in order). Cost: training seconds per "
+           "1,000 env steps, split into collection (env + policy) and updates.", ""]
+    done = sum(state_of(r)[0] == "done" for r in specs)
+    out += [f"State: {done} of {len(specs)} SAC runs trained to {specs[0].epochs if specs else EPOCHS} epochs.", ""]
+    head = ("| task | method | algo | runs | success @100k | steps @100k | success @300k | steps @300k | "
+            "first >= 0.95: env steps | first >= 0.95: wall min | s / 1k steps: collect | update | total |")
+    out += [head, "|" + "---|" * 13]
+    for task in TASKS:
+        for method in METHODS:
+            for algo in ("ppo", "sac"):
+                if algo == "ppo":
+                    figs = [run_figures(d, 10_000, budgets) for d in _ppo_dirs(task, method)]
+                else:
+                    figs = [run_figures(r.dir, FRAMES_PER_EPOCH, budgets) for r in specs
+                            if r.entry.env == task and r.method == method and state_of(r)[0] != "missing"]
+                cells = []
+                for f in budgets:
+                    cells.append(_cell([x[f][0] for x in figs if f in x], 3))
+                    cells.append(_cell([x[f][1] for x in figs if f in x], 1))
+                reached = [x for x in figs if x["first95_frames"] is not None]
+                never = [x for x in figs if x["first95_frames"] is None]
+                first = _cell([x["first95_frames"] for x in reached], 0)
+                if never:
+                    first += f"; not reached by {len(never)} run(s) (to {max(x.get('frames', 0) for x in never):,} steps)"
+                wall = _cell([x["first95_wall_min"] for x in reached], 1)
+                cost = [_cell([x.get(k) for x in figs], 2) for k in ("collect_s_per_1k", "update_s_per_1k", "wall_s_per_1k")]
+                out.append(f"| {task} | {method} | {algo} | {len(figs)} | " + " | ".join(cells)
+                           + f" | {first} | {wall} | " + " | ".join(cost) + " |")
+    out.append("")
+    return "\n".join(out) + "\n"
