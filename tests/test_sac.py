@@ -207,3 +207,31 @@ def test_bad_sac_options_name_the_value_and_what_is_allowed(overrides, must_cont
             validate_config(compose_config(overrides))
     for s in must_contain:
         assert s in str(exc.value), str(exc.value)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("overrides", [
+    ["env=box3d", "policy=msvf_residual", "vic=true"],
+    ["env=box3d", "policy=linear_residual", "force_obs=true"],
+    ["env=box3d", "policy=msvf_residual", "learn_rotation=false"],
+    ["env=box2d", "policy=mlp"],
+])
+def test_every_policy_variant_trains_with_sac(overrides, tmp_path):
+    """The SAC actor is the PPO actor: vic (gain dims), force_obs (the Q-networks read the force
+    too), learn_rotation=false (a smaller manifold) and the plain MLP all train (the actor's
+    noise moves off its initial value)."""
+    from msvf_rl.training.logs import metrics_columns
+
+    cfg = compose_config([*TINY, "epochs=1", *overrides])
+    row = sac.train(cfg, tmp_path)
+    assert row["updates"] == 10 and row["log_std"] != pytest.approx(cfg.policy.log_std_init, abs=1e-6)
+    for k in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"):
+        assert math.isfinite(row[k]), (k, row[k])
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert header == metrics_columns(cfg)
+    state = load_resume_state(tmp_path)
+    info = state["info"]
+    assert info["gain_dim"] == (6 if "vic=true" in overrides else 0)
+    q_in = [v for k, v in state["loss"].items() if k.startswith("qvalue_network_params") and k.endswith("0.weight")]
+    force = info["force_dim"] if "force_obs=true" in overrides else 0
+    assert q_in[0].shape[-1] == info["pose_dim"] + force + info["command_dim"] + info["gain_dim"]
