@@ -4,6 +4,7 @@ with training, archive and restore, is tests/test_robustness.py.)"""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import pytest
 
 from msvf_rl.experiments import ablation
 from msvf_rl.experiments.__main__ import main as experiments_main
-from msvf_rl.experiments.cli import ablation_main, grid_main
+from msvf_rl.experiments.cli import ablation_main, grid_main, offpolicy_main
 from msvf_rl.experiments.curves import curve, plot_learning_curves, pooled_success, wilson_interval
 from msvf_rl.experiments.grid import GRID, expand, select, unknown_words
 from msvf_rl.training.report import Run
@@ -116,7 +117,7 @@ def test_ablation_runs_seed_by_seed_with_their_arms(tmp_path):
     assert r.entry.block == "ablation" and r.epochs == 150
 
 
-@pytest.mark.parametrize("main", [grid_main, ablation_main])
+@pytest.mark.parametrize("main", [grid_main, ablation_main, offpolicy_main])
 def test_cli_rejects_an_unknown_only_word(main, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--dry-run", "--root", str(tmp_path), "--archive", str(tmp_path / "none"), "--only", "box3d,box9d"])
@@ -127,7 +128,7 @@ def test_cli_rejects_an_unknown_only_word(main, tmp_path, capsys):
 
 def test_experiments_module_names_its_commands(capsys):
     assert experiments_main(["train"]) == 2
-    assert "python -m msvf_rl.experiments {grid,ablation} [options]; got 'train'" in capsys.readouterr().err
+    assert "python -m msvf_rl.experiments {grid,ablation,offpolicy} [options]; got 'train'" in capsys.readouterr().err
 
 
 def test_ablation_dry_run_lists_every_run_with_its_command(tmp_path, capsys):
@@ -176,3 +177,55 @@ def test_ablation_first_snapshot_over_threshold_reads_the_untagged_results(tmp_p
     (tmp_path / "eval" / "epoch_25_det.json").write_text(json.dumps({"success_rate": 1.0}))  # tagged: not counted
     assert _first_over(SimpleNamespace(dir=tmp_path)) == "50"
     assert _first_over(SimpleNamespace(dir=tmp_path), threshold=0.995) == ">75"
+
+
+def _fake_run(run_dir, rows, evals, quick=()):
+    import csv as _csv
+
+    (run_dir / "eval").mkdir(parents=True)
+    with open(run_dir / "metrics.csv", "w", newline="") as f:
+        w = _csv.DictWriter(f, fieldnames=["epoch", "frames", "collect_s", "update_s", "wall_s"])
+        w.writeheader()
+        w.writerows(rows)
+    for e, (s, steps) in evals.items():
+        (run_dir / "eval" / f"epoch_{e}.json").write_text(json.dumps({"success_rate": s, "mean_steps": steps}))
+    for e, s in quick:
+        (run_dir / "eval" / f"train_epoch_{e}.json").write_text(json.dumps({"success_rate": s}))
+
+
+def test_offpolicy_figures_first_success_budgets_and_cost(tmp_path):
+    from msvf_rl.experiments import offpolicy
+
+    rows = [dict(epoch=e, frames=e * 1000, collect_s=1.0, update_s=3.0, wall_s=4.0 * e) for e in range(1, 301)]
+    _fake_run(tmp_path, rows, {25: (0.5, 250.0), 100: (0.9, 120.0), 150: (0.96, 80.0), 300: (1.0, 60.0)})
+    f = offpolicy.run_figures(tmp_path, 1000, (100_000, 300_000))
+    assert f["first95_frames"] == 150_000 and f["first95_wall_min"] == pytest.approx(600 / 60)
+    assert f[100_000] == (0.9, 120.0) and f[300_000] == (1.0, 60.0)
+    assert (f["collect_s_per_1k"], f["update_s_per_1k"], f["wall_s_per_1k"]) == pytest.approx((1.0, 3.0, 4.0))
+    # a PPO grid run: 10,000 frames an epoch, no update_s column (update = wall - collect)
+    ppo = tmp_path / "ppo"
+    ppo.mkdir()
+    _fake_run(ppo, [dict(epoch=e, frames=e * 10_000, collect_s=2.0, update_s="", wall_s=5.0 * e) for e in (1, 2)],
+              {2: (0.97, 70.0)})
+    g = offpolicy.run_figures(ppo, 10_000, (100_000, 300_000))
+    assert g["first95_frames"] == 20_000 and 100_000 not in g
+
+
+def test_offpolicy_evaluates_budgets_and_screened_snapshots_until_the_first_success(tmp_path, monkeypatch):
+    from msvf_rl.experiments import offpolicy
+
+    r = offpolicy.offpolicy_runs(tmp_path)[0]
+    (r.dir / "policy").mkdir(parents=True)
+    for e in range(25, 301, 25):
+        (r.dir / "policy" / f"epoch_{e}.pt").write_bytes(b"")
+    _fake_run(r.dir, [], {}, quick=[(25, 0.3), (50, 0.9), (75, 0.95), (100, 0.99), (125, 1.0)])
+    success = {50: 0.9, 75: 0.97, 100: 0.99, 300: 1.0}
+    asked = []
+
+    def fake(run_dir, epoch, episodes):
+        asked.append(epoch)
+        return {"success_rate": success.get(epoch, 0.0)}
+
+    monkeypatch.setattr(offpolicy, "ensure_evaluated", fake)
+    offpolicy.evaluate_offpolicy(r, 1000)
+    assert asked == [100, 300, 50, 75]  # the budgets, then screened snapshots until one reaches 0.95

@@ -10,17 +10,13 @@ from __future__ import annotations
 
 import csv
 import math
-import time
-import traceback
 from pathlib import Path
 
-from msvf_rl.experiments.archive import archive_runs
 from msvf_rl.experiments.grid import Entry, RunSpec, expand
 from msvf_rl.experiments.state import eval_results, snapshots, state_of
 from msvf_rl.training.run_files import epoch_of
-from msvf_rl.experiments.sweep import ensure_evaluated, ensure_trained
+from msvf_rl.experiments.sweep import ensure_evaluated
 from msvf_rl.training.report import mean_ci95
-from msvf_rl.training.run_files import atomic_write_text
 
 TASKS = ("box3d", "franka_box")
 SEEDS = (0, 1, 2)
@@ -49,7 +45,7 @@ def ablation_entries() -> list[Entry]:
             for task in TASKS for arm, (method, ov) in ARMS.items()]
 
 
-def ablation_runs(root: Path) -> list[RunSpec]:
+def ablation_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:
     """Seed by seed, then task, then arm: a partial ablation has every arm with seed 0 first."""
     specs = expand(ablation_entries(), root)
     return sorted(specs, key=lambda r: (r.seed, TASKS.index(r.entry.env), list(ARMS).index(arm_of(r))))
@@ -59,32 +55,12 @@ def arm_of(r: RunSpec) -> str:
     return r.entry.name[len(r.entry.env) + 1:]
 
 
-# ----------------------------------------------------------------------------- a sitting
-def run_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archive: Path, out: Path,
-                episodes: int, max_runs: int | None) -> list[str]:
-    """Train (at most ``max_runs``) and evaluate ``chosen``, archiving each run and rewriting
-    ``out`` (the section over all ``specs``) after it; returns one line per failed run."""
-    failures, trained = [], 0
-    for r in chosen:
-        state, have = state_of(r)
-        try:
-            if state != "done":
-                if max_runs is not None and trained >= max_runs:
-                    continue
-                t0 = time.time()
-                print(f"[{r.id}] {state} ({have}/{r.epochs}): training ...", flush=True)
-                ensure_trained(r.dir, r.overrides, r.epochs)
-                trained += 1
-                print(f"[{r.id}] trained, {(time.time() - t0) / 60:.1f} min", flush=True)
-            for e in snapshots(r.dir):
-                x = ensure_evaluated(r.dir, e, episodes)
-                print(f"[{r.id}] @{e}: success {x['success_rate']:.3f}, steps {x['mean_steps']:.1f}", flush=True)
-        except Exception as exc:  # one failing run must not stop the sitting
-            failures.append(f"{r.id}: {exc}")
-            traceback.print_exc()
-        archive_runs(root, [r], archive)
-        atomic_write_text(out, markdown(specs))
-    return failures
+# ----------------------------------------------------------------------------- evaluation
+def evaluate_ablation(r: RunSpec, episodes: int) -> None:
+    """Every snapshot of the run, with ``episodes`` stochastic episodes."""
+    for e in snapshots(r.dir):
+        x = ensure_evaluated(r.dir, e, episodes)
+        print(f"[{r.id}] @{e}: success {x['success_rate']:.3f}, steps {x['mean_steps']:.1f}", flush=True)
 
 
 # ----------------------------------------------------------------------------- report

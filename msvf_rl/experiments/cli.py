@@ -13,7 +13,7 @@ from msvf_rl.experiments import ablation, offpolicy
 from msvf_rl.experiments.archive import archive_runs, restore_runs
 from msvf_rl.experiments.grid import GRID, expand, select, selection_words, unknown_words
 from msvf_rl.experiments.results import write_results
-from msvf_rl.experiments.runner import dry_run, extra_overrides, train_and_evaluate
+from msvf_rl.experiments.runner import dry_run, extra_overrides, study_sitting, train_and_evaluate
 from msvf_rl.experiments.state import state_of, updating_manifest
 from msvf_rl.training.run_files import atomic_write_text
 
@@ -157,24 +157,27 @@ def grid_main(argv: list[str] | None = None, prog: str | None = None) -> int:
     return 1 if failures else 0
 
 
-def ablation_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=ABLATION_USAGE.split("\n\n")[0])
-    p.add_argument("--root", type=Path, default=ABLATION_ROOT)
-    p.add_argument("--archive", type=Path, default=ABLATION_ARCHIVE)
-    p.add_argument("--out", type=Path, default=ABLATION_OUT)
+def study_parser(prog: str | None, description: str, root: Path, archive: Path, out: Path, epochs: int,
+                 episodes: int) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--root", type=Path, default=root)
+    p.add_argument("--archive", type=Path, default=archive)
+    p.add_argument("--out", type=Path, default=out)
     p.add_argument("--only", nargs="*", default=[])
+    p.add_argument("--epochs", type=int, default=epochs, help=f"epochs per run (default {epochs})")
     p.add_argument("--max-runs", type=int, default=None)
-    p.add_argument("--episodes", type=int, default=ablation.EPISODES)
+    p.add_argument("--episodes", type=int, default=episodes)
     p.add_argument("--dry-run", action="store_true")
     p.add_argument("--report-only", action="store_true")
     return p
 
 
-def ablation_main(argv: list[str] | None = None, prog: str | None = None) -> int:
-    """``python benchmarks/prior_ablation.py [options]``; returns the exit status (1 if a run failed)."""
-    p = ablation_parser(prog)
+def study_main(p: argparse.ArgumentParser, argv: list[str] | None, runs, evaluate, markdown) -> int:
+    """A study beside the grid: its runs (``runs(root, epochs)``), restored from the archive,
+    selected, listed (``--dry-run``) or trained and evaluated (``evaluate``), then its section
+    (``markdown``) written; returns the exit status (1 if a run failed)."""
     args = p.parse_args(argv)
-    specs = ablation.ablation_runs(args.root)
+    specs = runs(args.root, args.epochs)
     bad = unknown_words(specs, args.only)
     if bad:
         p.error(f"--only: unknown word(s) {bad}; valid: {sorted(selection_words(specs))}")
@@ -185,44 +188,29 @@ def ablation_main(argv: list[str] | None = None, prog: str | None = None) -> int
             state, have = state_of(r)
             print(f"{r.id}: {state} ({have}/{r.epochs})  python -m msvf_rl.train {' '.join(r.overrides)}")
         return 0
-    failures = [] if args.report_only else ablation.run_sitting(chosen, specs, args.root, args.archive, args.out,
-                                                                 args.episodes, args.max_runs)
-    atomic_write_text(args.out, ablation.markdown(specs))
+    failures = [] if args.report_only else study_sitting(chosen, specs, args.root, args.archive, args.out,
+                                                         args.episodes, args.max_runs, evaluate, markdown)
+    atomic_write_text(args.out, markdown(specs))
     print(f"wrote {args.out}")
     for f in failures:
         print("FAILED:", f)
     return 1 if failures else 0
+
+
+def ablation_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    return study_parser(prog, ABLATION_USAGE.split("\n\n")[0], ABLATION_ROOT, ABLATION_ARCHIVE, ABLATION_OUT,
+                        ablation.EPOCHS, ablation.EPISODES)
+
+
+def ablation_main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """``python benchmarks/prior_ablation.py [options]``; returns the exit status (1 if a run failed)."""
+    return study_main(ablation_parser(prog), argv, ablation.ablation_runs, ablation.evaluate_ablation,
+                      ablation.markdown)
 
 
 def offpolicy_main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """``python benchmarks/offpolicy.py [options]`` (msvf_rl.experiments.offpolicy); returns the
     exit status (1 if a run failed). ``--epochs 1000`` extends the runs to the 1M-step budget."""
-    p = argparse.ArgumentParser(prog=prog, description=offpolicy.__doc__.split("\n\n")[0])
-    p.add_argument("--root", type=Path, default=OFFPOLICY_ROOT)
-    p.add_argument("--archive", type=Path, default=OFFPOLICY_ARCHIVE)
-    p.add_argument("--out", type=Path, default=OFFPOLICY_OUT)
-    p.add_argument("--only", nargs="*", default=[])
-    p.add_argument("--epochs", type=int, default=offpolicy.EPOCHS)
-    p.add_argument("--max-runs", type=int, default=None)
-    p.add_argument("--episodes", type=int, default=offpolicy.EPISODES)
-    p.add_argument("--dry-run", action="store_true")
-    p.add_argument("--report-only", action="store_true")
-    args = p.parse_args(argv)
-    specs = offpolicy.offpolicy_runs(args.root, args.epochs)
-    bad = unknown_words(specs, args.only)
-    if bad:
-        p.error(f"--only: unknown word(s) {bad}; valid: {sorted(selection_words(specs))}")
-    restore_runs(args.root, specs, args.archive)
-    chosen = select(specs, args.only)
-    if args.dry_run:
-        for r in chosen:
-            state, have = state_of(r)
-            print(f"{r.id}: {state} ({have}/{r.epochs})  python -m msvf_rl.train {' '.join(r.overrides)}")
-        return 0
-    failures = [] if args.report_only else offpolicy.run_sitting(chosen, specs, args.root, args.archive, args.out,
-                                                                   args.episodes, args.max_runs)
-    atomic_write_text(args.out, offpolicy.markdown(specs))
-    print(f"wrote {args.out}")
-    for f in failures:
-        print("FAILED:", f)
-    return 1 if failures else 0
+    p = study_parser(prog, offpolicy.__doc__.split("\n\n")[0], OFFPOLICY_ROOT, OFFPOLICY_ARCHIVE, OFFPOLICY_OUT,
+                     offpolicy.EPOCHS, offpolicy.EPISODES)
+    return study_main(p, argv, offpolicy.offpolicy_runs, offpolicy.evaluate_offpolicy, offpolicy.markdown)

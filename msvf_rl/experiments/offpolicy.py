@@ -23,16 +23,12 @@ from __future__ import annotations
 import csv
 import json
 import math
-import time
-import traceback
 from pathlib import Path
 
-from msvf_rl.experiments.archive import archive_runs
 from msvf_rl.experiments.grid import Entry, RunSpec, expand
-from msvf_rl.experiments.state import eval_results, snapshots, state_of
-from msvf_rl.experiments.sweep import ensure_evaluated, ensure_trained
+from msvf_rl.experiments.state import snapshots, state_of
+from msvf_rl.experiments.sweep import ensure_evaluated
 from msvf_rl.training.report import mean_ci95
-from msvf_rl.training.run_files import atomic_write_text
 
 TASKS = ("box2d", "box3d", "franka_box")
 METHODS = ("linear_residual", "msvf_residual")
@@ -70,29 +66,6 @@ def evaluate_offpolicy(r: RunSpec, episodes: int) -> None:
     for e in snaps:
         if _quick(r.dir, e) >= SCREEN and ensure_evaluated(r.dir, e, episodes)["success_rate"] >= 0.95:
             break
-
-
-def run_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archive: Path, out: Path,
-                episodes: int, max_runs: int | None) -> list[str]:
-    failures, trained = [], 0
-    for r in chosen:
-        state, have = state_of(r)
-        try:
-            if state != "done":
-                if max_runs is not None and trained >= max_runs:
-                    continue
-                t0 = time.time()
-                print(f"[{r.id}] {state} ({have}/{r.epochs}): training ...", flush=True)
-                ensure_trained(r.dir, r.overrides, r.epochs)
-                trained += 1
-                print(f"[{r.id}] trained, {(time.time() - t0) / 60:.1f} min", flush=True)
-            evaluate_offpolicy(r, episodes)
-        except Exception as exc:  # one failing run must not stop the sitting
-            failures.append(f"{r.id}: {exc}")
-            traceback.print_exc()
-        archive_runs(root, [r], archive)
-        atomic_write_text(out, markdown(specs))
-    return failures
 
 
 # ----------------------------------------------------------------------------- figures

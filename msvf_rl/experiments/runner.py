@@ -1,6 +1,7 @@
 """One sitting of the grid: train the selected runs that are not done (at most ``--max-runs``),
 evaluate every snapshot (and the stress conditions), record, archive and report after each run;
-and the ``--dry-run`` listing of what a sitting would do."""
+the ``--dry-run`` listing of what a sitting would do; and ``study_sitting``, the same for the
+studies beside the grid (the prior ablation, off-policy vs PPO)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,34 @@ from msvf_rl.experiments.results import write_results
 from msvf_rl.experiments.state import (eval_results, load_manifest, record, snapshots, state_of, stranded_at,
                                        updating_manifest)
 from msvf_rl.experiments.sweep import ensure_evaluated, ensure_trained, evaluate_args, train_command
+
+
+def study_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archive: Path, out: Path,
+                  episodes: int, max_runs: int | None, evaluate, markdown) -> list[str]:
+    """Train (at most ``max_runs``) and ``evaluate(run, episodes)`` the ``chosen`` runs of a
+    study, archiving each run and rewriting ``out`` (``markdown(specs)``, the study's section
+    over all its runs) after it; returns one line per failed run (the others go on)."""
+    from msvf_rl.training.run_files import atomic_write_text
+
+    failures, trained = [], 0
+    for r in chosen:
+        state, have = state_of(r)
+        try:
+            if state != "done":
+                if max_runs is not None and trained >= max_runs:
+                    continue
+                t0 = time.time()
+                print(f"[{r.id}] {state} ({have}/{r.epochs}): training ...", flush=True)
+                ensure_trained(r.dir, r.overrides, r.epochs)
+                trained += 1
+                print(f"[{r.id}] trained, {(time.time() - t0) / 60:.1f} min", flush=True)
+            evaluate(r, episodes)
+        except Exception as exc:  # one failing run must not stop the sitting
+            failures.append(f"{r.id}: {exc}")
+            traceback.print_exc()
+        archive_runs(root, [r], archive)
+        atomic_write_text(out, markdown(specs))
+    return failures
 
 
 def extra_overrides(args) -> list[str]:
