@@ -4,7 +4,8 @@
 see ``msvf_rl.record`` for the options.
 """
 
-from msvf_rl.record import entry_point, plot_fields_run
+from msvf_rl.recording.cli import entry_point
+from msvf_rl.recording.commands import plot_fields_run
 
 if __name__ == "__main__":
     entry_point("msvf_rl.plot_fields", plot_fields_run)

@@ -198,7 +198,7 @@ def test_plots_from_callables_and_actor(tmp_path):
 
 @pytest.mark.slow
 def test_plot_commands_on_a_run_dir(tmp_path):
-    from msvf_rl.record import plot_fields_run, plot_gains_run
+    from msvf_rl.recording.commands import plot_fields_run, plot_gains_run
     from msvf_rl.training.config import ConfigError, RecordConfig
 
     run = make_run_dir(tmp_path / "run", vic=True)

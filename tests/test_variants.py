@@ -382,7 +382,7 @@ def test_deterministic_evaluation_and_gains_plot(tmp_path):
     """``python -m msvf_rl.evaluate ... deterministic=true`` path on a vic run: the action is
     the mean, the result file is epoch_N_det.json; the gains plot of the same run."""
     from msvf_rl.training.evaluation import evaluate_run
-    from msvf_rl.record import plot_gains_run
+    from msvf_rl.recording.commands import plot_gains_run
     from msvf_rl.training.config import RecordConfig
 
     run = tmp_path / "run"
