@@ -94,8 +94,10 @@ def _rows(run_dir):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("storage", ["memory", "memmap"])
-def test_interrupted_sac_run_resumes_to_the_uninterrupted_result(storage, tmp_path):
+def test_interrupted_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
+    """In process, with the memmap storage (the killed CLI run below uses the in-memory one),
+    and a stale replay chunk left by a kill between chunk and checkpoint."""
+    storage = "memmap"
     cfg = compose_config([*TINY, "epochs=4", f"sac.storage={storage}"])
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     sac.train(cfg, ref)
@@ -235,3 +237,35 @@ def test_every_policy_variant_trains_with_sac(overrides, tmp_path):
     q_in = [v for k, v in state["loss"].items() if k.startswith("qvalue_network_params") and k.endswith("0.weight")]
     force = info["force_dim"] if "force_obs=true" in overrides else 0
     assert q_in[0].shape[-1] == info["pose_dim"] + force + info["command_dim"] + info["gain_dim"]
+
+
+@pytest.mark.slow
+def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
+    """``python -m msvf_rl.train algo=sac`` killed with SIGKILL after its second checkpoint,
+    then ``resume=``: the same networks, temperature, optimiser state and RNG as a run never
+    interrupted."""
+    import signal
+    import subprocess
+    import sys
+
+    from test_training_cli import REPO, cli_env, run_cli, wait_for_checkpoint
+
+    small = [*TINY, "epochs=4"]
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    run_cli("msvf_rl.train", *small, f"hydra.run.dir={ref}", check_rc=0)
+    proc = subprocess.Popen([sys.executable, "-m", "msvf_rl.train", *small, f"hydra.run.dir={cut}"], cwd=REPO,
+                            env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    wait_for_checkpoint(proc, cut, epoch=2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert load_resume_state(cut)["epoch"] < 4, "the run finished before the kill"
+    run_cli("msvf_rl.train", f"resume={cut}", f"hydra.run.dir={tmp_path / 'resume_log'}", check_rc=0)
+    a, b = load_resume_state(ref), load_resume_state(cut)
+    assert (a["epoch"], a["updates"]) == (b["epoch"], b["updates"]) == (4, 40)
+    for k in a["loss"]:
+        assert torch.equal(a["loss"][k], b["loss"][k]), f"loss.{k} differs"
+    assert a["optim"]["critic"]["state"].keys() == b["optim"]["critic"]["state"].keys()
+    for i, s in a["optim"]["critic"]["state"].items():
+        assert torch.equal(s["exp_avg"], b["optim"]["critic"]["state"][i]["exp_avg"])
+    assert torch.equal(a["torch_rng"], b["torch_rng"])
+    assert len((cut / "metrics.csv").read_text().strip().splitlines()) == 1 + 4
