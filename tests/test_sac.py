@@ -89,6 +89,23 @@ def test_the_loss_discounts_each_sample_by_its_own_gamma():
     assert float(u.loss.value_estimator.gamma) == pytest.approx(0.99)  # the scalar is put back
 
 
+def test_critic_burn_in_leaves_the_actor_and_temperature_alone(tmp_path):
+    cfg = compose_config(TINY)
+    u, batch = _loss_and_batch(cfg)
+    buffer = sac.make_buffer(cfg, tmp_path, 8)
+    buffer.extend(batch)
+    actor0 = {k: v.clone() for k, v in u.actor.state_dict().items()}
+    q0 = {k: v.clone() for k, v in u.loss.qvalue_network_params.flatten_keys().items()}
+    alpha0 = u.loss.log_alpha.detach().clone()
+    sac.update(u, buffer, None, 3, critic_only=True)
+    assert all(torch.equal(actor0[k], v) for k, v in u.actor.state_dict().items())
+    assert torch.equal(u.loss.log_alpha.detach(), alpha0)
+    assert any(not torch.equal(q0[k], v) for k, v in u.loss.qvalue_network_params.flatten_keys().items())
+    sac.update(u, buffer, None, 3)
+    assert any(not torch.equal(actor0[k], v) for k, v in u.actor.state_dict().items())
+    assert not torch.equal(u.loss.log_alpha.detach(), alpha0)
+
+
 def _rows(run_dir):
     return (run_dir / "metrics.csv").read_text().strip().splitlines()
 

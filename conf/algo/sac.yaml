@@ -16,6 +16,7 @@ sac:
   buffer_size: 1000000
   storage: memory      # memory | memmap (<run_dir>/replay_memmap)
   warmup_frames: 5000
+  critic_warmup_frames: 0   # only the Q-networks learn until this many frames (critic burn-in)
   lr_actor: 3.0e-4
   lr_critic: 3.0e-4
   lr_alpha: 3.0e-4

@@ -111,6 +111,10 @@ class SACConfig:
     # memory: LazyTensorStorage; memmap: LazyMemmapStorage in <run_dir>/replay_memmap (large buffers).
     storage: str = "memory"
     warmup_frames: int = 5_000
+    # Critic burn-in (residual RL, Johannink et al. 2019): until this many frames are collected
+    # only the Q-networks learn, so the untrained critic cannot pull the zero-initialised
+    # residual (and the prior) away from the nominal; 0 = the actor learns from the first update.
+    critic_warmup_frames: int = 0
     lr_actor: float = 3e-4
     lr_critic: float = 3e-4
     lr_alpha: float = 3e-4
@@ -266,6 +270,7 @@ def _validate_sac(cfg) -> None:
         _positive(f"sac.{key}", s[key])
     _positive("sac.utd_ratio", s.utd_ratio, allow_zero=True)
     _positive("sac.warmup_frames", s.warmup_frames, allow_zero=True)
+    _positive("sac.critic_warmup_frames", s.critic_warmup_frames, allow_zero=True)
     _positive("sac.fix_center_coef", s.fix_center_coef, allow_zero=True)
     if not 0.0 < s.gamma <= 1.0:
         raise ConfigError(f"sac.gamma={s.gamma!r} is not valid; it must be in (0, 1]")

@@ -246,23 +246,25 @@ def restore_buffer(run_dir: Path, epoch: int, buffer) -> None:
 
 
 # ----------------------------------------------------------------------------- one epoch
-def update(u: Update, buffer, demos, n_updates: int) -> dict:
-    """``n_updates`` gradient steps; returns SACLoss' outputs averaged over them."""
+def update(u: Update, buffer, demos, n_updates: int, critic_only: bool = False) -> dict:
+    """``n_updates`` gradient steps (of the Q-networks alone with ``critic_only``: the critic
+    burn-in); returns SACLoss' outputs averaged over them."""
     sums: dict[str, float] = {}
     params = {k: [p for g in o.param_groups for p in g["params"]] for k, o in u.optim.items()}
+    stepped = ("critic",) if critic_only else tuple(u.optim)
     for _ in range(n_updates):
         batch = buffer.sample()
         if demos is not None:
             batch = torch.cat([batch, demos.sample()], 0)
         losses = u.loss(batch)
-        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        total = sum(v for k, v in losses.items() if k.startswith("loss_") and (k == "loss_qvalue" or not critic_only))
         for o in u.optim.values():
             o.zero_grad()
         total.backward()
         for k in ("actor", "critic"):
             nn.utils.clip_grad_norm_(params[k], u.cfg.sac.max_grad_norm)
-        for o in u.optim.values():
-            o.step()
+        for k in stepped:
+            u.optim[k].step()
         u.target.step()
         u.updates += 1
         for k, v in losses.items():
@@ -291,7 +293,7 @@ def train_epoch(u: Update, batches, buffer, demos, progress: Progress, info: dic
     ep = episode_metrics(flat, info["max_steps"])
     n_updates = round(cfg.sac.utd_ratio * chunk.numel()) if len(buffer) >= cfg.sac.warmup_frames else 0
     t1 = time.perf_counter()
-    losses = update(u, buffer, demos, n_updates)
+    losses = update(u, buffer, demos, n_updates, critic_only=progress.frames <= cfg.sac.critic_warmup_frames)
     t_update = time.perf_counter() - t1
     progress.elapsed += time.perf_counter() - t0
     x_hat = flat.get("x_hat") if registry.method(cfg.policy.method).nominal is not None else None
