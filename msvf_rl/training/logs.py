@@ -86,7 +86,7 @@ class RunLogs:
         if cfg.progress:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=cfg.epochs, initial=start_epoch, desc=f"{cfg.env.name}/{cfg.policy.method}",
+            self.bar = tqdm(total=cfg.epochs, initial=start_epoch, desc=f"{cfg.env.name}/{cfg.policy.method}/{cfg.algo.name}",
                             unit="epoch")
 
     def scalars(self, row: dict, epoch: int, ep: dict) -> None:
