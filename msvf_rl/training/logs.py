@@ -86,8 +86,8 @@ class RunLogs:
         if cfg.progress:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=cfg.epochs, initial=start_epoch, desc=f"{cfg.env.name}/{cfg.policy.method}/{cfg.algo.name}",
-                            unit="epoch")
+            desc = f"{cfg.env.name}/{cfg.policy.method}/{cfg.algo.name}"
+            self.bar = tqdm(total=cfg.epochs, initial=start_epoch, desc=desc, unit="epoch")
 
     def scalars(self, row: dict, epoch: int, ep: dict) -> None:
         """The row's finite numbers to TensorBoard/W&B, and one step of the bar."""
