@@ -211,7 +211,7 @@ def test_seed_sweep_runs_every_job(launcher, tmp_path):
     run_cli("msvf_rl.train", "-m", f"hydra/launcher={launcher}", "seed=0,1", *tiny,
             f"hydra.sweep.dir={tmp_path}", check_rc=0)
     for seed in (0, 1):
-        run = tmp_path / f"box2d_msvf_residual_vicFalse_s{seed}"
+        run = tmp_path / f"box2d_ppo_msvf_residual_vicFalse_s{seed}"
         assert OmegaConf.load(run / "config.yaml").seed == seed
         assert torch.load(run / "checkpoint.pt", weights_only=False)["epoch"] == 1
 
@@ -233,7 +233,7 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
     run = tmp_path / "run"
     first = run_cli("msvf_rl.train", *SMALL, "epochs=1", f"hydra.run.dir={run}", cwd=tmp_path, check_rc=0)
     banner = first.stdout.splitlines()[0]
-    assert banner.startswith("msvf_rl.train: training box2d/msvf_residual seed 0, 1 epochs, threads=1, in ")
+    assert banner.startswith("msvf_rl.train: training box2d/msvf_residual seed 0 with ppo, 1 epochs, threads=1, in ")
     assert banner.endswith(str(run))
     for noise in ("OpenGL.acceleratesupport", "[absl]", "MUJOCO_GL="):
         assert noise not in first.stdout + first.stderr
@@ -243,7 +243,7 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
             "(only epochs, threads, progress may be given)") in error_line(refused)
 
     resumed = run_cli("msvf_rl.train", f"resume={run}", "epochs=4", cwd=tmp_path, check_rc=0)
-    assert f"msvf_rl.train: resuming box2d/msvf_residual seed 0, 4 epochs, threads=1, in {run}" in resumed.stdout
+    assert f"msvf_rl.train: resuming box2d/msvf_residual seed 0 with ppo, 4 epochs, threads=1, in {run}" in resumed.stdout
     assert [p.name for p in tmp_path.iterdir()] == ["run"]
     assert _digest(run / ".hydra") == hydra_before  # the original run's Hydra record is kept
     header, rows = _csv(run / "metrics.csv")
