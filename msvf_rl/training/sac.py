@@ -36,14 +36,14 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from msvf_rl import registry
-from msvf_rl.build import policy_keys
+from msvf_rl.build import _in_dim, policy_keys
 from msvf_rl.modules import CommandLimit, find_msvf
 from msvf_rl.training.checkpoint import restore_collection, save_checkpoint
 from msvf_rl.training.config import ConfigError
 from msvf_rl.training.interrupts import deferred_interrupt
 from msvf_rl.training.logs import SAC_LOSS_COLUMNS, RunLogs
-from msvf_rl.training.ppo import (Progress, configure_torch, episode_metrics, make_env, make_models, prior_metrics,
-                                  snapshot_and_evaluate)
+from msvf_rl.training.ppo import (Progress, _mean_log_std, configure_torch, episode_metrics, make_env, make_models,
+                                  prior_metrics, snapshot_and_evaluate)
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, epoch_of
 
 __all__ = ["InsertionSACLoss", "make_qvalue", "replay_keys", "target_entropy", "train"]
@@ -82,8 +82,7 @@ def make_qvalue(cfg, info: dict) -> ValueOperator:
     """Q(observation, action): an MLP with LayerNorm after every hidden layer (stabilises
     the critic at high update-to-data ratios) on the residual's observation and the action."""
     keys = policy_keys(cfg)
-    in_dim = sum(info["pose_dim"] if k == "pose" else info["force_dim"] for k in keys)
-    in_dim += info["command_dim"] + info["gain_dim"]
+    in_dim = _in_dim(info, keys) + info["command_dim"] + info["gain_dim"]
     net = MLP(in_features=in_dim, out_features=1, num_cells=list(cfg.sac.q_hidden), activation_class=nn.ReLU,
               norm_class=nn.LayerNorm, norm_kwargs=[{"normalized_shape": int(h)} for h in cfg.sac.q_hidden])
     return ValueOperator(net, in_keys=[*keys, "action"], out_keys=["state_action_value"])
@@ -271,11 +270,6 @@ def update(u: Update, buffer, demos, n_updates: int, critic_only: bool = False) 
             if k.startswith("loss_") or k in ("alpha", "entropy"):
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
     return {k: v / max(n_updates, 1) for k, v in sums.items()}
-
-
-def _mean_log_std(actor) -> float:
-    vals = [p.detach().mean() for n, p in actor.named_parameters() if n.endswith("log_std")]
-    return float(vals[0]) if vals else float("nan")
 
 
 def train_epoch(u: Update, batches, buffer, demos, progress: Progress, info: dict, run_dir: Path):
