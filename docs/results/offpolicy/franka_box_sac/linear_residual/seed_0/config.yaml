@@ -43,6 +43,7 @@ sac:
   buffer_size: 1000000
   storage: memory
   warmup_frames: 5000
+  critic_warmup_frames: 0
   lr_actor: 0.0003
   lr_critic: 0.0003
   lr_alpha: 0.0003
@@ -63,7 +64,7 @@ force_obs: false
 learn_rotation: true
 clearance: null
 num_envs: 50
-epochs: 100
+epochs: 300
 eval_every: 25
 eval_episodes: 100
 resume: null
