@@ -49,9 +49,10 @@ def build_env(cfg=None, *, num_envs: int | None = None, seed: int | None = None,
     From a config (``compose_config``/a run's): ``options`` are env overrides (e.g.
     ``push=...``); ``num_envs`` and ``seed`` default to the config's. From keywords:
     ``task=<name>`` plus any :func:`msvf_rl.envs.make_env` option; ``num_envs`` defaults to 1,
-    ``seed`` to 0. Returns a ``TransformedEnv`` whose observation has ``pose``, ``force``,
-    ``x_hat``, ``force_normalised`` and ``step_count``."""
-    from torchrl.envs import ParallelEnv, StepCounter, TransformedEnv
+    ``seed`` to 0. Returns :func:`msvf_rl.envs.make_env`'s ``TransformedEnv`` (with ``workers``
+    > 1 a ``ParallelEnv`` of them), whose observation has ``pose``, ``force``, ``x_hat``,
+    ``force_normalised`` and ``step_count``; its ``StepCounter`` ends episodes at the step limit."""
+    from torchrl.envs import ParallelEnv
 
     from msvf_rl.envs import make_env
 
@@ -68,13 +69,11 @@ def build_env(cfg=None, *, num_envs: int | None = None, seed: int | None = None,
         num_envs = 1 if num_envs is None else num_envs
         seed = 0 if seed is None else seed
     if workers == 1:
-        env = make_env(task, num_envs=num_envs, seed=seed, **kw)
-        env.append_transform(StepCounter())
-        return env
+        return make_env(task, num_envs=num_envs, seed=seed, **kw)
     factory = functools.partial(make_env, task, num_envs=num_envs // workers, seed=seed, **kw)
     env = ParallelEnv(workers, factory, mp_start_method="spawn")
     env.set_seed(seed)
-    return TransformedEnv(env, StepCounter())
+    return env
 
 
 def env_info(env) -> dict:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from torchrl.envs import StepCounter
 
 from msvf_rl.envs import make_env
 from msvf_rl.training.evaluation import run_episodes
@@ -33,7 +32,6 @@ class Recorder:
 @pytest.fixture(scope="module")
 def env():
     e = make_env("box2d", num_envs=4, seed=0, start_region=NEAR, max_steps=MAX_STEPS)
-    e.append_transform(StepCounter())
     yield e
     e.close()
 

@@ -255,16 +255,14 @@ def integrate_until_goal(m: MSVFNominal, x: torch.Tensor, tol: float = 1e-3, eta
     return reach, worst_cos
 
 
-STABILITY_SEEDS = 2  # 5 once, then 3: each init costs ~40 s quiet (two phases, 1,000 starts)
-
-
 @pytest.mark.slow
-@pytest.mark.timeout(1800)  # 95-160 s per case measured at load 5; far above that
-# min_softplus on the harder manifold only: the CI budget (every case costs minutes on 2 cores).
-@pytest.mark.parametrize("manifold,speed", [("R2xSO2", "exp_tanh"), ("R3xSO3", "exp_tanh"),
-                                            ("R3xSO3", "min_softplus")])
-def test_stability_random_inits_and_after_regression(manifold, speed):
-    """2 random inits, each checked at init and after 500 Adam steps (lr 1e-2) regressing the
+@pytest.mark.timeout(1800)  # 95-260 s per case measured at load 3-5; far above that
+# The CI budget (each init costs ~40 s quiet: two phases, 1,000 starts): 2 inits on the harder
+# manifold for both speeds, 1 on R2xSO2 (5 inits per case once, then 3, then 2).
+@pytest.mark.parametrize("manifold,speed,inits", [("R2xSO2", "exp_tanh", 1), ("R3xSO3", "exp_tanh", 2),
+                                                  ("R3xSO3", "min_softplus", 2)])
+def test_stability_random_inits_and_after_regression(manifold, speed, inits):
+    """Random inits (``inits``), each checked at init and after 500 Adam steps (lr 1e-2) regressing the
     field (+ fix-center loss) onto a random non-stable target field on the training region
     (positions in [-1, 1]^n, any rotation): 1,000 starts on 10x the training region in position
     and rotation angles up to pi - 0.01 all reach the goal within the time bound, with
@@ -273,7 +271,7 @@ def test_stability_random_inits_and_after_regression(manifold, speed):
     gen = torch.Generator().manual_seed(7)
     starts = sample_tangent(manifold, 1000, pos_scale=10.0, max_angle=math.pi - 0.01, generator=gen)
     n = TANGENT_DIM[manifold]
-    for seed in range(STABILITY_SEEDS):
+    for seed in range(inits):
         torch.manual_seed(100 + seed)
         m = MSVFNominal(manifold, speed=speed)
         target_net = torch.nn.Sequential(torch.nn.Linear(n, 32), torch.nn.Tanh(), torch.nn.Linear(32, n))

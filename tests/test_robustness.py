@@ -108,6 +108,11 @@ TINY = ["--only", "box2d", "--epochs", "2", "--num-envs", "4", "--set", "ppo.hor
         "ppo.mini_epochs=1", "ppo.minibatch_size=50", "eval_episodes=4", "tensorboard=false", "--episodes", "10"]
 
 
+# Under `pytest -n 2 --dist loadgroup` (README) the module's tests stay on one worker, so the
+# tiny grid (minutes) is trained once.
+pytestmark = pytest.mark.xdist_group("tiny_grid")
+
+
 @pytest.fixture(scope="module")
 def tiny_grid(tmp_path_factory):
     """One sitting of the tiny grid: trains the first box2d run, evaluates it (+ robustness)."""

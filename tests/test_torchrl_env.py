@@ -75,7 +75,7 @@ def test_partial_reset_only_masked_envs():
     assert not torch.equal(out["pose"][~keep], before[~keep])
     # The reset envs are back in the start region (x in [0.8, 0.99]); their step counters too.
     assert ((out["pose"][~keep, 0] >= 0.8) & (out["pose"][~keep, 0] <= 0.99)).all()
-    np.testing.assert_array_equal(env.base_env._steps, [0, 5, 0, 5])
+    assert out["step_count"].squeeze(-1).tolist() == [0, 5, 0, 5]
     assert env.base_env._reset(inp) is not inp  # _reset builds a new TensorDict
 
 
@@ -87,6 +87,12 @@ def test_truncation_at_step_limit_and_termination_on_success():
         td = env.step(td)["next"]
         assert td["truncated"].all() == (t == 3) and not td["terminated"].any()
     assert td["done"].all()
+    # The limit is StepCounter's: the bare env steps on past it.
+    bare = make_env("box2d", 1, 0, max_steps=2, transforms=False)
+    td = bare.reset()
+    for _ in range(3):
+        td = bare.step(td.set("action", torch.zeros(1, 3)))["next"]
+    assert not td["done"].any()
     # Start inside the slot at the goal: the first step succeeds -> terminated, not truncated.
     env = make_env("box2d", 2, 0, start_region={"x": (0.002, 0.004), "y": (-0.001, 0.001),
                                                  "theta": (-0.002, 0.002)})

@@ -171,12 +171,12 @@ def _held_contact():
     return dict(contype=ROBOT_CONTYPE, conaffinity=ROBOT_CONAFFINITY, density=DENSITY)
 
 
-def panda_controller(*, vic: bool = False, learn_rotation: bool = True,
-                     full_osc: bool = False) -> OperationalSpaceController:
+def panda_controller(layout: ActionLayout | None = None, *, full_osc: bool = False) -> OperationalSpaceController:
     """The (unbound) OSC of the Franka tasks: Kp 150, null-space Kp 10 towards ``Q_REST``, the
-    Panda's torque limits and joint damping, command limits ``LIMITS``."""
+    Panda's torque limits and joint damping; ``layout`` defaults to the command limits
+    ``LIMITS`` without VIC."""
     return OperationalSpaceController(
-        ActionLayout("R3xSO3", LIMITS, vic=vic, learn_rotation=learn_rotation), kp=KP,
+        layout or ActionLayout("R3xSO3", LIMITS), kp=KP,
         q_rest=Q_REST, torque_limits=TORQUE_LIMITS, joint_damping=JOINT_DAMPING, kp_null=KP_NULL,
         full_dynamics=full_osc)
 
@@ -236,7 +236,8 @@ class FrankaInsertionTask(InsertionTask):
                                  f"got {key!r}: {(lo, hi)!r}")
             region[key] = (lo, hi)
         super().__init__(
-            controller=panda_controller(vic=vic, learn_rotation=learn_rotation, full_osc=full_osc),
+            controller=panda_controller(ActionLayout("R3xSO3", LIMITS, vic=vic, learn_rotation=learn_rotation),
+                                        full_osc=full_osc),
             max_steps=MAX_STEPS if max_steps is None else max_steps,
             start_region=region, max_force=max_force,
             control_timestep=CONTROL_TIMESTEP, physics_timestep=physics_timestep, push=push)

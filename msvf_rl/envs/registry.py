@@ -70,20 +70,20 @@ def make_composer_env(task: str, seed=None, **options) -> composer.Environment:
         raise_exception_on_physics_error=False)
 
 
-_MAKE_ENV_OPTIONS = ("device", "vic", "learn_rotation", "clearance", "start_region", "max_steps", "push",
-                     "force_obs", "transforms")
+_MAKE_ENV_OPTIONS = ("device", "clearance", "start_region", "max_steps", "push", "force_obs", "transforms")
 
 
-def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
-             learn_rotation=True, clearance=None, start_region=None, max_steps=None,
-             push=None, force_obs=False, transforms=True, **task_kwargs):
-    """``TransformedEnv(InsertionEnv, Compose(GoalFrameLogMap, ForceNormalisation))``.
+def make_env(task: str, num_envs: int, seed: int, device="cpu", *, clearance=None, start_region=None,
+             max_steps=None, push=None, force_obs=False, transforms=True, **task_kwargs):
+    """``TransformedEnv(InsertionEnv, Compose(GoalFrameLogMap, ForceNormalisation, StepCounter))``.
 
     Every option of ``python -m msvf_rl.train`` that concerns the env is a keyword here (None:
     the task's default):
     ``vic``, ``learn_rotation``, ``clearance``, ``start_region`` (``{"x": [lo, hi], ...}``),
-    ``max_steps``, ``push``, ``force_obs`` and, for the Franka tasks, ``full_osc`` (a task
-    option, see :func:`task_options`). ``force_obs=True`` does not change the observation
+    ``max_steps``, ``push``, ``force_obs`` and, for the Franka tasks, ``full_osc``. ``vic`` and
+    ``learn_rotation`` (default False / True) are task options like ``full_osc``
+    (:func:`task_options`): they pass straight to the task, whose action layout
+    (``msvf_rl.control.ActionLayout``) is the one place they take effect. ``force_obs=True`` does not change the observation
     (``force_normalised`` is always there) but sets ``env.policy_keys`` to
     ``("pose", "force_normalised")``, the keys the residual and critic then read (as
     training with ``force_obs=true``; :func:`msvf_rl.build_actor` uses it). An unknown keyword
@@ -94,9 +94,10 @@ def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
     (``msvf_rl.envs.task_base``); None (default) passes no push option to the task factory.
 
     Module-level and built from plain arguments, so ``functools.partial(make_env, ...)`` is
-    a picklable ``ParallelEnv`` factory. ``transforms=False`` returns the bare InsertionEnv.
+    a picklable ``ParallelEnv`` factory. ``transforms=False`` returns the bare InsertionEnv,
+    which has no step limit: ``StepCounter(max_steps=env.max_steps)`` ends its episodes.
     """
-    from torchrl.envs import Compose, TransformedEnv
+    from torchrl.envs import Compose, StepCounter, TransformedEnv
 
     from msvf_rl.envs.torchrl_env import InsertionEnv
     from msvf_rl.envs.transforms import ForceNormalisation, GoalFrameLogMap
@@ -112,12 +113,12 @@ def make_env(task: str, num_envs: int, seed: int, device="cpu", *, vic=False,
     # and the task's start region and step limit for the built-in tasks).
     given = dict(clearance=clearance, start_region=start_region, max_steps=max_steps, push=push)
     task_kwargs.update({k: v for k, v in given.items() if v is not None})
-    env = InsertionEnv(task, num_envs=num_envs, seed=seed, device=device, vic=vic,
-                       learn_rotation=learn_rotation, force_obs=force_obs, **task_kwargs)
+    env = InsertionEnv(task, num_envs=num_envs, seed=seed, device=device, force_obs=force_obs, **task_kwargs)
     if not transforms:
         return env
     return TransformedEnv(env, Compose(
         GoalFrameLogMap(env.manifold, in_key="pose", out_key="x_hat"),
         ForceNormalisation(in_key="force", out_key="force_normalised",
                            max_force=env.max_force),
+        StepCounter(max_steps=env.max_steps),
     ))

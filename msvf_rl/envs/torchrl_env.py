@@ -6,8 +6,10 @@ task's hooks without composer's per-step observation/TimeStep machinery); result
 written into preallocated numpy buffers and handed to TorchRL as fresh float32 tensors.
 Use ``torchrl.envs.ParallelEnv`` with ``functools.partial(make_env, ...)`` for processes.
 
-Episode ends: success -> ``terminated``; step limit or a physics blow-up -> ``truncated``
-(``unstable`` marks the latter). A blown-up env reports its last good pose and reward with
+Episode ends: success -> ``terminated``; a physics blow-up -> ``truncated`` (``unstable``
+marks it). The step limit ``max_steps`` is not the env's: ``make_env`` appends TorchRL's
+``StepCounter(max_steps)``, which sets ``truncated`` (and ``done``) at the limit, also when that
+last step succeeded (then both flags are set; ``terminated`` decides the bootstrap). A blown-up env reports its last good pose and reward with
 zero force (MuJoCo has already reset its data) and counts in ``instability_count``; it is
 reset by the next ``reset`` like any finished env.
 """
@@ -77,7 +79,6 @@ class InsertionEnv(EnvBase):
         self._unstable = np.zeros((N, 1), dtype=bool)
         self._terminated = np.zeros((N, 1), dtype=bool)
         self._truncated = np.zeros((N, 1), dtype=bool)
-        self._steps = np.zeros(N, dtype=np.int64)
 
         f32, dev = torch.float32, self.device
         flag = lambda: Categorical(2, shape=(N, 1), dtype=torch.bool, device=dev)  # noqa: E731
@@ -155,7 +156,6 @@ class InsertionEnv(EnvBase):
             self._pose[i] = task.pose
             self._force[i] = 0.0
             self._reward[i] = task.reward
-            self._steps[i] = 0
             self._success[i] = self._unstable[i] = False
             self._terminated[i] = self._truncated[i] = False
         return self._output(with_reward=False)
@@ -166,7 +166,6 @@ class InsertionEnv(EnvBase):
         for i, env in enumerate(self._envs):
             unstable = control_step(env, actions[i])
             task = env.task
-            self._steps[i] += 1
             if unstable:
                 self.instability_count += 1
                 self._force[i] = 0.0
@@ -178,14 +177,14 @@ class InsertionEnv(EnvBase):
                 self._success[i] = task.success
             self._unstable[i] = unstable
         np.copyto(self._terminated, self._success)
-        np.logical_or(self._unstable, (self._steps >= self.max_steps)[:, None],
-                      out=self._truncated)
-        self._truncated &= ~self._terminated
+        # The step limit is the StepCounter(max_steps) transform's (make_env); the env itself
+        # truncates only on a blow-up.
+        np.logical_and(self._unstable, ~self._terminated, out=self._truncated)
         return self._output(with_reward=True)
 
     # ------------------------------------------------------------------ checkpointing
     _BUFFERS = ("_pose", "_force", "_reward", "_success", "_unstable", "_terminated",
-                "_truncated", "_steps")
+                "_truncated")
 
     def get_runtime_state(self) -> dict:
         """Everything a training checkpoint needs to continue these episodes exactly: per
@@ -234,8 +233,8 @@ class InsertionEnv(EnvBase):
             _restore_attributes(env.task, s["task"])
             _restore_attributes(env.task.controller, s.get("controller", {}))
             env._reset_next_step = s["reset_next_step"]
-        for k, v in state["buffers"].items():
-            getattr(self, k)[...] = v
+        for k in self._BUFFERS:  # a state saved before the step limit moved to StepCounter has "_steps" too
+            getattr(self, k)[...] = state["buffers"][k]
         self.instability_count = int(state["instability_count"])
 
     # ------------------------------------------------------------------ helpers

@@ -20,7 +20,7 @@ import warnings
 from pathlib import Path
 
 import torch
-from torchrl.envs import ParallelEnv
+from torchrl.envs import ParallelEnv, TransformedEnv
 
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, load_checkpoint
 
@@ -35,7 +35,7 @@ def runtime_state(env) -> dict | None:
     """The physics state of the env, for exact resume (``restore_runtime_state``)."""
     from msvf_rl.envs.torchrl_env import InsertionEnv
 
-    base = env.base_env
+    base = _unwrapped(env)
     if isinstance(base, ParallelEnv):
         # A ParallelEnv forwards method calls to its workers and returns their results in order.
         return {"workers": base.get_runtime_state()}
@@ -44,7 +44,13 @@ def runtime_state(env) -> dict | None:
 
 def restore_runtime_state(env, state: dict) -> None:
     # Every worker receives the whole list and takes its own part (InsertionEnv.set_runtime_state).
-    env.base_env.set_runtime_state(state["workers"] if "workers" in state else state)
+    _unwrapped(env).set_runtime_state(state["workers"] if "workers" in state else state)
+
+
+def _unwrapped(env):
+    """make_env's TransformedEnv -> its InsertionEnv; a ParallelEnv of them (build_env with
+    workers) stays: it forwards the runtime-state calls to its workers."""
+    return env.base_env if isinstance(env, TransformedEnv) else env
 
 
 def critic_state(state: dict) -> dict:
