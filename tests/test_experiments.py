@@ -229,3 +229,10 @@ def test_offpolicy_evaluates_budgets_and_screened_snapshots_until_the_first_succ
     monkeypatch.setattr(offpolicy, "ensure_evaluated", fake)
     offpolicy.evaluate_offpolicy(r, 1000)
     assert asked == [100, 300, 50, 75]  # the budgets, then screened snapshots until one reaches 0.95
+    # Restored from the archive (no eval/train_epoch_N.json): the screen reads metrics.csv's eval_success.
+    for f in (r.dir / "eval").glob("train_epoch_*.json"):
+        f.unlink()
+    (r.dir / "metrics.csv").write_text("epoch,eval_success\n25,0.3\n50,\n75,0.96\n")
+    asked.clear()
+    offpolicy.evaluate_offpolicy(r, 1000)
+    assert asked == [100, 300, 75]

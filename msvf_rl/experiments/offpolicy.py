@@ -53,8 +53,13 @@ def offpolicy_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:
 
 
 def _quick(run_dir: Path, epoch: int) -> float:
+    """The quick evaluation of a snapshot: eval/train_epoch_N.json, or metrics.csv's
+    ``eval_success`` of that epoch (a run restored from the archive keeps only the latter)."""
     path = run_dir / "eval" / f"train_epoch_{epoch}.json"
-    return json.loads(path.read_text())["success_rate"] if path.is_file() else math.nan
+    if path.is_file():
+        return json.loads(path.read_text())["success_rate"]
+    row = next((r for r in _metrics(run_dir) if _float(r.get("epoch")) == epoch), None)
+    return _float(row.get("eval_success")) if row else math.nan
 
 
 def evaluate_offpolicy(r: RunSpec, episodes: int) -> None:
