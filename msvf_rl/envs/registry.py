@@ -83,8 +83,8 @@ def make_env(task: str, num_envs: int, seed: int, device="cpu", *, clearance=Non
     ``max_steps``, ``push``, ``force_obs`` and, for the Franka tasks, ``full_osc``. ``vic`` and
     ``learn_rotation`` (default False / True) are task options like ``full_osc``
     (:func:`task_options`): they pass straight to the task, whose action layout
-    (``msvf_rl.control.ActionLayout``) is the one place they take effect. ``force_obs=True`` does not change the observation
-    (``force_normalised`` is always there) but sets ``env.policy_keys`` to
+    (``msvf_rl.control.ActionLayout``) is the one place they take effect. ``force_obs=True``
+    does not change the observation (``force_normalised`` is always there) but sets ``env.policy_keys`` to
     ``("pose", "force_normalised")``, the keys the residual and critic then read (as
     training with ``force_obs=true``; :func:`msvf_rl.build_actor` uses it). An unknown keyword
     is a ``ValueError`` naming it and the valid ones.

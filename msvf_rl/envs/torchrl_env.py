@@ -9,9 +9,10 @@ Use ``torchrl.envs.ParallelEnv`` with ``functools.partial(make_env, ...)`` for p
 Episode ends: success -> ``terminated``; a physics blow-up -> ``truncated`` (``unstable``
 marks it). The step limit ``max_steps`` is not the env's: ``make_env`` appends TorchRL's
 ``StepCounter(max_steps)``, which sets ``truncated`` (and ``done``) at the limit, also when that
-last step succeeded (then both flags are set; ``terminated`` decides the bootstrap). A blown-up env reports its last good pose and reward with
-zero force (MuJoCo has already reset its data) and counts in ``instability_count``; it is
-reset by the next ``reset`` like any finished env.
+last step succeeded (then both flags are set; ``terminated`` decides the bootstrap). A
+blown-up env reports its last good pose and reward with zero force (MuJoCo has already reset
+its data) and counts in ``instability_count``; it is reset by the next ``reset`` like any
+finished env.
 """
 
 from __future__ import annotations
@@ -178,8 +179,8 @@ class InsertionEnv(EnvBase):
             self._unstable[i] = unstable
         np.copyto(self._terminated, self._success)
         # The step limit is the StepCounter(max_steps) transform's (make_env); the env itself
-        # truncates only on a blow-up.
-        np.logical_and(self._unstable, ~self._terminated, out=self._truncated)
+        # truncates only on a blow-up (which never succeeds: see the loop above).
+        np.copyto(self._truncated, self._unstable)
         return self._output(with_reward=True)
 
     # ------------------------------------------------------------------ checkpointing
