@@ -9,14 +9,13 @@ archive and restore); this module declares them, runs a sitting and writes its m
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 
 from msvf_rl.experiments.grid import Entry, RunSpec, expand
 from msvf_rl.experiments.state import eval_results, snapshots, state_of
 from msvf_rl.training.run_files import epoch_of
 from msvf_rl.experiments.sweep import ensure_evaluated
-from msvf_rl.training.report import mean_ci95
+from msvf_rl.training.report import CELL_CAPTION, mean_ci95, mean_ci_cell
 
 TASKS = ("box3d", "franka_box")
 SEEDS = (0, 1, 2)
@@ -38,6 +37,8 @@ ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
 }
 LINEAR_ARMS = ("linear_today", "linear_limited")
 DIAGNOSTICS = ("msvf_speed", "msvf_gain", "msvf_angle_deg", "prior_over_limit")
+BOUNDS = {"msvf_speed": (0.0, None), "msvf_gain": (0.0, None), "msvf_angle_deg": (0.0, 180.0),
+          "prior_over_limit": (0.0, 1.0)}
 
 
 def ablation_entries() -> list[Entry]:
@@ -79,13 +80,6 @@ def _diagnostics(r: RunSpec, epoch: int) -> dict[str, float]:
     return {}
 
 
-def _cell(values: list[float], digits: int) -> str:
-    if not values:
-        return "-"
-    m, ci = mean_ci95(values)
-    return f"{m:.{digits}f}" + ("" if math.isnan(ci) else f" ± {ci:.{digits}f}") + f" (n={len(values)})"
-
-
 def _first_over(r: RunSpec, threshold: float = 0.95) -> str:
     res = eval_results(r)
     evaluated = sorted(e for k in res if (e := epoch_of(f"{k}.json")) is not None)  # keys are file stems
@@ -123,8 +117,11 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
            "|---|" + "---|" * (2 * len(REPORT_EPOCHS) + 1)]
     for arm in ARMS:
         rs = arms.get(arm, [])
-        succ = [_cell([x["success_rate"] for r in rs if (x := _result(r, e))], 3) for e in REPORT_EPOCHS]
-        steps = [_cell([x["mean_steps"] for r in rs if (x := _result(r, e))], 1) for e in REPORT_EPOCHS]
+        at = [[x for r in rs if (x := _result(r, e))] for e in REPORT_EPOCHS]
+        succ = [mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in at]
+        # failures count the step limit, so it bounds the mean from above
+        steps = [mean_ci_cell([x["mean_steps"] for x in xs], ".1f", 0.0,
+                              max((x["max_steps"] for x in xs if "max_steps" in x), default=None)) for xs in at]
         first = ", ".join(f"s{r.seed}: {_first_over(r)}" for r in rs if eval_results(r))
         out.append(f"| {arm} | " + " | ".join(succ + steps) + f" | {first or '-'} |")
     out += ["", f"MSVF diagnostics at @{EPOCHS} (metrics.csv, measured on the epoch's training batch): "
@@ -135,7 +132,7 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
         if arm in LINEAR_ARMS:
             continue
         d = [x for x in (_diagnostics(r, EPOCHS) for r in arms.get(arm, [])) if x]
-        cells = [_cell([x[k] for x in d if k in x], 2) for k in DIAGNOSTICS]
+        cells = [mean_ci_cell([x[k] for x in d if k in x], ".2f", *BOUNDS[k]) for k in DIAGNOSTICS]
         out.append(f"| {arm} | " + " | ".join(cells) + " |")
     out.append("")
     for e in (50, 100):
@@ -152,8 +149,8 @@ def markdown(specs: list[RunSpec]) -> str:
     out = ["## What makes the prior help (ablation, issue #23)", "",
            f"`python benchmarks/prior_ablation.py`: {', '.join(TASKS)}, seeds {', '.join(map(str, SEEDS))}, "
            f"{EPOCHS} epochs x 10,000 env steps, thesis PPO settings, {EPISODES:,} stochastic episodes per "
-           "snapshot (eval seed 12345). Cells: mean ± 95 % t-interval over seeds (no interval for n = 1); "
-           "steps to insert count the 300 / 400 step limit for failures. Arms:", ""]
+           f"snapshot (eval seed 12345). Cells: {CELL_CAPTION}; "
+           "steps to insert count the 400-step limit for failures (both tasks). Arms:", ""]
     for arm, (method, ov) in ARMS.items():
         out.append(f"- `{arm}`: `policy={method}` {' '.join(f'`{o}`' for o in ov) or '(the grid settings)'}")
     out.append("")

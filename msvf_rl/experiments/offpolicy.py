@@ -28,7 +28,7 @@ from pathlib import Path
 from msvf_rl.experiments.grid import Entry, RunSpec, expand
 from msvf_rl.experiments.state import snapshots, state_of
 from msvf_rl.experiments.sweep import ensure_evaluated
-from msvf_rl.training.report import mean_ci95
+from msvf_rl.training.report import CELL_CAPTION, mean_ci_cell
 
 TASKS = ("box2d", "box3d", "franka_box")
 METHODS = ("linear_residual", "msvf_residual")
@@ -113,7 +113,7 @@ def run_figures(run_dir: Path, frames_per_epoch: int, budgets_frames: tuple[int,
     for f in budgets_frames:
         e = f // frames_per_epoch
         if f % frames_per_epoch == 0 and e in ev:
-            out[f] = (ev[e]["success_rate"], ev[e]["mean_steps"])
+            out[f] = (ev[e]["success_rate"], ev[e]["mean_steps"], ev[e].get("max_steps"))
     if rows:
         frames = _float(rows[-1]["frames"])
         collect = sum(_float(r["collect_s"]) for r in rows)
@@ -124,14 +124,6 @@ def run_figures(run_dir: Path, frames_per_epoch: int, budgets_frames: tuple[int,
                    wall_s_per_1k=wall / frames * 1000)
         out["frames"] = int(frames)
     return out
-
-
-def _cell(values: list[float], digits: int) -> str:
-    values = [v for v in values if v is not None and not math.isnan(v)]
-    if not values:
-        return "-"
-    m, ci = mean_ci95(values)
-    return f"{m:.{digits}f}" + ("" if math.isnan(ci) else f" ± {ci:.{digits}f}") + f" (n={len(values)})"
 
 
 def _ppo_dirs(task: str, method: str) -> list[Path]:
@@ -151,7 +143,8 @@ def markdown(specs: list[RunSpec]) -> str:
            "First >= 0.95: env steps and training wall time (metrics.csv `wall_s`, evaluation not counted) "
            f"at the first snapshot whose 1,000-episode success reached 0.95 (SAC: snapshots every 25k env steps, "
            f"those with a quick 100-episode evaluation >= {SCREEN} evaluated in order). Cost: training seconds per "
-           "1,000 env steps, split into collection (env + policy) and updates.", ""]
+           "1,000 env steps, split into collection (env + policy) and updates. "
+           f"Cells: {CELL_CAPTION}.", ""]
     done = sum(state_of(r)[0] == "done" for r in specs)
     out += [f"State: {done} of {len(specs)} SAC runs trained to {specs[0].epochs if specs else EPOCHS} epochs.", ""]
     head = ("| task | method | algo | runs | success @100k | steps @100k | success @300k | steps @300k | "
@@ -167,15 +160,17 @@ def markdown(specs: list[RunSpec]) -> str:
                             if r.entry.env == task and r.method == method and state_of(r)[0] != "missing"]
                 cells = []
                 for f in budgets:
-                    cells.append(_cell([x[f][0] for x in figs if f in x], 3))
-                    cells.append(_cell([x[f][1] for x in figs if f in x], 1))
+                    at = [x[f] for x in figs if f in x]
+                    limit = max((a[2] for a in at if a[2] is not None), default=None)  # failures count it
+                    cells.append(mean_ci_cell([a[0] for a in at], ".3f", 0.0, 1.0))
+                    cells.append(mean_ci_cell([a[1] for a in at], ".1f", 0.0, limit))
                 reached = [x for x in figs if x["first95_frames"] is not None]
                 never = [x for x in figs if x["first95_frames"] is None]
-                first = _cell([x["first95_frames"] for x in reached], 0)
+                first = mean_ci_cell([x["first95_frames"] for x in reached], ".0f", 0.0)
                 if never:
                     first += f"; not reached by {len(never)} run(s) (to {max(x.get('frames', 0) for x in never):,} steps)"
-                wall = _cell([x["first95_wall_min"] for x in reached], 1)
-                cost = [_cell([x.get(k) for x in figs], 2) for k in ("collect_s_per_1k", "update_s_per_1k", "wall_s_per_1k")]
+                wall = mean_ci_cell([x["first95_wall_min"] for x in reached], ".1f", 0.0)
+                cost = [mean_ci_cell([x.get(k) for x in figs], ".2f", 0.0) for k in ("collect_s_per_1k", "update_s_per_1k", "wall_s_per_1k")]
                 out.append(f"| {task} | {method} | {algo} | {len(figs)} | " + " | ".join(cells)
                            + f" | {first} | {wall} | " + " | ".join(cost) + " |")
     out.append("")

@@ -6,7 +6,6 @@ and evaluation commands behind every number."""
 from __future__ import annotations
 
 import datetime
-import math
 from collections import defaultdict
 from pathlib import Path
 
@@ -15,7 +14,8 @@ from msvf_rl.experiments.grid import GRID, ROBUSTNESS, RunSpec
 from msvf_rl.experiments.state import eval_results, evaluated_snapshots, load_manifest, state_of, stranded_at, \
     train_commands
 from msvf_rl.training.config import ENVS
-from msvf_rl.training.report import Run, cost_markdown, find_runs, mean_ci95, ordering_markdown, tables_markdown
+from msvf_rl.training.report import (CELL_CAPTION, Run, cost_markdown, find_runs, mean_ci_cell,
+                                     ordering_markdown, tables_markdown)
 from msvf_rl.training.run_files import atomic_write_text
 
 # Written by benchmarks/prior_ablation.py and docs of the demonstrations work; appended to DOCS.
@@ -59,13 +59,6 @@ What differs by construction (the numbers above are ours, measured; the thesis r
 """
 
 
-def _fmt(values: list[float]) -> str:
-    if not values:
-        return "-"
-    m, ci = mean_ci95(values)
-    return f"{m:.2f} ± {'n/a' if math.isnan(ci) else f'{ci:.2f}'} (n={len(values)})"
-
-
 def robustness_markdown(grid_runs: list[RunSpec]) -> str:
     """Per env: success of every cell's last evaluated snapshot under each stress condition."""
     lines = []
@@ -94,7 +87,7 @@ def robustness_markdown(grid_runs: list[RunSpec]) -> str:
                         vals[name].append(x["success_rate"])
                         epochs[name].add(snaps[-1])
             lines.append(f"| {block} | {method} | " + " | ".join(
-                _fmt(vals[n]) + (f" @{'/'.join(map(str, sorted(epochs[n])))}" if vals[n] else "")
+                mean_ci_cell(vals[n], ".2f", 0.0, 1.0) + (f" @{'/'.join(map(str, sorted(epochs[n])))}" if vals[n] else "")
                 for n in ["training starts", *(c.tag for c in conds)]) + " |")
         lines.append("")
         for c in conds:
@@ -124,9 +117,8 @@ def _target_lines(evaluated: list[Run]) -> str:
         if not finals:
             lines.append(f"- msvf_residual on {env}: no evaluated run yet (target success >= 0.95).")
             continue
-        m, ci = mean_ci95(finals)
         verdict = "meets" if min(finals) >= 0.95 else "misses"
-        lines.append(f"- msvf_residual on {env}: success {m:.3f}" + ("" if math.isnan(ci) else f" ± {ci:.3f}")
+        lines.append(f"- msvf_residual on {env}: success {mean_ci_cell(finals, '.3f', 0.0, 1.0)}"
                      + f" over {len(finals)} seed(s) at epoch {max(max(r.evals) for r in rs)}, lowest seed "
                      f"{min(finals):.3f}: {verdict} the target >= 0.95 (thesis 1.00).")
     return "\n".join(lines) + "\n"
@@ -147,8 +139,8 @@ def _header(root: Path, docs: Path, n_runs: int, counts: dict[str, int], args) -
                f"`python -m msvf_rl.evaluate run=<that dir>`, and a fresh clone continues the grid from there."
                if archive else "") + "\n",
             f"**Grid state: {counts['done']} of {n_runs} runs finished, {counts['partial']} partial, "
-            f"{counts['missing']} missing.** Tables show mean ± 95 % confidence interval over the evaluated seeds "
-            f"(n = seeds), `@N` the epoch, the thesis' value in brackets; `-` marks a cell without an "
+            f"{counts['missing']} missing.** Cells: {CELL_CAPTION}; "
+            f"`@N` the epoch, the thesis' value in brackets; `-` marks a cell without an "
             f"evaluated run. Evaluation: {args.episodes} stochastic episodes per snapshot "
             "(`python -m msvf_rl.evaluate`, eval seed 12345: every snapshot sees the same starts), the step "
             "limit counted for failures, as in the thesis (5.1.3).\n"]

@@ -143,12 +143,29 @@ def thesis_tables() -> dict:
     return json.loads(resources.files("msvf_rl.training").joinpath("thesis_tables.json").read_text())
 
 
-def _cell(values: list[float], fmt: str) -> str:
+CELL_CAPTION = ("mean ± 95 % t-interval over seeds, or `mean [low, high]` where that interval leaves the "
+                "feasible range (rates [0, 1], steps [0, step limit], times and counts >= 0) and is shown cut "
+                "to it; n = seeds")
+
+
+def mean_ci_cell(values: list[float], fmt: str, low: float | None = None, high: float | None = None) -> str:
+    """A table cell over seeds: ``mean ± half-width (n=k)`` with the 95 % t-interval, or
+    ``mean (n=1)``. Where the interval leaves the feasible range ``[low, high]`` (a rate's
+    [0, 1], a count's >= 0) the cell shows the interval intersected with it, ``mean [a, b] (n=k)``:
+    the true mean lies in that range anyway, so the intersection keeps the 95 % coverage, while
+    ``0.58 ± 5.30`` over two seeds would print a rate interval of [-4.7, 5.9]."""
+    values = [v for v in values if v is not None and not math.isnan(v)]
     if not values:
         return "-"
     m, ci = mean_ci95(values)
-    ci_s = "n/a" if math.isnan(ci) else format(ci, fmt)
-    return f"{format(m, fmt)} ± {ci_s} (n={len(values)})"
+    n = f"(n={len(values)})"
+    if math.isnan(ci):
+        return f"{format(m, fmt)} {n}"
+    lo, hi = m - ci, m + ci
+    if (low is None or lo >= low) and (high is None or hi <= high):
+        return f"{format(m, fmt)} ± {format(ci, fmt)} {n}"
+    lo, hi = max(lo, low) if low is not None else lo, min(hi, high) if high is not None else hi
+    return f"{format(m, fmt)} [{format(lo, fmt)}, {format(hi, fmt)}] {n}"
 
 
 def _last_common_epoch(rs: list[Run]) -> int | None:
@@ -179,9 +196,9 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
     for block in sorted({r.block for r in runs}):
         envs = [e for e in ENVS if any(k[0] == block and k[1] == e for k in groups)]
         methods = [m for m in METHODS if any(k[0] == block and k[2] == m for k in groups)]
-        for metric, key, fmt, title in (
-            ("steps", "mean_steps", ".2f", "Steps to insert (thesis table 5.1 form)"),
-            ("success", "success_rate", ".2f", "Success rate (thesis table 5.2 form)"),
+        for metric, key, fmt, high, title in (
+            ("steps", "mean_steps", ".2f", None, "Steps to insert (thesis table 5.1 form)"),
+            ("success", "success_rate", ".2f", 1.0, "Success rate (thesis table 5.2 form)"),
         ):
             lines.append(f"### {block}: {title}\n")
             lines.append("| method | " + " | ".join(envs) + " |")
@@ -195,7 +212,7 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                     if len(counts) > 1:  # a 5-episode evaluation is no sample of a 100-episode one
                         cell = f"not averaged: {_mixed(counts)} (n={len(vals)}) @{ep}"
                     else:
-                        cell = _cell(vals, fmt) + (f" @{ep}" if ep is not None and vals else "")
+                        cell = mean_ci_cell(vals, fmt, 0.0, high) + (f" @{ep}" if ep is not None and vals else "")
                     if thesis is not None:
                         ref = thesis[metric].get(block, {}).get(m)
                         if ref is not None and ref[ENVS.index(e)] is not None:
