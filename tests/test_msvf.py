@@ -209,6 +209,9 @@ def convergence_time_bound(m: MSVFNominal, y0_max: float, tol: float) -> float:
     eps = tol * (1 - kappa)^steps guarantees |x| <= tol.
     """
     rho, s_min = m.rho, m.s_min  # both speed options are bounded below by s_min
+    a = m.latent_gains()
+    if a is not None:  # diagonal gain: d|y|/dt <= -s_min min(a) |y| / sqrt(|y|^2 + rho^2)
+        s_min = s_min * a.min().item()
     eps = tol * (1 - m.kappa) ** m.steps
 
     def phi(u):
@@ -259,21 +262,26 @@ def integrate_until_goal(m: MSVFNominal, x: torch.Tensor, tol: float = 1e-3, eta
 @pytest.mark.timeout(1800)  # 95-260 s per case measured at load 3-5; far above that
 # The CI budget (each init costs ~40 s quiet: two phases, 1,000 starts): 2 inits on the harder
 # manifold for both speeds, 1 on R2xSO2 (5 inits per case once, then 3, then 2).
-@pytest.mark.parametrize("manifold,speed,inits", [("R2xSO2", "exp_tanh", 1), ("R3xSO3", "exp_tanh", 2),
-                                                  ("R3xSO3", "min_softplus", 2)])
-def test_stability_random_inits_and_after_regression(manifold, speed, inits):
+# The diagonal latent gain: 1 init on the harder manifold.
+@pytest.mark.parametrize("manifold,speed,inits,gain", [("R2xSO2", "exp_tanh", 1, "isotropic"),
+                                                       ("R3xSO3", "exp_tanh", 2, "isotropic"),
+                                                       ("R3xSO3", "min_softplus", 2, "isotropic"),
+                                                       ("R3xSO3", "min_softplus", 1, "diagonal")])
+def test_stability_random_inits_and_after_regression(manifold, speed, inits, gain):
     """Random inits (``inits``), each checked at init and after 500 Adam steps (lr 1e-2) regressing the
     field (+ fix-center loss) onto a random non-stable target field on the training region
     (positions in [-1, 1]^n, any rotation): 1,000 starts on 10x the training region in position
     and rotation angles up to pi - 0.01 all reach the goal within the time bound, with
-    d|F(x(t))|/dt < 0 at every point visited (cosine of F and its velocity <= -0.9)."""
+    d|F(x(t))|/dt < 0 at every point visited (cosine of F and its velocity <= -0.9; with a
+    diagonal gain ``a`` the exact cosine of ``y`` and ``-a * y`` is only bounded by Kantorovich's
+    ``-2 sqrt(min a max a) / (min a + max a)``, so 0.9 of that)."""
     tol = 1e-3
     gen = torch.Generator().manual_seed(7)
     starts = sample_tangent(manifold, 1000, pos_scale=10.0, max_angle=math.pi - 0.01, generator=gen)
     n = TANGENT_DIM[manifold]
     for seed in range(inits):
         torch.manual_seed(100 + seed)
-        m = MSVFNominal(manifold, speed=speed)
+        m = MSVFNominal(manifold, speed=speed, latent_gain=gain)
         target_net = torch.nn.Sequential(torch.nn.Linear(n, 32), torch.nn.Tanh(), torch.nn.Linear(32, n))
         for phase in ("init", "trained"):
             if phase == "trained":
@@ -289,11 +297,16 @@ def test_stability_random_inits_and_after_regression(manifold, speed, inits):
             with torch.no_grad():
                 y0_max = m.diffeo(starts).norm(dim=-1).max().item()
             bound = convergence_time_bound(m, y0_max, tol)
-            reach, worst_cos = integrate_until_goal(m, starts, tol)
-            label = f"{manifold} {speed} seed {seed} {phase}"
+            reach, worst_cos = integrate_until_goal(m, starts, tol, max_iter=3000 if gain == "isotropic" else 20000)
+            label = f"{manifold} {speed} {gain} seed {seed} {phase}"
+            cos_max = -0.9
+            if (a := m.latent_gains()) is not None:
+                lo, hi = a.min().item(), a.max().item()
+                cos_max = -0.9 * 2 * math.sqrt(lo * hi) / (lo + hi)
+                label += f" (gains {lo:.3g}..{hi:.3g})"
             assert not reach.isnan().any(), f"{label}: {int(reach.isnan().sum())} trajectories did not converge"
             assert reach.max().item() <= bound, f"{label}: reach {reach.max().item():.1f} > bound {bound:.1f}"
-            assert worst_cos <= -0.9, f"{label}: d|F|/dt not clearly negative everywhere (cosine {worst_cos:.4f})"
+            assert worst_cos <= cos_max, f"{label}: d|F|/dt not clearly negative everywhere (cosine {worst_cos:.4f})"
             assert m.fallback_count == 0
             print(f"{label}: max reach time {reach.max().item():.1f} <= bound {bound:.1f}, "
                   f"max |F(x0)| {y0_max:.1f}, worst descent cosine {worst_cos:.6f}")
@@ -349,11 +362,61 @@ def test_linear_nominal_is_minus_x(manifold):
     assert not list(lin.parameters())
 
 
+def _identity_diffeo(m: MSVFNominal) -> MSVFNominal:
+    """H constant (last layer zero), so H~ = H - H(0) = 0 and F is the identity."""
+    with torch.no_grad():
+        m.h_layers[-1].weight.zero_()
+        m.h_layers[-1].bias.zero_()
+    return m
+
+
+@torch.no_grad()
+def _lateral_ratio_when_axial_halves(m: MSVFNominal, x0: torch.Tensor, dt: float = 0.05) -> float:
+    """Euler steps (dt * lateral rate <= 0.05 * 4 e < 1: no overshoot) until the axial error halves."""
+    x = x0.clone()
+    while x[0, 0] > x0[0, 0] / 2:
+        x = x + dt * m.field(x)
+    return (x[0, 1] / x[0, 0]).abs().item()  # lateral / axial
+
+
+def test_diagonal_latent_gain_funnels_onto_the_axis_where_isotropic_cannot():
+    """Any isotropic MSVF approaches the goal along straight lines near it (a conjugate of -s I
+    is -s I); with F the identity its paths are straight rays. A diagonal gain with a lateral
+    rate 20x the axial one closes the lateral error long before the axial one: the line-up-
+    then-slide-in motion of an insertion."""
+    x0 = torch.tensor([[0.3, 0.1, 0.0]])  # axial 0.3, lateral 0.1 (R2xSO2 goal frame)
+    torch.manual_seed(0)
+    iso = _identity_diffeo(MSVFNominal("R2xSO2"))
+    diag = _identity_diffeo(MSVFNominal("R2xSO2", latent_gain="diagonal"))
+    a = torch.tensor([0.2, 4.0, 4.0])
+    with torch.no_grad():
+        diag.gain_raw.copy_(torch.log((a - diag.a_min) / (1 - diag.a_min)))
+    assert torch.allclose(diag.latent_gains(), a)
+    assert _lateral_ratio_when_axial_halves(iso, x0) == pytest.approx(1 / 3, rel=1e-4)  # still on the ray
+    assert _lateral_ratio_when_axial_halves(diag, x0) < 1e-4  # exact field: (1/3) 0.5**19 ~ 6e-7
+
+
+def test_diagonal_latent_gain_starts_isotropic_and_isotropic_state_dicts_are_unchanged():
+    torch.manual_seed(3)
+    iso = MSVFNominal("R3xSO3")
+    diag = MSVFNominal("R3xSO3", latent_gain="diagonal")
+    assert "gain_raw" not in iso.state_dict() and iso.latent_gains() is None  # old checkpoints still load
+    missing, unexpected = diag.load_state_dict(iso.state_dict(), strict=False)
+    assert missing == ["gain_raw"] and not unexpected
+    x = sample_tangent("R3xSO3", 64)
+    assert torch.allclose(diag.field(x), iso.field(x))  # a = 1 at init
+    with pytest.raises(ValueError, match="latent_gain 'full'.*valid: \\['isotropic', 'diagonal'\\]"):
+        MSVFNominal("R3xSO3", latent_gain="full")
+    with pytest.raises(ValueError, match="a_min"):
+        MSVFNominal("R3xSO3", latent_gain="diagonal", a_min=0.0)
+
+
 @pytest.mark.parametrize("kwargs", [
     dict(speed="softplus", center="penalty", lipschitz=False),
     dict(solver="rk4"),
     dict(rho=0.0),
     dict(hidden=(16,), steps=3),
+    dict(latent_gain="diagonal", speed="min_softplus"),
 ])
 def test_options_build_and_run(kwargs):
     m = MSVFNominal("R3xSO3", **kwargs)

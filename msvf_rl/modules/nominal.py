@@ -37,6 +37,7 @@ _SPEEDS = ("exp_tanh", "softplus", "min_softplus")
 # "unrolled" (solve_unrolled: plain tensor ops only, for torch.export / ONNX).
 PULLBACK_SOLVERS = ("lu", "unrolled")
 _CENTERS = ("construction", "penalty")
+_LATENT_GAINS = ("isotropic", "diagonal")
 
 
 def solve_unrolled(a: torch.Tensor, b: torch.Tensor):
@@ -152,6 +153,18 @@ class MSVFNominal(nn.Module):
     no upper cap, so a gain PPO wants is a gain it can reach (``exp_tanh`` saturates at e).
     Along a trajectory of the field, ``d|F(x)|/dt = -s |y| / sqrt(|y|^2 + rho^2) < 0``.
 
+    ``latent_gain="diagonal"``: ``g(y) = -s(y) * (a * y) / sqrt(|y|^2 + rho^2)`` with a learned
+    per-coordinate gain ``a_i = a_min + (1 - a_min) exp(p_i)`` (``a = 1`` at ``p = 0``, so it
+    starts as the isotropic field; log-scale, so a regression reaches ratios of 30 in a few
+    thousand Adam steps). Still stable for any parameters: ``d|y|^2/dt = -2 s sum_i a_i y_i^2
+    / sqrt(|y|^2 + rho^2) < 0`` (``a_i >= a_min > 0``), the ball ``theta <= pi`` stays invariant,
+    and the linearisation at the goal is ``-(s/rho) J^-1 diag(a) J``: convergence rates that
+    differ by direction. That is what an insertion needs and the isotropic field cannot give
+    (every MSVF of the isotropic kind approaches the goal along straight lines from all
+    directions; a lateral rate 30x the axial one funnels the object onto the insertion axis
+    first: the fixed field ``-diag(0.5, 30, 30) x`` alone inserts on Box2D, ``-x`` does not,
+    docs/results.md "Priors from demonstrations").
+
     Jacobian ``J_F`` is propagated in forward mode alongside the solver steps
     (``J <- J + h J_f(y) J`` for Euler) through the MLP's layers, as matmuls folded over the batch
     (not autograd.functional / jacfwd); it is differentiable with ordinary autograd. Pullback:
@@ -178,6 +191,8 @@ class MSVFNominal(nn.Module):
         kappa: float = 0.5,
         speed_hidden: Sequence[int] | None = None,
         s_min: float = math.exp(-1.0),
+        latent_gain: str = "isotropic",
+        a_min: float = 0.01,
         negative_slope: float = 0.01,
         goal_pose: torch.Tensor | None = None,
         fix_center_w: float = 1.5,
@@ -200,6 +215,10 @@ class MSVFNominal(nn.Module):
             raise ValueError(f"unknown solver {solver!r}; valid: {sorted(_SOLVERS)}")
         if speed not in _SPEEDS:
             raise ValueError(f"unknown speed {speed!r}; valid: {list(_SPEEDS)}")
+        if latent_gain not in _LATENT_GAINS:
+            raise ValueError(f"unknown latent_gain {latent_gain!r}; valid: {list(_LATENT_GAINS)}")
+        if not 0.0 < a_min < 1.0:
+            raise ValueError(f"a_min must be in (0, 1) (the gain at p = 0 is 1), got {a_min}")
         if center not in _CENTERS:
             raise ValueError(f"unknown center {center!r}; valid: {list(_CENTERS)}")
         if len(hidden) < 1:
@@ -238,6 +257,10 @@ class MSVFNominal(nn.Module):
             width = w
         s_layers.append(nn.Linear(width, 1))
         self.speed_net = nn.Sequential(*s_layers)
+        # Only a diagonal gain has the parameter, so isotropic checkpoints keep their state_dict.
+        self.latent_gain, self.a_min = latent_gain, float(a_min)
+        if latent_gain == "diagonal":
+            self.gain_raw = nn.Parameter(torch.zeros(n))
 
     # --- diffeomorphism -------------------------------------------------------------------
 
@@ -374,10 +397,17 @@ class MSVFNominal(nn.Module):
             return self.s_min + nn.functional.softplus(raw + self._s_shift)
         return nn.functional.softplus(raw)
 
+    def latent_gains(self) -> torch.Tensor | None:
+        """The per-coordinate gains ``a`` (n,) of ``latent_gain="diagonal"``, else None."""
+        if self.latent_gain != "diagonal":
+            return None
+        return self.a_min + (1.0 - self.a_min) * torch.exp(self.gain_raw)
+
     def latent_field(self, y: torch.Tensor) -> torch.Tensor:
         s = self.latent_speed(y)
         norm = ((y * y).sum(-1, keepdim=True) + self.rho**2).sqrt().clamp_min(1e-12)
-        return -s * y / norm
+        a = self.latent_gains()
+        return -s * (y if a is None else a * y) / norm
 
     def _guard(self, jac, sign, logabsdet):
         """Rows to solve by damped least squares (see the class docstring)."""
