@@ -10,7 +10,10 @@ Options: ``env=<task>`` (needed for an MCAP recording; else read from the demons
 checked), ``learn_rotation`` (must match the demonstrations), ``iterations`` (2000), ``lr``,
 ``seed``, ``eval_episodes``, ``num_envs``, ``threads``. ``policy.msvf`` defaults to
 ``speed=min_softplus`` (a gain without a cap, so the fitted field can be as fast as the
-demonstrator near the goal); any MSVFNominal option may be given.
+demonstrator near the goal) and ``latent_gain=diagonal`` (one convergence rate per direction:
+an isotropic MSVF approaches the goal along straight lines and cannot line the object up
+before it reaches the opening; measured in docs/results.md "Priors from demonstrations");
+any MSVFNominal option may be given.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ PROG = "msvf_rl.pretrain"
 
 @dataclass
 class PretrainPolicy:
-    msvf: Dict[str, Any] = field(default_factory=lambda: {"speed": "min_softplus"})
+    msvf: Dict[str, Any] = field(default_factory=lambda: {"speed": "min_softplus", "latent_gain": "diagonal"})
 
 
 @dataclass
