@@ -15,7 +15,7 @@ from msvf_rl.experiments.__main__ import main as experiments_main
 from msvf_rl.experiments.cli import ablation_main, grid_main, offpolicy_main
 from msvf_rl.experiments.curves import curve, plot_learning_curves, pooled_success, wilson_interval
 from msvf_rl.experiments.grid import GRID, expand, select, unknown_words
-from msvf_rl.training.report import Run, mean_ci95, mean_ci_cell
+from msvf_rl.training.report import Run, mean_ci95, mean_ci_cell, step_limit
 
 
 # ----------------------------------------------------------------------------- success bands
@@ -101,6 +101,10 @@ def test_seed_cell_keeps_a_rate_interval_inside_zero_one():
     # an interval inside the range keeps the symmetric form; one seed has no interval
     assert mean_ci_cell([0.95, 0.97, 0.96], ".3f", 0.0, 1.0) == "0.960 ± 0.025 (n=3)"
     assert mean_ci_cell([0.5], ".2f", 0.0, 1.0) == "0.50 (n=1)"
+    # steps are bounded by the results' step limit (failures count it)
+    assert step_limit([{"max_steps": 300}, {"max_steps": 400}, {"episodes": 5}]) == 400
+    assert step_limit([{}]) is None
+    assert mean_ci_cell([45.0, 333.0], ".1f", 0.0, 400) == "189.0 [0.0, 400.0] (n=2)"
     # a count bounded only below: only the low end is cut
     assert mean_ci_cell([25_000, 175_000], ".0f", 0.0) == "100000 [0, 1052950] (n=2)"
     assert mean_ci_cell([], ".2f") == "-" and mean_ci_cell([math.nan, None], ".2f") == "-"
@@ -213,7 +217,8 @@ def test_offpolicy_figures_first_success_budgets_and_cost(tmp_path):
     _fake_run(tmp_path, rows, {25: (0.5, 250.0), 100: (0.9, 120.0), 150: (0.96, 80.0), 300: (1.0, 60.0)})
     f = offpolicy.run_figures(tmp_path, 1000, (100_000, 300_000))
     assert f["first95_frames"] == 150_000 and f["first95_wall_min"] == pytest.approx(600 / 60)
-    assert f[100_000] == (0.9, 120.0, None) and f[300_000] == (1.0, 60.0, None)  # (no max_steps in these)
+    assert (f[100_000]["success_rate"], f[100_000]["mean_steps"]) == (0.9, 120.0)
+    assert (f[300_000]["success_rate"], f[300_000]["mean_steps"]) == (1.0, 60.0)
     assert (f["collect_s_per_1k"], f["update_s_per_1k"], f["wall_s_per_1k"]) == pytest.approx((1.0, 3.0, 4.0))
     # a PPO grid run: 10,000 frames an epoch, no update_s column (update = wall - collect)
     ppo = tmp_path / "ppo"

@@ -15,7 +15,7 @@ from msvf_rl.experiments.grid import Entry, RunSpec, expand
 from msvf_rl.experiments.state import eval_results, snapshots, state_of
 from msvf_rl.training.run_files import epoch_of
 from msvf_rl.experiments.sweep import ensure_evaluated
-from msvf_rl.training.report import CELL_CAPTION, mean_ci95, mean_ci_cell
+from msvf_rl.training.report import CELL_CAPTION, mean_ci95, mean_ci_cell, step_limit
 
 TASKS = ("box3d", "franka_box")
 SEEDS = (0, 1, 2)
@@ -119,9 +119,7 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
         rs = arms.get(arm, [])
         at = [[x for r in rs if (x := _result(r, e))] for e in REPORT_EPOCHS]
         succ = [mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in at]
-        # failures count the step limit, so it bounds the mean from above
-        steps = [mean_ci_cell([x["mean_steps"] for x in xs], ".1f", 0.0,
-                              max((x["max_steps"] for x in xs if "max_steps" in x), default=None)) for xs in at]
+        steps = [mean_ci_cell([x["mean_steps"] for x in xs], ".1f", 0.0, step_limit(xs)) for xs in at]
         first = ", ".join(f"s{r.seed}: {_first_over(r)}" for r in rs if eval_results(r))
         out.append(f"| {arm} | " + " | ".join(succ + steps) + f" | {first or '-'} |")
     out += ["", f"MSVF diagnostics at @{EPOCHS} (metrics.csv, measured on the epoch's training batch): "

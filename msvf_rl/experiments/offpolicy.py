@@ -28,7 +28,7 @@ from pathlib import Path
 from msvf_rl.experiments.grid import Entry, RunSpec, expand
 from msvf_rl.experiments.state import snapshots, state_of
 from msvf_rl.experiments.sweep import ensure_evaluated
-from msvf_rl.training.report import CELL_CAPTION, mean_ci_cell
+from msvf_rl.training.report import CELL_CAPTION, mean_ci_cell, step_limit
 
 TASKS = ("box2d", "box3d", "franka_box")
 METHODS = ("linear_residual", "msvf_residual")
@@ -99,7 +99,7 @@ def _evaluated(run_dir: Path) -> dict[int, dict]:
 
 
 def run_figures(run_dir: Path, frames_per_epoch: int, budgets_frames: tuple[int, ...]) -> dict:
-    """first95_frames, first95_wall_min, success/steps at each budget (env steps), collect
+    """first95_frames, first95_wall_min, the evaluation result at each budget (env steps), collect
     and update seconds per 1k env steps (from metrics.csv)."""
     rows = _metrics(run_dir)
     by_epoch = {int(r["epoch"]): r for r in rows}
@@ -113,7 +113,7 @@ def run_figures(run_dir: Path, frames_per_epoch: int, budgets_frames: tuple[int,
     for f in budgets_frames:
         e = f // frames_per_epoch
         if f % frames_per_epoch == 0 and e in ev:
-            out[f] = (ev[e]["success_rate"], ev[e]["mean_steps"], ev[e].get("max_steps"))
+            out[f] = ev[e]
     if rows:
         frames = _float(rows[-1]["frames"])
         collect = sum(_float(r["collect_s"]) for r in rows)
@@ -161,9 +161,8 @@ def markdown(specs: list[RunSpec]) -> str:
                 cells = []
                 for f in budgets:
                     at = [x[f] for x in figs if f in x]
-                    limit = max((a[2] for a in at if a[2] is not None), default=None)  # failures count it
-                    cells.append(mean_ci_cell([a[0] for a in at], ".3f", 0.0, 1.0))
-                    cells.append(mean_ci_cell([a[1] for a in at], ".1f", 0.0, limit))
+                    cells.append(mean_ci_cell([a["success_rate"] for a in at], ".3f", 0.0, 1.0))
+                    cells.append(mean_ci_cell([a["mean_steps"] for a in at], ".1f", 0.0, step_limit(at)))
                 reached = [x for x in figs if x["first95_frames"] is not None]
                 never = [x for x in figs if x["first95_frames"] is None]
                 first = mean_ci_cell([x["first95_frames"] for x in reached], ".0f", 0.0)

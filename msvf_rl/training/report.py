@@ -161,10 +161,10 @@ def mean_ci_cell(values: list[float], fmt: str, low: float | None = None, high: 
     n = f"(n={len(values)})"
     if math.isnan(ci):
         return f"{format(m, fmt)} {n}"
-    lo, hi = m - ci, m + ci
-    if (low is None or lo >= low) and (high is None or hi <= high):
+    lo = m - ci if low is None else max(m - ci, low)
+    hi = m + ci if high is None else min(m + ci, high)
+    if (lo, hi) == (m - ci, m + ci):
         return f"{format(m, fmt)} ± {format(ci, fmt)} {n}"
-    lo, hi = max(lo, low) if low is not None else lo, min(hi, high) if high is not None else hi
     return f"{format(m, fmt)} [{format(lo, fmt)}, {format(hi, fmt)}] {n}"
 
 
@@ -174,12 +174,18 @@ def _last_common_epoch(rs: list[Run]) -> int | None:
     return max(common) if common else None
 
 
-def _values(rs: list[Run], epoch: int | None, key: str) -> tuple[list[float], list]:
-    """The runs' ``key`` at ``epoch`` and the distinct episode counts behind them (None where a
+def _results(rs: list[Run], epoch: int | None) -> tuple[list[dict], list]:
+    """The runs' results at ``epoch`` and the distinct episode counts behind them (None where a
     result does not say, e.g. training-batch success from metrics.csv)."""
     res = [(r.evals or r.curve)[epoch] for r in rs if epoch is not None and epoch in (r.evals or r.curve)]
     counts = sorted({x.get("episodes") for x in res}, key=lambda c: (c is None, c or 0))
-    return [x[key] for x in res], counts
+    return res, counts
+
+
+def step_limit(results: list[dict]) -> int | None:
+    """The largest ``max_steps`` of evaluation results (None if none says): failures count it,
+    so it bounds a mean steps-to-insert from above (the ``high`` of :func:`mean_ci_cell`)."""
+    return max((x["max_steps"] for x in results if x.get("max_steps") is not None), default=None)
 
 
 def _mixed(counts: list) -> str:
@@ -196,9 +202,9 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
     for block in sorted({r.block for r in runs}):
         envs = [e for e in ENVS if any(k[0] == block and k[1] == e for k in groups)]
         methods = [m for m in METHODS if any(k[0] == block and k[2] == m for k in groups)]
-        for metric, key, fmt, high, title in (
-            ("steps", "mean_steps", ".2f", None, "Steps to insert (thesis table 5.1 form)"),
-            ("success", "success_rate", ".2f", 1.0, "Success rate (thesis table 5.2 form)"),
+        for metric, key, fmt, title in (
+            ("steps", "mean_steps", ".2f", "Steps to insert (thesis table 5.1 form)"),
+            ("success", "success_rate", ".2f", "Success rate (thesis table 5.2 form)"),
         ):
             lines.append(f"### {block}: {title}\n")
             lines.append("| method | " + " | ".join(envs) + " |")
@@ -208,7 +214,9 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                 for e in envs:
                     rs = groups.get((block, e, m), [])
                     ep = _last_common_epoch(rs) if epoch is None else epoch
-                    vals, counts = _values(rs, ep, key)
+                    res, counts = _results(rs, ep)
+                    vals = [x[key] for x in res]
+                    high = 1.0 if metric == "success" else step_limit(res)
                     if len(counts) > 1:  # a 5-episode evaluation is no sample of a 100-episode one
                         cell = f"not averaged: {_mixed(counts)} (n={len(vals)}) @{ep}"
                     else:
@@ -247,7 +255,8 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
         for ep in dict.fromkeys(last_common if e is None else e for e in epochs):
             stats, mixed = {}, []
             for m, rs in by_method.items():
-                vals, counts = _values(rs, ep, "mean_steps")
+                res, counts = _results(rs, ep)
+                vals = [x["mean_steps"] for x in res]
                 if len(counts) > 1:
                     mixed.append(f"{m}: {_mixed(counts)}, not ranked")
                 elif vals:
