@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from msvf_rl.experiments import ablation
+from msvf_rl.experiments import ablation, priors
 from msvf_rl.experiments.__main__ import main as experiments_main
-from msvf_rl.experiments.cli import ablation_main, grid_main, offpolicy_main
+from msvf_rl.experiments.cli import ablation_main, grid_main, offpolicy_main, priors_main
 from msvf_rl.experiments.curves import curve, plot_learning_curves, pooled_success, wilson_interval
 from msvf_rl.experiments.grid import GRID, expand, select, unknown_words
 from msvf_rl.training.report import Run, mean_ci95, mean_ci_cell, step_limit
@@ -134,7 +134,22 @@ def test_ablation_runs_seed_by_seed_with_their_arms(tmp_path):
     assert r.entry.block == "ablation" and r.epochs == 150
 
 
-@pytest.mark.parametrize("main", [grid_main, ablation_main, offpolicy_main])
+def test_priors_runs_start_each_arm_from_its_own_seeds_prior(tmp_path):
+    runs = priors.priors_runs(tmp_path)
+    assert len(runs) == len(priors.TASKS) * len(priors.ARMS) * len(priors.SEEDS)
+    assert [(r.seed, r.entry.env, priors.arm_of(r)) for r in runs[:3]] == [(0, "box3d", a) for a in priors.ARMS]
+    by_id = {r.id: r for r in runs}
+    fit = tmp_path / "fits" / "franka_box" / "seed_2"
+    prior = by_id["franka_box_prior/msvf_residual/seed_2"].overrides
+    assert f"policy.nominal_init={fit / 'nominal.pt'}" in prior and "policy.nominal_limit=true" in prior
+    assert f"policy.log_std_init={priors.LOG_STD}" in prior
+    bc = by_id["franka_box_bc_mlp/mlp/seed_2"].overrides
+    assert f"policy.bc_init={fit / 'demos'}" in bc and "policy=mlp" in bc
+    scratch = by_id["franka_box_scratch/msvf_residual/seed_2"].overrides
+    assert not any("init" in o or "log_std" in o for o in scratch)
+
+
+@pytest.mark.parametrize("main", [grid_main, ablation_main, offpolicy_main, priors_main])
 def test_cli_rejects_an_unknown_only_word(main, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--dry-run", "--root", str(tmp_path), "--archive", str(tmp_path / "none"), "--only", "box3d,box9d"])
@@ -145,7 +160,7 @@ def test_cli_rejects_an_unknown_only_word(main, tmp_path, capsys):
 
 def test_experiments_module_names_its_commands(capsys):
     assert experiments_main(["train"]) == 2
-    assert "python -m msvf_rl.experiments {grid,ablation,offpolicy} [options]; got 'train'" in capsys.readouterr().err
+    assert "python -m msvf_rl.experiments {grid,ablation,offpolicy,priors} [options]; got 'train'" in capsys.readouterr().err
 
 
 def test_ablation_dry_run_lists_every_run_with_its_command(tmp_path, capsys):
@@ -254,3 +269,24 @@ def test_offpolicy_evaluates_budgets_and_screened_snapshots_until_the_first_succ
     asked.clear()
     offpolicy.evaluate_offpolicy(r, 1000)
     assert asked == [100, 300, 75]
+
+
+def test_priors_study_records_demos_fits_the_prior_archives_and_reports_it(tmp_path, monkeypatch):
+    # The real commands (python -m msvf_rl.demos, python -m msvf_rl.pretrain), a tiny fit.
+    monkeypatch.setattr(priors, "FIT", ("iterations=3",))
+    monkeypatch.setattr(priors, "FIT_EVAL_EPISODES", 2)
+    root, archive = tmp_path / "root", tmp_path / "archive"
+    report = priors.ensure_prior(root, "box2d", 0)
+    assert report["task"] == "box2d" and report["iterations"] == 3
+    assert report["demos"]["episodes"] == priors.DEMOS and report["nominal_alone"]["episodes"] == 2
+    stamp = (root / "fits" / "box2d" / "seed_0" / "nominal.pt").stat().st_mtime_ns
+    assert priors.ensure_prior(root, "box2d", 0) == report  # done once, then read back
+    assert (root / "fits" / "box2d" / "seed_0" / "nominal.pt").stat().st_mtime_ns == stamp
+    priors.archive_priors(root, archive)
+    fresh = tmp_path / "fresh"
+    priors.restore_priors(fresh, archive)
+    assert priors.prior_report(fresh / "fits" / "box2d" / "seed_0") == report
+    monkeypatch.setattr(priors, "TASKS", ("box2d",))
+    text = priors.markdown([], fresh)
+    alone = report["nominal_alone"]
+    assert "| box2d | 1 | " in text and f"{alone['success_rate']:.3f} (n=1)" in text

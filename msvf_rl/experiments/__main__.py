@@ -1,14 +1,15 @@
-"""``python -m msvf_rl.experiments grid|ablation|offpolicy [options]``: the reproduction grid
-(``benchmarks/reproduce.py``), the prior ablation (``benchmarks/prior_ablation.py``) or SAC
-beside PPO (``benchmarks/offpolicy.py``)."""
+"""``python -m msvf_rl.experiments grid|ablation|offpolicy|priors [options]``: the reproduction
+grid (``benchmarks/reproduce.py``), the prior ablation (``benchmarks/prior_ablation.py``), SAC
+beside PPO (``benchmarks/offpolicy.py``) or residual RL from priors fitted to demonstrations
+(``benchmarks/priors_from_demos.py``)."""
 
 from __future__ import annotations
 
 import sys
 
-from msvf_rl.experiments.cli import ablation_main, grid_main, offpolicy_main
+from msvf_rl.experiments.cli import ablation_main, grid_main, offpolicy_main, priors_main
 
-COMMANDS = {"grid": grid_main, "ablation": ablation_main, "offpolicy": offpolicy_main}
+COMMANDS = {"grid": grid_main, "ablation": ablation_main, "offpolicy": offpolicy_main, "priors": priors_main}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,7 +9,7 @@ import datetime
 import sys
 from pathlib import Path
 
-from msvf_rl.experiments import ablation, offpolicy
+from msvf_rl.experiments import ablation, offpolicy, priors
 from msvf_rl.experiments.archive import archive_runs, restore_runs
 from msvf_rl.experiments.grid import GRID, expand, select, selection_words, unknown_words
 from msvf_rl.experiments.results import write_results
@@ -27,6 +27,9 @@ ABLATION_OUT = Path("docs/results/prior_ablation.md")
 OFFPOLICY_ROOT = Path("outputs/offpolicy")
 OFFPOLICY_ARCHIVE = Path("docs/results/offpolicy")
 OFFPOLICY_OUT = Path("docs/results/offpolicy.md")
+PRIORS_ROOT = Path("outputs/priors")
+PRIORS_ARCHIVE = Path("docs/results/priors")
+PRIORS_OUT = Path("docs/results/priors_study.md")
 
 GRID_USAGE = """Reproduce the thesis' comparison (tables 5.1 and 5.2) and test robustness beyond it.
 
@@ -172,10 +175,12 @@ def study_parser(prog: str | None, description: str, root: Path, archive: Path, 
     return p
 
 
-def study_main(p: argparse.ArgumentParser, argv: list[str] | None, runs, evaluate, markdown) -> int:
+def study_main(p: argparse.ArgumentParser, argv: list[str] | None, runs, evaluate, markdown,
+               prepare=None) -> int:
     """A study beside the grid: its runs (``runs(root, epochs)``), restored from the archive,
-    selected, listed (``--dry-run``) or trained and evaluated (``evaluate``), then its section
-    (``markdown``) written; returns the exit status (1 if a run failed)."""
+    selected, listed (``--dry-run``) or trained and evaluated (``evaluate``, after
+    ``prepare(args)(run)`` where given), then its section (``markdown``) written; returns the
+    exit status (1 if a run failed)."""
     args = p.parse_args(argv)
     specs = runs(args.root, args.epochs)
     bad = unknown_words(specs, args.only)
@@ -189,7 +194,8 @@ def study_main(p: argparse.ArgumentParser, argv: list[str] | None, runs, evaluat
             print(f"{r.id}: {state} ({have}/{r.epochs})  python -m msvf_rl.train {' '.join(r.overrides)}")
         return 0
     failures = [] if args.report_only else study_sitting(chosen, specs, args.root, args.archive, args.out,
-                                                         args.episodes, args.max_runs, evaluate, markdown)
+                                                         args.episodes, args.max_runs, evaluate, markdown,
+                                                         prepare(args) if prepare else None)
     atomic_write_text(args.out, markdown(specs))
     print(f"wrote {args.out}")
     for f in failures:
@@ -214,3 +220,22 @@ def offpolicy_main(argv: list[str] | None = None, prog: str | None = None) -> in
     p = study_parser(prog, offpolicy.__doc__.split("\n\n")[0], OFFPOLICY_ROOT, OFFPOLICY_ARCHIVE, OFFPOLICY_OUT,
                      offpolicy.EPOCHS, offpolicy.EPISODES)
     return study_main(p, argv, offpolicy.offpolicy_runs, offpolicy.evaluate_offpolicy, offpolicy.markdown)
+
+
+def priors_main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """``python benchmarks/priors_from_demos.py [options]`` (msvf_rl.experiments.priors):
+    residual PPO from priors fitted to demonstrations, beside PPO from scratch and the
+    behaviour-cloned MLP; returns the exit status (1 if a run failed)."""
+    p = study_parser(prog, priors.__doc__.split("\n\n")[0], PRIORS_ROOT, PRIORS_ARCHIVE, PRIORS_OUT,
+                     priors.EPOCHS, priors.EPISODES)
+    args, _ = p.parse_known_args(argv)
+    priors.restore_priors(args.root, args.archive)
+
+    def prepare(a):
+        def _prepare(r):
+            priors.ensure_prior(a.root, r.entry.env, r.seed)
+            priors.archive_priors(a.root, a.archive)
+        return _prepare
+
+    return study_main(p, argv, priors.priors_runs, priors.evaluate_priors,
+                      lambda specs: priors.markdown(specs, args.root), prepare)

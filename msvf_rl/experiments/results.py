@@ -19,7 +19,8 @@ from msvf_rl.training.report import (CELL_CAPTION, Run, cost_markdown, find_runs
 from msvf_rl.training.run_files import atomic_write_text
 
 # Written by benchmarks/prior_ablation.py and docs of the demonstrations work; appended to DOCS.
-EXTRA_SECTIONS = (Path("docs/results/prior_ablation.md"), Path("docs/results/priors_from_demos.md"))
+EXTRA_SECTIONS = (Path("docs/results/prior_ablation.md"), Path("docs/results/priors_from_demos.md"),
+                  Path("docs/results/priors_study.md"))
 
 DIFFERENCES = """## Differences from the thesis' setup
 

@@ -21,10 +21,11 @@ from msvf_rl.experiments.sweep import ensure_evaluated, ensure_trained, evaluate
 
 
 def study_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archive: Path, out: Path,
-                  episodes: int, max_runs: int | None, evaluate, markdown) -> list[str]:
+                  episodes: int, max_runs: int | None, evaluate, markdown, prepare=None) -> list[str]:
     """Train (at most ``max_runs``) and ``evaluate(run, episodes)`` the ``chosen`` runs of a
     study, archiving each run and rewriting ``out`` (``markdown(specs)``, the study's section
-    over all its runs) after it; returns one line per failed run (the others go on)."""
+    over all its runs) after it; returns one line per failed run (the others go on).
+    ``prepare(run)``, if given, runs before a run trains (e.g. fitting the prior it starts from)."""
     from msvf_rl.training.run_files import atomic_write_text
 
     failures, trained = [], 0
@@ -34,6 +35,8 @@ def study_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archi
             if state != "done":
                 if max_runs is not None and trained >= max_runs:
                     continue
+                if prepare is not None:
+                    prepare(r)
                 t0 = time.time()
                 print(f"[{r.id}] {state} ({have}/{r.epochs}): training ...", flush=True)
                 ensure_trained(r.dir, r.overrides, r.epochs)

@@ -1,0 +1,70 @@
+"""How much starting exploration noise does a policy that already inserts tolerate? (issue #24)
+
+    python benchmarks/prior_noise.py env=box3d policy=msvf_residual policy.nominal_limit=true \
+        policy.nominal_init=<nominal.pt> [--log-stds -0.5,-1,-1.5,-2,-3] [--episodes 200]
+    python benchmarks/prior_noise.py env=box3d policy=mlp policy.bc_init=<demos dir>
+
+Builds the epoch-0 actor exactly as ``python -m msvf_rl.train <overrides>`` would (the fitted
+nominal or the behaviour-cloned MLP, a zero residual) and runs it in the task with its mean
+action and then with every starting ``policy.log_std_init`` of ``--log-stds`` (sampled actions,
+as PPO collects them), ``--episodes`` each from the training start region (eval seed 12345).
+A prior that inserts with its mean action is worth little to PPO if the starting noise drowns
+it: log-std -0.5 is sigma 0.61, three times Box2D's 0.2 velocity limit. Prints one row per
+log-std and the largest log-std whose sampled success is within ``--keep`` (default 0.9) of the
+mean action's: the starting noise the priors study (msvf_rl.experiments.priors) uses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("overrides", nargs="+", help="python -m msvf_rl.train overrides (env=, policy=, ...)")
+    ap.add_argument("--log-stds", default="-0.5,-1,-1.5,-2,-2.5,-3", help="comma-separated starting log-stds")
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--num-envs", type=int, default=50)
+    ap.add_argument("--keep", type=float, default=0.9, help="fraction of the mean action's success to keep")
+    args = ap.parse_args(argv)
+    try:
+        log_stds = [float(s) for s in args.log_stds.split(",")]
+    except ValueError:
+        ap.error(f"--log-stds {args.log_stds!r} is not a comma-separated list of numbers")
+    import torch
+
+    from msvf_rl.api import compose_config
+    from msvf_rl.build import build_env, build_models, env_info
+    from msvf_rl.training.evaluation import run_episodes
+    from msvf_rl.training.pretrain import init_from_prior, prior_config
+
+    torch.set_num_threads(1)
+    rows = []
+    for ls in [None, *log_stds]:  # None: the mean action
+        cfg = compose_config([*args.overrides, f"policy.log_std_init={ls if ls is not None else -0.5}"])
+        prior_config(cfg)
+        env = build_env(cfg, num_envs=args.num_envs, seed=12345)
+        try:
+            info = env_info(env)
+            torch.manual_seed(cfg.seed)
+            actor, _, _ = build_models(cfg, info)
+            init_from_prior(cfg, actor, info)
+            t0 = time.time()
+            stats = run_episodes(env, actor, args.episodes, ls is None, info["max_steps"])
+        finally:
+            env.close()
+        rows.append((ls, stats))
+        label = "mean action" if ls is None else f"log-std {ls:g} (sigma {torch.tensor(ls).exp():.3f})"
+        print(f"{label}: success {stats.success_rate:.3f}, steps {stats.mean_steps:.1f} "
+              f"({stats.episodes} episodes, {time.time() - t0:.0f} s)", flush=True)
+    base = rows[0][1].success_rate
+    kept = [ls for ls, s in rows[1:] if s.success_rate >= args.keep * base]
+    print(f"\nmean action {base:.3f}; largest log-std keeping >= {args.keep:g} of it: "
+          + (f"{max(kept):g}" if kept else "none of those tried"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

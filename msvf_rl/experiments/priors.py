@@ -1,0 +1,196 @@
+"""Residual RL from priors fitted to demonstrations (issue #24), beside PPO from scratch.
+
+Per task of ``TASKS`` and seed of ``SEEDS``, the prior is made first, with the public commands:
+10 demonstrations (``python -m msvf_rl.demos env=<task> episodes=10 seed=<s>``) and the MSVF
+fitted to them (``python -m msvf_rl.pretrain ... FIT``, which also runs the fitted nominal alone
+for 1,000 episodes with its mean action), in ``<root>/fits/<task>/seed_<s>/``. Then PPO
+(thesis settings, ``EPOCHS`` epochs, snapshots every 5) trains the arms of ``ARMS``:
+
+- ``prior``: msvf_residual from the fitted nominal (``policy.nominal_init``, the nominal scaled
+  into the velocity limits as it was fitted), starting noise ``LOG_STD``;
+- ``scratch``: msvf_residual as in the reproduction grid (log-std -0.5);
+- ``bc_mlp``: the MLP behaviour-cloned on the same 10 demonstrations (``policy.bc_init``),
+  starting noise ``LOG_STD``.
+
+``LOG_STD`` was chosen with ``benchmarks/prior_noise.py``: the largest starting log-std at
+which the sampled epoch-0 policy keeps >= 0.9 of its mean action's success (measured in
+docs/results/priors_from_demos.md). Each snapshot of ``REPORT_EPOCHS`` is evaluated with 1,000
+stochastic episodes and 1,000 with the mean action (eval seed 12345). The runs are grid runs
+(block "priors", same layout, resume and archive); the priors are archived beside them
+(``<archive>/fits``: demonstrations, nominal checkpoint and its fit report, a few hundred kB).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from msvf_rl.experiments.grid import Entry, RunSpec, expand
+from msvf_rl.experiments.state import eval_results
+from msvf_rl.experiments.sweep import ensure_evaluated
+from msvf_rl.training.report import CELL_CAPTION, mean_ci_cell, step_limit
+
+TASKS = ("box3d", "franka_box", "franka_ubongo")
+SEEDS = (0, 1, 2)
+EPOCHS = 50
+REPORT_EPOCHS = (5, 10, 25, 50)
+EPISODES = 1000
+DEMOS = 10
+FIT = ("lr=1e-2", "iterations=3000")  # measured: box3d 0.806 alone, the default lr 3e-3 0.030
+FIT_EVAL_EPISODES = EPISODES  # the fitted nominal alone
+LOG_STD = -2.0
+# arm -> (method, overrides); "{prior}" / "{demos}" are the seed's nominal checkpoint / demonstrations.
+ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "prior": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior}",
+                                f"policy.log_std_init={LOG_STD}")),
+    "scratch": ("msvf_residual", ()),
+    "bc_mlp": ("mlp", ("policy.bc_init={demos}", f"policy.log_std_init={LOG_STD}")),
+}
+
+
+def prior_dir(root: Path, task: str, seed: int) -> Path:
+    return root / "fits" / task / f"seed_{seed}"
+
+
+def priors_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:
+    """Seed by seed, then task, then arm (a partial study has every arm of seed 0 first); each
+    run's overrides name its seed's prior."""
+    entries = [Entry(f"{task}_{arm}", task, (method,), SEEDS, epochs, "priors", ("eval_every=5", *ov))
+               for task in TASKS for arm, (method, ov) in ARMS.items()]
+    specs = expand(entries, root)
+    for r in specs:
+        d = prior_dir(root, r.entry.env, r.seed)
+        r.overrides = [o.format(prior=d / "nominal.pt", demos=d / "demos") for o in r.overrides]
+    return sorted(specs, key=lambda r: (r.seed, TASKS.index(r.entry.env), list(ARMS).index(arm_of(r))))
+
+
+def arm_of(r: RunSpec) -> str:
+    return r.entry.name[len(r.entry.env) + 1:]
+
+
+# ----------------------------------------------------------------------------- the priors
+def prior_commands(root: Path, task: str, seed: int) -> list[list[str]]:
+    d = prior_dir(root, task, seed)
+    return [[sys.executable, "-m", "msvf_rl.demos", f"env={task}", f"episodes={DEMOS}", f"seed={seed}",
+             f"out={d / 'demos'}"],
+            [sys.executable, "-m", "msvf_rl.pretrain", f"demos={d / 'demos'}", f"seed={seed}", *FIT,
+             f"eval_episodes={FIT_EVAL_EPISODES}", f"out={d / 'nominal.pt'}", "progress=false"]]
+
+
+def ensure_prior(root: Path, task: str, seed: int) -> dict:
+    """Record the demonstrations and fit the prior unless done; returns the fit report
+    (``nominal.json``) with the recording's figures under ``demos``."""
+    d = prior_dir(root, task, seed)
+    demos_cmd, fit_cmd = prior_commands(root, task, seed)
+    log = d.parent / f"{d.name}.log"
+    d.mkdir(parents=True, exist_ok=True)
+    if not (d / "demos" / "meta.json").is_file():
+        shutil.rmtree(d / "demos", ignore_errors=True)  # a half-written recording
+        _run(demos_cmd, log)
+    if not (d / "nominal.json").is_file():
+        _run(fit_cmd, log)
+    return prior_report(d)
+
+
+def prior_report(d: Path) -> dict:
+    fit = json.loads((d / "nominal.json").read_text())
+    fit["demos"] = json.loads((d / "demos" / "meta.json").read_text())
+    return fit
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    with open(log, "a") as f:
+        f.write("$ " + " ".join("python" if c == sys.executable else c for c in cmd) + "\n")
+        f.flush()
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+    if rc:
+        raise RuntimeError(f"{' '.join(cmd[1:4])} ... exited {rc}; see {log}")
+
+
+def archive_priors(root: Path, dest: Path) -> None:
+    """Mirror ``<root>/fits`` (finished priors only) into ``<dest>/fits``."""
+    for d in sorted((root / "fits").glob("*/seed_*")):
+        if (d / "nominal.json").is_file():
+            out = dest / "fits" / d.relative_to(root / "fits")
+            shutil.rmtree(out, ignore_errors=True)
+            shutil.copytree(d, out)
+
+
+def restore_priors(root: Path, src: Path) -> None:
+    for d in sorted((src / "fits").glob("*/seed_*")):
+        mine = root / "fits" / d.relative_to(src / "fits")
+        if not (mine / "nominal.json").is_file() and mine.resolve() != d.resolve():
+            shutil.rmtree(mine, ignore_errors=True)
+            shutil.copytree(d, mine)
+
+
+# ----------------------------------------------------------------------------- a sitting
+def prepare(root: Path):
+    """The sitting's hook before a run trains: its seed's prior exists."""
+    def _prepare(r: RunSpec) -> None:
+        ensure_prior(root, r.entry.env, r.seed)
+    return _prepare
+
+
+def evaluate_priors(r: RunSpec, episodes: int) -> None:
+    """The report snapshots, sampled and with the mean action."""
+    for e in REPORT_EPOCHS:
+        if (r.dir / "policy" / f"epoch_{e}.pt").is_file():
+            for det in (False, True):
+                x = ensure_evaluated(r.dir, e, episodes, deterministic=det)
+                print(f"[{r.id}] @{e}{' mean action' if det else ''}: success {x['success_rate']:.3f}, "
+                      f"steps {x['mean_steps']:.1f}", flush=True)
+
+
+# ----------------------------------------------------------------------------- report
+def _first_over(r: RunSpec, det: bool, threshold: float = 0.95) -> str:
+    res = eval_results(r)
+    keys = {e: f"epoch_{e}_det" if det else f"epoch_{e}" for e in REPORT_EPOCHS}
+    done = [e for e in REPORT_EPOCHS if keys[e] in res]
+    for e in done:
+        if res[keys[e]]["success_rate"] >= threshold:
+            return str(e)
+    return f">{done[-1]}" if done else "-"
+
+
+def markdown(specs: list[RunSpec], root: Path) -> str:
+    """The section "Residual RL from the fitted priors" of docs/results/priors_from_demos.md."""
+    out = ["### Residual RL from the fitted priors", "",
+           f"`python benchmarks/priors_from_demos.py` (msvf_rl/experiments/priors.py): per task and seed, "
+           f"{DEMOS} demonstrations, the MSVF fitted to them (`python -m msvf_rl.pretrain {' '.join(FIT)}`), then "
+           f"PPO (thesis settings, {EPOCHS} epochs x 10,000 env steps) from that prior (`prior`: "
+           f"`policy.nominal_init`, `policy.nominal_limit=true`, starting log-std {LOG_STD}), from scratch "
+           f"(`scratch`: msvf_residual as in the grid, log-std -0.5) and from the MLP behaviour-cloned on the same "
+           f"demonstrations (`bc_mlp`: `policy=mlp policy.bc_init`, log-std {LOG_STD}). 1,000 episodes per "
+           f"snapshot, sampled and with the mean action (`det`), eval seed 12345. Cells: {CELL_CAPTION}.", ""]
+    for task in TASKS:
+        out += [f"#### {task}", ""]
+        fits = [prior_report(d) for s in SEEDS if (d := prior_dir(root, task, s)).joinpath("nominal.json").is_file()]
+        alone = [f["nominal_alone"] for f in fits if "nominal_alone" in f]
+        out += ["| the prior | seeds | demonstrations recorded in | fit time | fit error | nominal alone: success "
+                "| steps |", "|---|---|---|---|---|---|---|",
+                f"| {task} | {len(fits)} | {mean_ci_cell([f['demos']['record_seconds'] for f in fits], '.1f', 0.0)} s "
+                f"| {mean_ci_cell([f['fit_seconds'] for f in fits], '.0f', 0.0)} s "
+                f"| {mean_ci_cell([f['final_error'] for f in fits], '.3f', 0.0)} "
+                f"| {mean_ci_cell([a['success_rate'] for a in alone], '.3f', 0.0, 1.0)} "
+                f"| {mean_ci_cell([a['mean_steps'] for a in alone], '.1f', 0.0, step_limit(alone))} |", ""]
+        head = " | ".join(f"@{e}" for e in REPORT_EPOCHS)
+        out += [f"| arm | success {head} | steps {head} | det success @10, @50 | first >= 0.95 (per seed) "
+                "| det first >= 0.95 |", "|---|" + "---|" * (2 * len(REPORT_EPOCHS) + 3)]
+        for arm in ARMS:
+            rs = [r for r in specs if r.entry.env == task and arm_of(r) == arm]
+            res = [eval_results(r) for r in rs]
+            at = [[x[f"epoch_{e}"] for x in res if f"epoch_{e}" in x] for e in REPORT_EPOCHS]
+            det = [[x[f"epoch_{e}_det"] for x in res if f"epoch_{e}_det" in x] for e in (10, 50)]
+            cells = [mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in at]
+            cells += [mean_ci_cell([x["mean_steps"] for x in xs], ".1f", 0.0, step_limit(xs)) for xs in at]
+            cells.append(", ".join(mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in det))
+            for d in (False, True):
+                cells.append(", ".join(f"s{r.seed}: {_first_over(r, d)}" for r, x in zip(rs, res) if x) or "-")
+            out.append(f"| {arm} | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out) + "\n"
+
