@@ -41,7 +41,7 @@ EPISODES = 1000
 DEMOS = 10
 FIT = ("lr=1e-2", "iterations=3000")  # measured: box3d 0.806 alone, the default lr 3e-3 0.030
 FIT_EVAL_EPISODES = EPISODES  # the fitted nominal alone
-LOG_STD = -2.0
+LOG_STD = -2.5  # benchmarks/prior_noise.py on the box3d prior: sampled 0.980 at -2.5, 0.495 at -2, mean action 0.840
 # arm -> (method, overrides); "{prior}" / "{demos}" are the seed's nominal checkpoint / demonstrations.
 ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "prior": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior}",
