@@ -8,6 +8,8 @@
     results.py   docs/results.md from the finished part of the grid
     curves.py    learning curves with 95 % bands (Wilson intervals for success rates)
     ablation.py  the prior ablation's arms, its sitting and its markdown section
+    offpolicy.py SAC beside the grid's PPO runs: its runs, evaluations and section
+    priors.py    residual RL from priors fitted to demonstrations: the priors, the arms, the section
     cli.py       the command lines (benchmarks/reproduce.py, benchmarks/prior_ablation.py)
 
 ``python -m msvf_rl.experiments grid ...`` is ``python benchmarks/reproduce.py ...`` and
