@@ -395,6 +395,15 @@ def test_a_restored_shorter_run_without_checkpoint_is_retrained_not_mixed(tiny_g
     mirrored = arch / "box2d_baseline" / "mlp" / "seed_0"
     assert sorted(p.name for p in (mirrored / "eval").glob("epoch_*.json")) == ["epoch_3.json"]
     assert sorted(p.name for p in (mirrored / "policy").iterdir()) == ["epoch_3.pt"]
+    # The old run's env steps stay counted: its figures go into the ledger, mirrored with the
+    # archive, and a clone restored from it (without the aside directory) still reports them.
+    aside = next(run.parent.glob("seed_0.replaced-*"))
+    (entry,) = json.loads((arch / "replaced.json").read_text())
+    assert entry["path"] == str(aside) and entry["frames"] == 2 * 4 * 25  # 2 epochs x 4 envs x 25 steps
+    clone, docs = tmp_path / "clone", tmp_path / "results.md"
+    _main("--root", str(clone), "--archive", str(arch), "--docs", str(docs), "--report-only", *sel, *tiny3)
+    rows = [ln for ln in docs.read_text().splitlines() if ln.startswith(f"| {aside} |")]
+    assert len(rows) == 1 and f"| {entry['frames']} |" in rows[0]
 
 
 # ----------------------------------------------------------------------------- report grouping

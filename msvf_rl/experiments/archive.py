@@ -13,6 +13,39 @@ from msvf_rl.experiments.state import (TRAIN_COMMANDS, eval_results, evaluated_s
 from msvf_rl.training.run_files import atomic_write_text, epoch_of
 
 ARCHIVED = ("config.yaml", "git.json", "versions.json", "metrics.csv")
+# The runs a sitting moved aside to train anew (``<run>.replaced-<time>``): their env steps and
+# wall time still count in the budget, but their directories are not archived, so the figures are
+# kept in this ledger (``<root>/replaced.json``, mirrored as ``<archive>/replaced.json``).
+REPLACED = "replaced.json"
+
+
+def read_replaced(path: Path) -> list[dict]:
+    """The ledger at ``path`` (a root's or an archive's ``replaced.json``); [] if there is none."""
+    return json.loads(path.read_text()) if path.is_file() else []
+
+
+def record_replaced(root: Path, aside: Path) -> None:
+    """Add the run moved aside to ``aside`` to ``root``'s ledger: its key, env steps, wall time."""
+    from msvf_rl.training.report import find_runs
+
+    ledger = [e for e in read_replaced(root / REPLACED) if e["path"] != str(aside)]
+    for r in find_runs([aside]):
+        ledger.append(dict(path=str(aside), env=r.env, method=r.method, block=r.block, seed=r.seed,
+                           frames=r.frames, wall_s=r.wall_s))
+    atomic_write_text(root / REPLACED, json.dumps(ledger, indent=2))
+
+
+def _merge_replaced(src: Path, dest: Path) -> None:
+    """Union of two ledgers (by path) into ``dest``."""
+    theirs = read_replaced(src)
+    if not theirs:
+        return
+    mine = read_replaced(dest)
+    known = {e["path"] for e in mine}
+    merged = mine + [e for e in theirs if e["path"] not in known]
+    if len(merged) != len(mine):
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(dest, json.dumps(merged, indent=2))
 
 
 def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
@@ -56,6 +89,7 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
         shutil.rmtree(out, ignore_errors=True)  # a mirror: nothing stale (a replaced run's results) survives
         tmp.rename(out)
         n += 1
+    _merge_replaced(root / REPLACED, dest / REPLACED)
     return n
 
 
@@ -92,4 +126,5 @@ def restore_runs(root: Path, grid_runs: list[RunSpec], src: Path) -> int:
             continue  # the working copy is ahead of (or equal to) the archive
         shutil.copytree(arch, g.dir, dirs_exist_ok=True)
         n += 1
+    _merge_replaced(src / REPLACED, root / REPLACED)
     return n

@@ -9,6 +9,7 @@ import datetime
 from collections import defaultdict
 from pathlib import Path
 
+from msvf_rl.experiments.archive import REPLACED, read_replaced
 from msvf_rl.experiments.curves import BAND_CAPTION, plot_learning_curves
 from msvf_rl.experiments.grid import GRID, ROBUSTNESS, RunSpec
 from msvf_rl.experiments.state import eval_results, evaluated_snapshots, load_manifest, state_of, stranded_at, \
@@ -218,6 +219,11 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     """Write ``docs`` (and its learning curves into ``docs.parent/results``) from the runs under ``root``."""
     docs = Path(docs)
     found = find_runs([root / "runs"]) if (root / "runs").is_dir() else []
+    # Replaced runs whose directories are gone (a fresh clone restores the archive, not them)
+    # still count in the budget and the cost table, from the ledger.
+    present = {str(r.path) for r in found}
+    found += [Run(Path(e["path"]), e["env"], e["method"], e["block"], e["seed"], wall_s=e["wall_s"],
+                  frames=e["frames"]) for e in read_replaced(root / REPLACED) if e["path"] not in present]
     by_dir = {Path(r.path).resolve(): r for r in found}
     grid_dirs = {g.dir.resolve() for g in grid_runs}
     # Tables and curves from every evaluated snapshot of the grid's runs: a finished run's, and

@@ -12,7 +12,7 @@ import traceback
 from collections import defaultdict
 from pathlib import Path
 
-from msvf_rl.experiments.archive import archive_runs
+from msvf_rl.experiments.archive import archive_runs, record_replaced
 from msvf_rl.experiments.grid import GRID, ROBUSTNESS, RunSpec, expand
 from msvf_rl.experiments.results import write_results
 from msvf_rl.experiments.state import (eval_results, load_manifest, record, snapshots, state_of, stranded_at,
@@ -74,6 +74,7 @@ def train_and_evaluate(runs: list[RunSpec], args, root: Path) -> list[str]:
                     # keeping the old files aside (its results stay archived until this one is).
                     aside = r.dir.with_name(f"{r.dir.name}.replaced-{int(time.time())}")
                     r.dir.rename(aside)
+                    record_replaced(root, aside)
                     print(f"[{r.id}] has no checkpoint to resume from: moved to {aside}, training anew", flush=True)
                 t0 = time.time()
                 print(f"[{r.id}] {state} ({have}/{r.epochs} epochs): training ...", flush=True)
