@@ -12,6 +12,9 @@ A prior that inserts with its mean action is worth little to PPO if the starting
 it: log-std -0.5 is sigma 0.61, three times Box2D's 0.2 velocity limit. Prints one row per
 log-std and the largest log-std whose sampled success is within ``--keep`` (default 0.9) of the
 mean action's: the starting noise the priors study (msvf_rl.experiments.priors) uses.
+
+Env overrides go with the others (``'+env.start_region.x=[-0.99,-0.8]'``: the prior from behind
+the Box2D slot), and ``--log-stds ''`` runs the mean action only.
 """
 
 from __future__ import annotations
@@ -24,13 +27,14 @@ import time
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("overrides", nargs="+", help="python -m msvf_rl.train overrides (env=, policy=, ...)")
-    ap.add_argument("--log-stds", default="-0.5,-1,-1.5,-2,-2.5,-3", help="comma-separated starting log-stds")
+    ap.add_argument("--log-stds", default="-0.5,-1,-1.5,-2,-2.5,-3",
+                    help="comma-separated starting log-stds ('' : the mean action only)")
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--num-envs", type=int, default=50)
     ap.add_argument("--keep", type=float, default=0.9, help="fraction of the mean action's success to keep")
     args = ap.parse_args(argv)
     try:
-        log_stds = [float(s) for s in args.log_stds.split(",")]
+        log_stds = [float(s) for s in args.log_stds.split(",") if s.strip()]
     except ValueError:
         ap.error(f"--log-stds {args.log_stds!r} is not a comma-separated list of numbers")
     import torch
@@ -59,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         label = "mean action" if ls is None else f"log-std {ls:g} (sigma {torch.tensor(ls).exp():.3f})"
         print(f"{label}: success {stats.success_rate:.3f}, steps {stats.mean_steps:.1f} "
               f"({stats.episodes} episodes, {time.time() - t0:.0f} s)", flush=True)
+    if not log_stds:
+        return 0
     base = rows[0][1].success_rate
     kept = [ls for ls, s in rows[1:] if s.success_rate >= args.keep * base]
     print(f"\nmean action {base:.3f}; largest log-std keeping >= {args.keep:g} of it: "

@@ -6,6 +6,10 @@ nominal alone in the task (``eval_episodes`` episodes, default 1,000; 0 skips) a
 success and steps. Train from it with ``python -m msvf_rl.train env=<task> policy=msvf_residual
 policy.nominal_limit=true policy.nominal_init=<out> [policy.freeze_nominal=true]``.
 
+``demos=<a>,<b>`` fits to several sets at once (e.g. demonstrations from the training region and
+from behind the fixture; same task), ``out`` then required; the first set's env options (its
+start region) are those of the evaluation.
+
 Options: ``env=<task>`` (needed for an MCAP recording; else read from the demonstrations and
 checked), ``learn_rotation`` (must match the demonstrations), ``iterations`` (2000), ``lr``,
 ``seed``, ``eval_episodes``, ``num_envs``, ``threads``. ``policy.msvf`` defaults to
@@ -68,9 +72,12 @@ def main(argv: list[str]) -> None:
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    demos_path = Path(cfg.demos)
+    several = "," in cfg.demos
+    if several and not cfg.out:
+        fail(PROG, f"demos={cfg.demos!r} names several sets: give out=<file> for the nominal checkpoint")
+    demos_path = Path(cfg.demos.split(",")[0])
     try:
-        td, meta = load_demos(demos_path, task=cfg.env)
+        td, meta = load_demos(cfg.demos, task=cfg.env)
     except DemoError as exc:
         fail(PROG, str(exc))
     task = meta["task"]
@@ -107,7 +114,7 @@ def main(argv: list[str]) -> None:
                   f"{stats.mean_steps:.1f} ({stats.episodes} episodes)")
     finally:
         env.close()
-    save_nominal(out, msvf, task=task, msvf_kwargs=msvf_kwargs, limits=limits, fit=fit, demos=str(demos_path))
+    save_nominal(out, msvf, task=task, msvf_kwargs=msvf_kwargs, limits=limits, fit=fit, demos=str(cfg.demos))
     (out.with_suffix(".json")).write_text(json.dumps({"task": task, "manifold": manifold, "msvf": msvf_kwargs,
                                                       "command": "python -m msvf_rl.pretrain " + " ".join(argv),
                                                       **fit}, indent=2))

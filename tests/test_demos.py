@@ -20,8 +20,8 @@ REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
-def _record(task: str, episodes: int, seed: int = 0):
-    env = make_env(task, num_envs=min(episodes, 10), seed=seed)
+def _record(task: str, episodes: int, seed: int = 0, **env_options):
+    env = make_env(task, num_envs=min(episodes, 10), seed=seed, **env_options)
     try:
         base = env.base_env
         return record_demos(env, ScriptedInsertion(base.manifold, demonstrator_for(task), base.gain_dim), episodes)
@@ -44,6 +44,34 @@ def test_demonstrator_lines_up_then_inserts(task):
     pos = td["x_hat"][:, : (2 if task == "box2d" else 3)]
     lateral = torch.cat([pos[:, : g.axis], pos[:, g.axis + 1:]], dim=-1).norm(dim=-1)
     assert (pos[lateral > 0.02, g.axis] > 0.25).all()
+
+
+@pytest.mark.parametrize("region", [{"x": (-0.99, -0.8)}, {"x": (-0.1, 0.1), "y": (0.75, 0.99)},
+                                    {"x": (-0.1, 0.1), "y": (-0.99, -0.75)}], ids=["behind", "beside+", "beside-"])
+def test_box2d_demonstrator_goes_round_the_slot_from_behind_and_beside(region):
+    td, summary = _record("box2d", 10, seed=3, start_region=region)
+    assert summary["success_rate"] >= 0.9, summary
+    # it goes round: while the box is level with the slot's blocks (x in [-0.35, 0.25]: they span
+    # x in [-0.225, 0.125], the box's half size is 0.125), it is clear of them sideways
+    # (|y| > 0.5 + 0.125) unless it is sliding into the opening
+    pos = td["x_hat"][:, :2]
+    level = (pos[:, 0] > -0.35) & (pos[:, 0] < 0.25)
+    assert level.sum() > 10  # it did pass the blocks
+    assert ((pos[level, 1].abs() > 0.62) | ((pos[level, 1].abs() < 0.01) & (pos[level, 0] > -0.01))).all()
+
+
+def test_several_demo_sets_load_as_one_and_must_share_the_task(tmp_path):
+    sets = []
+    for i, region in enumerate([{}, {"x": (-0.99, -0.8)}]):
+        td, summary = _record("box2d", 2, seed=i, start_region=region or None)
+        sets.append(save_demos(tmp_path / f"s{i}", td, {"task": "box2d", "manifold": "R2xSO2", **summary}))
+    both, meta = load_demos(f"{sets[0]},{sets[1]}")
+    assert both.shape[0] == sum(load_demos(s)[0].shape[0] for s in sets)
+    assert sorted(both["episode"].unique().tolist()) == [0, 1, 2, 3] and len(meta["sets"]) == 2
+    td, summary = _record("box3d", 1)
+    other = save_demos(tmp_path / "b3", td, {"task": "box3d", "manifold": "R3xSO3", **summary})
+    with pytest.raises(DemoError, match="of task 'box3d', not 'box2d'"):
+        load_demos([sets[0], other])
 
 
 def test_saved_demos_load_into_a_replay_buffer_and_refuse_overwrite(tmp_path):

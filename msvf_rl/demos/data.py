@@ -135,11 +135,33 @@ def save_demos(out: Path, transitions: TensorDict, meta: dict) -> Path:
 _REQUIRED = ("pose", "x_hat", "command", "velocity", "episode", "step", "episode_success")
 
 
-def load_demos(path: Path, task: str | None = None, manifold: str | None = None) -> tuple[TensorDict, dict]:
+def load_demos(path, task: str | None = None, manifold: str | None = None) -> tuple[TensorDict, dict]:
     """``(transitions, meta)`` of a demonstration set (a directory written by ``save_demos``, or
     an MCAP recording of ``python -m msvf_rl.record``, which needs ``task``). Raises
     :class:`DemoError` naming the problem: missing, corrupt, empty, or of another task/manifold
-    than ``task`` / ``manifold`` when they are given."""
+    than ``task`` / ``manifold`` when they are given.
+
+    Several sets (a list of paths, or one string of comma-separated paths: demonstrations from
+    the training region and from elsewhere) load as one: they must share the task and manifold
+    (the first set's, unless given), episode numbers follow on from set to set, and ``meta`` is
+    the first set's with every set's under ``"sets"``."""
+    if isinstance(path, str) and "," in path:
+        path = [p for p in path.split(",") if p]
+    if isinstance(path, (list, tuple)):
+        if not path:
+            raise DemoError("no demonstration set given")
+        tds, metas = [], []
+        for p in path:
+            td, meta = load_demos(p, task, manifold)
+            task, manifold = meta["task"], meta["manifold"]
+            if tds:
+                td = td.clone()
+                td["episode"] = td["episode"] + int(tds[-1]["episode"].max()) + 1
+            tds.append(td.to_tensordict() if hasattr(td, "to_tensordict") else td)
+            metas.append(meta)
+        common = set.intersection(*(set(t.keys(True, True)) for t in tds))
+        merged = torch.cat([t.select(*common) for t in tds])
+        return merged, {**metas[0], "sets": metas}
     path = Path(path)
     if path.is_file() and path.suffix == ".mcap":
         if task is None:
