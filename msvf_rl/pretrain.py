@@ -96,8 +96,11 @@ def main(argv: list[str]) -> None:
                    **meta.get("env_options", {}))
     try:
         limits = tuple(env.base_env.command_limits)
-        fit = fit_msvf(msvf, td["x_hat"], td["command"], limits, iterations=cfg.iterations, lr=cfg.lr,
-                       seed=cfg.seed, progress=cfg.progress)
+        try:
+            fit = fit_msvf(msvf, td["x_hat"], td["command"], limits, iterations=cfg.iterations, lr=cfg.lr,
+                           seed=cfg.seed, progress=cfg.progress)
+        except FloatingPointError as exc:
+            fail(PROG, f"{exc}; nothing written")
         n_eps = len(set(td["episode"].tolist()))
         print(f"{PROG}: {task}: fitted to {fit['transitions']} transitions of {n_eps} demonstrations in "
               f"{fit['fit_seconds']:.1f} s: error {fit['initial_error']:.4f} -> {fit['final_error']:.4f}, "

@@ -210,3 +210,28 @@ def test_demos_cli_writes_nothing_on_bad_input(tmp_path):
     ok = run("env=box2d", "episodes=2", f"out={tmp_path / 'a'}")
     assert ok.returncode == 0, ok.stderr[-2000:]
     assert json.loads((tmp_path / "a" / "meta.json").read_text())["episodes"] == 2
+
+
+def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
+    from msvf_rl.training.pretrain import regress
+
+    w = torch.nn.Parameter(torch.ones(2))
+    calls = []
+
+    def loss_of(idx):
+        calls.append(1)
+        return (w.sum() * (float("nan") if len(calls) == 4 else 1.0)) ** 2
+
+    with pytest.raises(FloatingPointError, match="non-finite loss at iteration 3 of 10 \\(lr=0.1\\)"):
+        regress([w], loss_of, 5, iterations=10, lr=0.1)
+    assert len(calls) == 4 and torch.isfinite(w).all()  # stopped there, before a NaN step
+    # The command line: one error line, no checkpoint (lr 1e9 drives the MSVF fit to inf/NaN).
+    td, summary = _record("box2d", 2)
+    demos = save_demos(tmp_path / "d", td, {"task": "box2d", "manifold": "R2xSO2", **summary})
+    out = tmp_path / "n.pt"
+    proc = subprocess.run([sys.executable, "-m", "msvf_rl.pretrain", f"demos={demos}", "lr=1e9", "iterations=400",
+                           "eval_episodes=0", f"out={out}", "progress=false", "+policy.msvf.lipschitz=false"],
+                          capture_output=True, text=True, env=ENV, cwd=REPO, timeout=900)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "msvf_rl.pretrain: error: the regression diverged" in proc.stderr and "nothing written" in proc.stderr
+    assert not out.exists() and not out.with_suffix(".json").exists()

@@ -38,7 +38,8 @@ def _scaled_error(pred: torch.Tensor, target: torch.Tensor, limit: CommandLimit)
 def regress(params, loss_of, n: int, *, iterations: int, lr: float, batch_size: int = 1024, seed: int = 0,
             clip_grad: float | None = None, cosine_lr: bool = False, desc: str | None = None) -> None:
     """Adam on ``loss_of(idx)`` over random minibatches of ``n`` samples, in place: the one
-    regression loop behind fitting the MSVF and behaviour cloning. ``desc`` shows a progress bar."""
+    regression loop behind fitting the MSVF and behaviour cloning. ``desc`` shows a progress bar.
+    A non-finite loss raises ``FloatingPointError`` (the parameters are then unusable)."""
     params = list(params)
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(params, lr=lr)
@@ -50,6 +51,11 @@ def regress(params, loss_of, n: int, *, iterations: int, lr: float, batch_size: 
         bar = tqdm(total=iterations, desc=desc, unit="it")
     for it in range(iterations):
         loss = loss_of(torch.randint(0, n, (min(batch_size, n),), generator=gen))
+        if not torch.isfinite(loss):
+            if bar is not None:
+                bar.close()
+            raise FloatingPointError(f"the regression diverged: non-finite loss at iteration {it} of {iterations} "
+                                     f"(lr={lr:g}); try a lower lr")
         opt.zero_grad()
         loss.backward()
         if clip_grad is not None:
@@ -192,7 +198,10 @@ def behaviour_clone(actor, demos, info: dict, *, iterations: int = 2000, lr: flo
         return _scaled_error(limit(mean(*(x[idx] for x in inputs))[0][..., :C]), target[idx], limit)
 
     params = [p for p in actor.parameters() if p.requires_grad]
-    regress(params, lambda idx: error(idx).mean(), target.shape[0], iterations=iterations, lr=lr, seed=seed)
+    try:
+        regress(params, lambda idx: error(idx).mean(), target.shape[0], iterations=iterations, lr=lr, seed=seed)
+    except FloatingPointError as exc:
+        raise ConfigError(f"behaviour cloning: {exc}") from exc
     with torch.no_grad():
         final = float(error(torch.arange(target.shape[0])).mean())
     if not math.isfinite(final):
