@@ -290,3 +290,25 @@ def test_priors_study_records_demos_fits_the_prior_archives_and_reports_it(tmp_p
     text = priors.markdown([], fresh)
     alone = report["nominal_alone"]
     assert "| box2d | 1 | " in text and f"{alone['success_rate']:.3f} (n=1)" in text
+
+
+def test_priors_evaluates_report_snapshots_and_the_mean_action_where_the_target_is(tmp_path, monkeypatch):
+    r = priors.priors_runs(tmp_path)[0]
+    (r.dir / "policy").mkdir(parents=True)
+    for e in range(5, 51, 5):
+        (r.dir / "policy" / f"epoch_{e}.pt").write_bytes(b"")
+    asked = []
+
+    def fake(run_dir, epoch, episodes, deterministic=False):
+        asked.append((epoch, deterministic))
+        res = {"success_rate": 0.5 if epoch == 5 else 0.97, "mean_steps": 100.0, "episodes": episodes}
+        (run_dir / "eval").mkdir(exist_ok=True)
+        (run_dir / "eval" / f"epoch_{epoch}{'_det' if deterministic else ''}.json").write_text(json.dumps(res))
+        return res
+
+    monkeypatch.setattr(priors, "ensure_evaluated", fake)
+    priors.evaluate_priors(r, 1000)
+    assert asked == [(5, False), (10, False), (10, True), (25, False), (50, False), (50, True)]
+    assert priors._first_over(r, det=False) == "10" and priors._first_over(r, det=True) == "10"
+    row = next(ln for ln in priors.markdown([r], tmp_path).splitlines() if ln.startswith("| prior |"))
+    assert "0.500 (n=1) | 0.970 (n=1)" in row and row.endswith("| s0: 10 | s0: 10 |")

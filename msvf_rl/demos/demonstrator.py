@@ -55,6 +55,7 @@ class DemoGeometry:
     rotation_tol: float = 0.01
     detour: tuple[float, float] | None = None  # (front, side): go round the fixture (module docstring)
     blend: float = 0.02
+    side_blend: float | None = None  # width of the "clear sideways" weight (default: blend)
 
 
 # Fixture geometry per task (msvf_rl/envs/box_tasks.py, franka_tasks.py):
@@ -117,7 +118,7 @@ class ScriptedInsertion(nn.Module):
         # back (sliding in: the axis coordinate falls below ``front`` there too).
         lined_up = torch.sigmoid((0.1 - norm.squeeze(-1)) / g.blend) * torch.sigmoid((a + 0.1) / g.blend)
         in_front = (1.0 - (1.0 - torch.sigmoid((a - front) / g.blend)) * (1.0 - lined_up)).unsqueeze(-1)
-        clear = torch.sigmoid((norm.squeeze(-1) - side) / g.blend)
+        clear = torch.sigmoid((norm.squeeze(-1) - side) / (g.side_blend or g.blend))
         around = x_hat.clone()
         lat_idx = [i for i in range(self.n_lin) if i != g.axis]
         around[..., lat_idx] = lateral - (side + 0.05) * away

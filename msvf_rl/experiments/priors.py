@@ -15,7 +15,7 @@ for 1,000 episodes with its mean action), in ``<root>/fits/<task>/seed_<s>/``. T
 ``LOG_STD`` was chosen with ``benchmarks/prior_noise.py``: the largest starting log-std at
 which the sampled epoch-0 policy keeps >= 0.9 of its mean action's success (measured in
 docs/results/priors_from_demos.md). Each snapshot of ``REPORT_EPOCHS`` is evaluated with 1,000
-stochastic episodes and 1,000 with the mean action (eval seed 12345). The runs are grid runs
+stochastic episodes, those of ``DET_EPOCHS`` also with 1,000 of the mean action (eval seed 12345). The runs are grid runs
 (block "priors", same layout, resume and archive); the priors are archived beside them
 (``<archive>/fits``: demonstrations, nominal checkpoint and its fit report, a few hundred kB).
 """
@@ -37,6 +37,7 @@ TASKS = ("box3d", "franka_box", "franka_ubongo")
 SEEDS = (0, 1, 2)
 EPOCHS = 50
 REPORT_EPOCHS = (5, 10, 25, 50)
+DET_EPOCHS = (10, 50)  # the mean action too (the target: >= 0.95 by epoch 10)
 EPISODES = 1000
 DEMOS = 10
 FIT = ("lr=1e-2", "iterations=3000")  # measured: box3d 0.806 alone, the default lr 3e-3 0.030
@@ -136,10 +137,10 @@ def prepare(root: Path):
 
 
 def evaluate_priors(r: RunSpec, episodes: int) -> None:
-    """The report snapshots, sampled and with the mean action."""
+    """The report snapshots, sampled, and at ``DET_EPOCHS`` with the mean action too."""
     for e in REPORT_EPOCHS:
         if (r.dir / "policy" / f"epoch_{e}.pt").is_file():
-            for det in (False, True):
+            for det in (False, True) if e in DET_EPOCHS else (False,):
                 x = ensure_evaluated(r.dir, e, episodes, deterministic=det)
                 print(f"[{r.id}] @{e}{' mean action' if det else ''}: success {x['success_rate']:.3f}, "
                       f"steps {x['mean_steps']:.1f}", flush=True)
@@ -148,8 +149,9 @@ def evaluate_priors(r: RunSpec, episodes: int) -> None:
 # ----------------------------------------------------------------------------- report
 def _first_over(r: RunSpec, det: bool, threshold: float = 0.95) -> str:
     res = eval_results(r)
-    keys = {e: f"epoch_{e}_det" if det else f"epoch_{e}" for e in REPORT_EPOCHS}
-    done = [e for e in REPORT_EPOCHS if keys[e] in res]
+    epochs = DET_EPOCHS if det else REPORT_EPOCHS
+    keys = {e: f"epoch_{e}_det" if det else f"epoch_{e}" for e in epochs}
+    done = [e for e in epochs if keys[e] in res]
     for e in done:
         if res[keys[e]]["success_rate"] >= threshold:
             return str(e)
@@ -184,7 +186,7 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
             rs = [r for r in specs if r.entry.env == task and arm_of(r) == arm]
             res = [eval_results(r) for r in rs]
             at = [[x[f"epoch_{e}"] for x in res if f"epoch_{e}" in x] for e in REPORT_EPOCHS]
-            det = [[x[f"epoch_{e}_det"] for x in res if f"epoch_{e}_det" in x] for e in (10, 50)]
+            det = [[x[f"epoch_{e}_det"] for x in res if f"epoch_{e}_det" in x] for e in DET_EPOCHS]
             cells = [mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in at]
             cells += [mean_ci_cell([x["mean_steps"] for x in xs], ".1f", 0.0, step_limit(xs)) for xs in at]
             cells.append(", ".join(mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in det))
