@@ -18,6 +18,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail, quote_override
 from msvf_rl.training.config import ConfigError, TrainConfig, check_algo_overrides, register_configs, validate_config
+from msvf_rl.training.divergence import TrainingDiverged
 from msvf_rl.training.run_files import CheckpointError, DiskFullError, load_checkpoint, load_run_config
 
 PROG = "msvf_rl.train"
@@ -149,6 +150,8 @@ def main(cfg) -> float | None:
         fail(PROG, str(exc))
     except DiskFullError as exc:
         fail(PROG, f"{exc.strerror}; free some space, then continue with python -m {PROG} resume={run_dir}", code=1)
+    except TrainingDiverged as exc:
+        fail(PROG, str(exc), code=1)
     print(f"{PROG}: run directory {run_dir}")
     return row.get("eval_success") if row else None
 

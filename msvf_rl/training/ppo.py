@@ -29,6 +29,7 @@ from msvf_rl import registry
 from msvf_rl.build import build_env, build_models, env_info
 from msvf_rl.envs.transforms import QuaternionSignDuplication
 from msvf_rl.modules import find_msvf, prior_diagnostics
+from msvf_rl.training.divergence import TrainingDiverged, check_finite, diverged_in_epoch
 from msvf_rl.training.checkpoint import (load_resume_state, restore_collection, restore_weights, save_checkpoint,
                                          save_snapshot)
 from msvf_rl.training.evaluation import run_episodes
@@ -206,8 +207,9 @@ def update(u: Update, data):
             total = sum(v for k, v in losses.items() if k.startswith("loss_"))
             u.optim.zero_grad()
             total.backward()
-            nn.utils.clip_grad_norm_(list(u.actor.parameters()), u.cfg.ppo.max_grad_norm)
-            nn.utils.clip_grad_norm_(list(u.critic.parameters()), u.cfg.ppo.max_grad_norm)
+            norms = {"grad_norm_actor": nn.utils.clip_grad_norm_(list(u.actor.parameters()), u.cfg.ppo.max_grad_norm),
+                     "grad_norm_critic": nn.utils.clip_grad_norm_(list(u.critic.parameters()), u.cfg.ppo.max_grad_norm)}
+            check_finite(losses, norms)  # before the step: the weights stay finite
             u.optim.step()
             for k, v in losses.items():
                 if k.startswith("loss_") or k in ("entropy", "kl_approx", "clip_fraction"):
@@ -298,7 +300,10 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
         with deferred_interrupt((signal.SIGINT,), raise_at_once=True) as ctrl_c:
             while progress.epoch < end_epoch:
                 ctrl_c.check()
-                row, ep = train_epoch(u, batches, progress, info)
+                try:
+                    row, ep = train_epoch(u, batches, progress, info)
+                except TrainingDiverged as exc:
+                    raise diverged_in_epoch(exc, progress.epoch + 1, run_dir) from exc
                 collector.update_policy_weights_()
                 progress.epoch += 1
                 # Checkpoint before anything else can fail, so a kill loses at most this epoch.

@@ -40,6 +40,7 @@ from msvf_rl.build import _in_dim, policy_keys
 from msvf_rl.modules import CommandLimit, find_msvf
 from msvf_rl.training.checkpoint import restore_collection, save_checkpoint
 from msvf_rl.training.config import ConfigError
+from msvf_rl.training.divergence import TrainingDiverged, check_finite, diverged_in_epoch
 from msvf_rl.training.interrupts import deferred_interrupt
 from msvf_rl.training.logs import SAC_LOSS_COLUMNS, RunLogs
 from msvf_rl.training.ppo import (Progress, _mean_log_std, configure_torch, episode_metrics, make_env, make_models,
@@ -260,8 +261,9 @@ def update(u: Update, buffer, demos, n_updates: int, critic_only: bool = False) 
         for o in u.optim.values():
             o.zero_grad()
         total.backward()
-        for k in ("actor", "critic"):
-            nn.utils.clip_grad_norm_(params[k], u.cfg.sac.max_grad_norm)
+        norms = {f"grad_norm_{k}": nn.utils.clip_grad_norm_(params[k], u.cfg.sac.max_grad_norm)
+                 for k in ("actor", "critic")}
+        check_finite(losses, norms)  # before the step: the weights stay finite
         for k in stepped:
             u.optim[k].step()
         u.target.step()
@@ -349,7 +351,10 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
         with deferred_interrupt((signal.SIGINT,), raise_at_once=True) as ctrl_c:
             while progress.epoch < end_epoch:
                 ctrl_c.check()
-                row, ep = train_epoch(u, batches, buffer, demo_buffer, progress, info, run_dir)
+                try:
+                    row, ep = train_epoch(u, batches, buffer, demo_buffer, progress, info, run_dir)
+                except TrainingDiverged as exc:
+                    raise diverged_in_epoch(exc, progress.epoch + 1, run_dir) from exc
                 collector.update_policy_weights_()
                 progress.epoch += 1
                 row.update(snapshot_and_evaluate(cfg, run_dir, progress.epoch, actor, info))
