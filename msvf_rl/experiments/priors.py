@@ -10,11 +10,13 @@ for 1,000 episodes with its mean action), in ``<root>/fits/<task>/seed_<s>/``. T
   into the velocity limits as it was fitted), starting noise ``LOG_STD``;
 - ``scratch``: msvf_residual as in the reproduction grid (log-std -0.5);
 - ``bc_mlp``: the MLP behaviour-cloned on the same 10 demonstrations (``policy.bc_init``),
-  starting noise ``LOG_STD``.
+  starting noise as the grid's (log-std -0.5).
 
-``LOG_STD`` was chosen with ``benchmarks/prior_noise.py``: the largest starting log-std at
-which the sampled epoch-0 policy keeps >= 0.9 of its mean action's success (measured in
-docs/results/priors_from_demos.md). Each snapshot of ``REPORT_EPOCHS`` is evaluated with 1,000
+Both starting noises follow one rule, measured with ``benchmarks/prior_noise.py`` on box3d: the
+largest starting log-std at which the sampled epoch-0 policy keeps >= 0.9 of its mean action's
+success. The fitted prior inserts 0.840 with its mean action and keeps 0.980 at -2.5 (0.495 at
+-2, 0.000 at -0.5): ``LOG_STD``. The behaviour-cloned MLP inserts 0.000 with its mean action,
+so nothing is lost at any noise: the grid's -0.5 (with -2.5, PPO diverged at epoch 5). Each snapshot of ``REPORT_EPOCHS`` is evaluated with 1,000
 stochastic episodes, those of ``DET_EPOCHS`` also with 1,000 of the mean action (eval seed 12345). The runs are grid runs
 (block "priors", same layout, resume and archive); the priors are archived beside them
 (``<archive>/fits``: demonstrations, nominal checkpoint and its fit report, a few hundred kB).
@@ -48,7 +50,7 @@ ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "prior": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior}",
                                 f"policy.log_std_init={LOG_STD}")),
     "scratch": ("msvf_residual", ()),
-    "bc_mlp": ("mlp", ("policy.bc_init={demos}", f"policy.log_std_init={LOG_STD}")),
+    "bc_mlp": ("mlp", ("policy.bc_init={demos}",)),
 }
 
 
@@ -166,7 +168,8 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
            f"PPO (thesis settings, {EPOCHS} epochs x 10,000 env steps) from that prior (`prior`: "
            f"`policy.nominal_init`, `policy.nominal_limit=true`, starting log-std {LOG_STD}), from scratch "
            f"(`scratch`: msvf_residual as in the grid, log-std -0.5) and from the MLP behaviour-cloned on the same "
-           f"demonstrations (`bc_mlp`: `policy=mlp policy.bc_init`, log-std {LOG_STD}). 1,000 episodes per "
+           f"demonstrations (`bc_mlp`: `policy=mlp policy.bc_init`, log-std -0.5: it inserts 0.000 alone, so the rule "
+           f"that chose {LOG_STD} for the prior keeps the grid's noise). 1,000 episodes per "
            f"snapshot, sampled and with the mean action (`det`), eval seed 12345. Cells: {CELL_CAPTION}.", ""]
     for task in TASKS:
         out += [f"#### {task}", ""]
