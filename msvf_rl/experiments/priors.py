@@ -179,7 +179,7 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
                 "| steps |", "|---|---|---|---|---|---|---|",
                 f"| {task} | {len(fits)} | {mean_ci_cell([f['demos']['record_seconds'] for f in fits], '.1f', 0.0)} s "
                 f"| {mean_ci_cell([f['fit_seconds'] for f in fits], '.0f', 0.0)} s "
-                f"| {mean_ci_cell([f['final_error'] for f in fits], '.3f', 0.0)} "
+                f"| {mean_ci_cell([f['final_error'] for f in fits], '.4f', 0.0)} "
                 f"| {mean_ci_cell([a['success_rate'] for a in alone], '.3f', 0.0, 1.0)} "
                 f"| {mean_ci_cell([a['mean_steps'] for a in alone], '.1f', 0.0, step_limit(alone))} |", ""]
         head = " | ".join(f"@{e}" for e in REPORT_EPOCHS)
