@@ -154,10 +154,10 @@ def load_demos(path, task: str | None = None, manifold: str | None = None) -> tu
         for p in path:
             td, meta = load_demos(p, task, manifold)
             task, manifold = meta["task"], meta["manifold"]
+            td = td.to_tensordict()  # out of the memory map: the episode numbers change
             if tds:
-                td = td.clone()
                 td["episode"] = td["episode"] + int(tds[-1]["episode"].max()) + 1
-            tds.append(td.to_tensordict() if hasattr(td, "to_tensordict") else td)
+            tds.append(td)
             metas.append(meta)
         common = set.intersection(*(set(t.keys(True, True)) for t in tds))
         merged = torch.cat([t.select(*common) for t in tds])

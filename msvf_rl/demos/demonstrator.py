@@ -20,11 +20,12 @@ too is one field of the state::
 
     f = 1 - (1 - sigmoid((a - front) / blend)) (1 - sigmoid((0.1 - |lateral|) / blend) sigmoid((a + 0.1) / blend))
                                               (1 in front of the fixture, or in the opening's corridor)
-    c = sigmoid((|lateral| - side) / blend)   (1 clear of it sideways)
+    c = sigmoid((|lateral| - side) / side_blend)   (1 clear of it sideways; side_blend: blend by default)
     around = -gain * (lateral - (side + 0.05) lateral / |lateral|,  c (a - front - 0.15),  rotation)
-    field = f * (the field above) + (1 - f) * around Being a function of
-the state only (no phases), it is the kind of field a stable vector field can represent, so
-an MSVF can be fitted to its demonstrations (``msvf_rl.pretrain``).
+    field = f * (the field above) + (1 - f) * around
+
+Being a function of the state only (no phases), it is the kind of field a stable vector field
+can represent, so an MSVF can be fitted to its demonstrations (``msvf_rl.pretrain``).
 
 The command is ``goal_tangent_to_world(x_hat, field)``, the same map the nominal policies
 use, and goes through the same env and controller (the env clips it to the task limits).

@@ -230,12 +230,5 @@ def priors_main(argv: list[str] | None = None, prog: str | None = None) -> int:
                      priors.EPOCHS, priors.EPISODES)
     args, _ = p.parse_known_args(argv)
     priors.restore_priors(args.root, args.archive)
-
-    def prepare(a):
-        def _prepare(r):
-            priors.ensure_prior(a.root, r.entry.env, r.seed)
-            priors.archive_priors(a.root, a.archive)
-        return _prepare
-
     return study_main(p, argv, priors.priors_runs, priors.evaluate_priors,
-                      lambda specs: priors.markdown(specs, args.root), prepare)
+                      lambda specs: priors.markdown(specs, args.root), lambda a: priors.prepare(a.root, a.archive))

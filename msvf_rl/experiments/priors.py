@@ -26,13 +26,12 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 from msvf_rl.experiments.grid import Entry, RunSpec, expand
 from msvf_rl.experiments.state import eval_results
-from msvf_rl.experiments.sweep import ensure_evaluated
+from msvf_rl.experiments.sweep import ensure_evaluated, run_logged
 from msvf_rl.training.report import CELL_CAPTION, mean_ci_cell, step_limit
 
 TASKS = ("box3d", "franka_box", "franka_ubongo")
@@ -92,9 +91,9 @@ def ensure_prior(root: Path, task: str, seed: int) -> dict:
     d.mkdir(parents=True, exist_ok=True)
     if not (d / "demos" / "meta.json").is_file():
         shutil.rmtree(d / "demos", ignore_errors=True)  # a half-written recording
-        _run(demos_cmd, log)
+        run_logged(demos_cmd, log)
     if not (d / "nominal.json").is_file():
-        _run(fit_cmd, log)
+        run_logged(fit_cmd, log)
     return prior_report(d)
 
 
@@ -102,15 +101,6 @@ def prior_report(d: Path) -> dict:
     fit = json.loads((d / "nominal.json").read_text())
     fit["demos"] = json.loads((d / "demos" / "meta.json").read_text())
     return fit
-
-
-def _run(cmd: list[str], log: Path) -> None:
-    with open(log, "a") as f:
-        f.write("$ " + " ".join("python" if c == sys.executable else c for c in cmd) + "\n")
-        f.flush()
-        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
-    if rc:
-        raise RuntimeError(f"{' '.join(cmd[1:4])} ... exited {rc}; see {log}")
 
 
 def archive_priors(root: Path, dest: Path) -> None:
@@ -131,10 +121,11 @@ def restore_priors(root: Path, src: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- a sitting
-def prepare(root: Path):
-    """The sitting's hook before a run trains: its seed's prior exists."""
+def prepare(root: Path, archive: Path):
+    """The sitting's hook before a run trains: its seed's prior exists and is archived."""
     def _prepare(r: RunSpec) -> None:
         ensure_prior(root, r.entry.env, r.seed)
+        archive_priors(root, archive)
     return _prepare
 
 

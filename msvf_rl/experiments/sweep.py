@@ -28,7 +28,8 @@ def finished_epochs(run_dir: Path) -> int:
         return 0
 
 
-def _run(cmd: list[str], log: Path) -> None:
+def run_logged(cmd: list[str], log: Path) -> None:
+    """Run ``cmd`` with its output appended to ``log``; a non-zero exit raises ``RuntimeError``."""
     log.parent.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     with open(log, "a") as f:
@@ -51,10 +52,10 @@ def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:
         return "done"
     log = run_dir.parent / f"{run_dir.name}.log"
     if have > 0:
-        _run([sys.executable, "-m", "msvf_rl.train", f"resume={run_dir}", f"epochs={epochs}",
+        run_logged([sys.executable, "-m", "msvf_rl.train", f"resume={run_dir}", f"epochs={epochs}",
               f"hydra.run.dir={run_dir}/.resume/{int(time.time())}", "progress=false"], log)
         return "resumed"
-    _run(train_command(run_dir, [*overrides, f"epochs={epochs}"]), log)
+    run_logged(train_command(run_dir, [*overrides, f"epochs={epochs}"]), log)
     return "started"
 
 
@@ -75,7 +76,7 @@ def ensure_evaluated(run_dir: Path, epoch: int, episodes: int, deterministic: bo
         res = json.loads(path.read_text())
         if res.get("episodes") == episodes:
             return res
-    _run([sys.executable, *evaluate_args(run_dir, epoch, episodes, deterministic, extra, tag, noise_scale)],
+    run_logged([sys.executable, *evaluate_args(run_dir, epoch, episodes, deterministic, extra, tag, noise_scale)],
          Path(run_dir).parent / f"{Path(run_dir).name}.eval.log")
     return json.loads(path.read_text())
 

@@ -4,6 +4,7 @@ before the optimiser step writes NaN into the weights (the last epoch's checkpoi
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 
@@ -26,9 +27,7 @@ def check_finite(losses: dict, grad_norms: dict[str, torch.Tensor]) -> None:
 
 def diverged_in_epoch(exc: TrainingDiverged, epoch: int, run_dir) -> TrainingDiverged:
     """``exc`` with where it happened and what is kept: the run's checkpoint of the epoch before."""
-    from pathlib import Path
-
     kept = (f"{Path(run_dir) / 'checkpoint.pt'} holds epoch {epoch - 1}" if epoch > 1
             else "no epoch had finished, there is nothing to resume")
-    return TrainingDiverged(f"epoch {epoch}: {exc}; {kept}. A policy that already inserts is usually started with too little noise for the "
-                            "update's step (policy.log_std_init: benchmarks/prior_noise.py; ppo.lr_actor)")
+    return TrainingDiverged(f"epoch {epoch}: {exc}; {kept}. A policy that already inserts is usually started "
+                            "with too little noise for the update's step (policy.log_std_init: benchmarks/prior_noise.py; ppo.lr_actor)")
