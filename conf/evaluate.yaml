@@ -14,6 +14,7 @@ env: {}              # e.g. env.start_region.x=[-0.99,-0.8] for a stress test
 tag: ""
 noise_scale: 1.0     # multiplies the learned action std (deterministic=true is 0)
 noise_dims: null     # e.g. [2]: only these action dims keep their noise (needs a tag)
+residual_command: true  # false: the trained nominal alone, the residual command off (needs a tag)
 threads: 1           # torch intra-op threads (0 = torch's default)
 # Hydra creates its run dir before the command starts: "." (which exists) and no .hydra/
 # subdir, so a command, failing or not, creates nothing but its results.

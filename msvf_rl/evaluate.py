@@ -9,7 +9,8 @@ task option ``push``, msvf_rl/envs/task_base.py; with ``tag=push``). ``noise_sca
 multiplies the policy's learned action std (result ``epoch_<N>_noise0.3.json``): how much
 exploration noise a policy needs, between ``deterministic=true`` (0) and the trained policy (1).
 ``noise_dims=[2] tag=z`` keeps the noise only on those action dimensions (the others take the
-mean action): which dimensions' noise matters.
+mean action): which dimensions' noise matters. ``residual_command=false tag=nominal`` switches
+the residual's command off (its gains stay): what the trained nominal does on its own.
 """
 
 from __future__ import annotations

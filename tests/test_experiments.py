@@ -299,16 +299,28 @@ def test_priors_evaluates_report_snapshots_and_the_mean_action_where_the_target_
         (r.dir / "policy" / f"epoch_{e}.pt").write_bytes(b"")
     asked = []
 
-    def fake(run_dir, epoch, episodes, deterministic=False):
-        asked.append((epoch, deterministic))
-        res = {"success_rate": 0.5 if epoch == 5 else 0.97, "mean_steps": 100.0, "episodes": episodes}
+    def fake(run_dir, epoch, episodes, deterministic=False, extra=None, tag=""):
+        asked.append((epoch, deterministic, tag))
+        off = extra == ["residual_command=false"]
+        assert off == (tag == priors.NOMINAL_TAG)
+        res = {"success_rate": 0.8 if off else 0.5 if epoch == 5 else 0.97, "mean_steps": 100.0, "episodes": episodes}
         (run_dir / "eval").mkdir(exist_ok=True)
-        (run_dir / "eval" / f"epoch_{epoch}{'_det' if deterministic else ''}.json").write_text(json.dumps(res))
+        name = f"epoch_{epoch}{'_det' if deterministic else ''}{f'_{tag}' if tag else ''}"
+        (run_dir / "eval" / f"{name}.json").write_text(json.dumps(res))
         return res
 
     monkeypatch.setattr(priors, "ensure_evaluated", fake)
     priors.evaluate_priors(r, 1000)
-    assert asked == [(5, False), (10, False), (10, True), (25, False), (50, False), (50, True)]
+    assert priors.arm_of(r) == "prior"
+    assert asked == [(5, False, ""), (10, False, ""), (10, True, ""), (10, True, "nominal"), (25, False, ""),
+                     (50, False, ""), (50, True, ""), (50, True, "nominal")]
     assert priors._first_over(r, det=False) == "10" and priors._first_over(r, det=True) == "10"
     row = next(ln for ln in priors.markdown([r], tmp_path).splitlines() if ln.startswith("| prior |"))
-    assert "0.500 (n=1) | 0.970 (n=1)" in row and row.endswith("| s0: 10 | s0: 10 |")
+    assert "0.500 (n=1) | 0.970 (n=1)" in row and row.endswith("| 0.800 (n=1), 0.800 (n=1) | s0: 10 | s0: 10 |")
+    # The MLP arm has no nominal to switch the residual off for.
+    mlp = next(x for x in priors.priors_runs(tmp_path) if priors.arm_of(x) == "bc_mlp")
+    (mlp.dir / "policy").mkdir(parents=True)
+    (mlp.dir / "policy" / "epoch_10.pt").write_bytes(b"")
+    asked.clear()
+    priors.evaluate_priors(mlp, 1000)
+    assert asked == [(10, False, ""), (10, True, "")]

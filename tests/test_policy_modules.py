@@ -13,7 +13,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from msvf_rl import registry
 from msvf_rl.modules import (ImpedanceHead, LinearNominal, MLPResidual, MSVFNominal, find_msvf,
-                             make_actor, make_critic, scale_action_std)
+                             make_actor, make_critic, scale_action_std, switch_off_residual_command)
 
 # (manifold, command_dim, pose_dim): full rotation and fixed-rotation (learn_rotation=False) modes
 SETUPS = [("R2xSO2", 3, 3), ("R3xSO3", 6, 7), ("R2", 2, 3), ("R3", 3, 7)]
@@ -86,6 +86,26 @@ def test_scale_action_std_narrows_the_samples_around_the_same_mean():
         scale_action_std(actor, [1.0, 2.0])
     with pytest.raises(ValueError, match="std factor 0.0 is not valid"):
         scale_action_std(actor, [1.0] * 5 + [0.0])
+
+
+def test_switch_off_residual_command_leaves_the_nominal_and_the_gains():
+    torch.manual_seed(0)
+    actor = make_actor("msvf_residual", "R2xSO2", 3, 3, residual_in_dim=3, residual_zero_init=False,
+                       nominal_limits=(0.2, 0.5))
+    td = make_td(3, 3)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        before = actor(td.clone())
+        switch_off_residual_command(actor)
+        after = actor(td.clone())
+    assert before["residual"][:, :3].abs().min() > 0  # the residual did move the command
+    torch.testing.assert_close(after["loc"][:, :3], before["nominal"][:, :3])  # the limited nominal alone
+    torch.testing.assert_close(after["loc"][:, 3:], before["loc"][:, 3:])  # the gains are the residual's still
+    torch.testing.assert_close(after["action"], after["loc"])
+    for method, kw, match in (("mlp", {}, "has no nominal"), ("msvf", {}, "has no residual"),
+                              ("linear_residual", {"residual_output": "gains"}, "outputs gains only")):
+        other = make_actor(method, "R2xSO2", 3, 0 if method == "msvf" else 3, residual_in_dim=3, **kw)
+        with pytest.raises(ValueError, match=f"residual_command=false needs a nominal \\+ residual policy.*{match}"):
+            switch_off_residual_command(other)
 
 
 def test_residual_reads_several_keys_and_nominal_reads_x_hat():

@@ -233,6 +233,37 @@ def test_evaluate_noise_scale_writes_its_own_result_and_rejects_bad_values(tiny_
     assert sorted((run / "eval").iterdir()) == written  # rejected calls write nothing
 
 
+@pytest.mark.slow
+def test_evaluate_with_the_residual_command_off_writes_its_own_result(tiny_grid, tmp_path):
+    from msvf_rl.training.evaluation import evaluate_run
+
+    # The priors study's box3d prior run (archived): its nominal was fitted to demonstrations.
+    src = REPO / "docs" / "results" / "priors" / "box3d_prior" / "msvf_residual" / "seed_0"
+    run = tmp_path / "run"
+    (run / "policy").mkdir(parents=True)
+    shutil.copy(src / "config.yaml", run / "config.yaml")
+    shutil.copy(src / "policy" / "epoch_10.pt", run / "policy" / "epoch_10.pt")
+    ecfg = OmegaConf.merge(OmegaConf.structured(EvaluateConfig),
+                           {"run": str(run), "episodes": 10, "num_envs": 10, "epoch": 10, "deterministic": True})
+    (plain,) = evaluate_run(run, ecfg)
+    (off,) = evaluate_run(run, OmegaConf.merge(ecfg, {"residual_command": False, "tag": "nominal"}))
+    assert plain["residual_command"] is True and off["residual_command"] is False
+    assert json.loads((run / "eval" / "epoch_10_det_nominal.json").read_text()) == off
+    assert json.loads((run / "eval" / "epoch_10_det.json").read_text()) == plain  # kept
+    # The same starts, another policy: the residual moves this one's mean action.
+    assert (off["mean_steps"], off["success_rate"]) != (plain["mean_steps"], plain["success_rate"])
+    written = sorted((run / "eval").iterdir())
+    with pytest.raises(ConfigError, match="residual_command=false needs a tag=<name>"):
+        evaluate_run(run, OmegaConf.merge(ecfg, {"residual_command": False}))
+    mlp = tiny_grid[0] / "runs" / "box2d_baseline" / "mlp" / "seed_0"
+    mlp_written = sorted((mlp / "eval").iterdir())
+    with pytest.raises(ConfigError, match="needs a nominal \\+ residual policy; this one has no nominal"):
+        evaluate_run(mlp, OmegaConf.merge(OmegaConf.structured(EvaluateConfig),
+                                          {"run": str(mlp), "episodes": 4, "epoch": 2,
+                                           "residual_command": False, "tag": "nominal"}))
+    assert sorted((run / "eval").iterdir()) == written and sorted((mlp / "eval").iterdir()) == mlp_written
+
+
 # ----------------------------------------------------------------------------- method ordering
 def _run(method, seed, steps_by_epoch, env="box2d"):
     from msvf_rl.training.report import Run

@@ -39,6 +39,7 @@ SEEDS = (0, 1, 2)
 EPOCHS = 50
 REPORT_EPOCHS = (5, 10, 25, 50)
 DET_EPOCHS = (10, 50)  # the mean action too (the target: >= 0.95 by epoch 10)
+NOMINAL_TAG = "nominal"  # result tag of the mean action with the residual's command off
 EPISODES = 1000
 DEMOS = 10
 FIT = ("lr=1e-2", "iterations=3000")  # measured: box3d 0.806 alone, the default lr 3e-3 0.030
@@ -130,12 +131,19 @@ def prepare(root: Path, archive: Path):
 
 
 def evaluate_priors(r: RunSpec, episodes: int) -> None:
-    """The report snapshots, sampled, and at ``DET_EPOCHS`` with the mean action too."""
+    """The report snapshots, sampled, and at ``DET_EPOCHS`` with the mean action too; for the
+    nominal + residual arms also the mean action with the residual's command off (the trained
+    nominal alone): whether a mean action's shortfall comes from the prior or the residual."""
     for e in REPORT_EPOCHS:
         if (r.dir / "policy" / f"epoch_{e}.pt").is_file():
             for det in (False, True) if e in DET_EPOCHS else (False,):
                 x = ensure_evaluated(r.dir, e, episodes, deterministic=det)
                 print(f"[{r.id}] @{e}{' mean action' if det else ''}: success {x['success_rate']:.3f}, "
+                      f"steps {x['mean_steps']:.1f}", flush=True)
+            if e in DET_EPOCHS and r.method != "mlp":
+                x = ensure_evaluated(r.dir, e, episodes, deterministic=True, extra=["residual_command=false"],
+                                     tag=NOMINAL_TAG)
+                print(f"[{r.id}] @{e} mean action, residual command off: success {x['success_rate']:.3f}, "
                       f"steps {x['mean_steps']:.1f}", flush=True)
 
 
@@ -174,8 +182,9 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
                 f"| {mean_ci_cell([a['success_rate'] for a in alone], '.3f', 0.0, 1.0)} "
                 f"| {mean_ci_cell([a['mean_steps'] for a in alone], '.1f', 0.0, step_limit(alone))} |", ""]
         head = " | ".join(f"@{e}" for e in REPORT_EPOCHS)
-        out += [f"| arm | success {head} | steps {head} | det success @10, @50 | first >= 0.95 (per seed) "
-                "| det first >= 0.95 |", "|---|" + "---|" * (2 * len(REPORT_EPOCHS) + 3)]
+        dets = ", ".join(f"@{e}" for e in DET_EPOCHS)
+        out += [f"| arm | success {head} | steps {head} | det success {dets} | det, residual off: success {dets} "
+                "| first >= 0.95 (per seed) | det first >= 0.95 |", "|---|" + "---|" * (2 * len(REPORT_EPOCHS) + 4)]
         for arm in ARMS:
             rs = [r for r in specs if r.entry.env == task and arm_of(r) == arm]
             res = [eval_results(r) for r in rs]
@@ -184,6 +193,9 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
             cells = [mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in at]
             cells += [mean_ci_cell([x["mean_steps"] for x in xs], ".1f", 0.0, step_limit(xs)) for xs in at]
             cells.append(", ".join(mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in det))
+            off = [[x[k] for x in res if (k := f"epoch_{e}_det_{NOMINAL_TAG}") in x] for e in DET_EPOCHS]
+            cells.append(", ".join(mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in off)
+                         if rs and rs[0].method != "mlp" else "(no nominal)")
             for d in (False, True):
                 cells.append(", ".join(f"s{r.seed}: {_first_over(r, d)}" for r, x in zip(rs, res) if x) or "-")
             out.append(f"| {arm} | " + " | ".join(cells) + " |")

@@ -370,6 +370,22 @@ def scale_action_std(actor: nn.Module, factor: float | Sequence[float]) -> None:
         log_std.add_(torch.tensor(factors, dtype=log_std.dtype).log())
 
 
+def switch_off_residual_command(actor: nn.Module) -> None:
+    """Zero the residual's command share of a :func:`make_actor` actor's mean, in place (its
+    gains, with ``vic``, stay). Evaluation only: what the trained nominal does on its own, so a
+    user can tell whether a behaviour comes from the prior or from the residual."""
+    means = [m for m in actor.modules() if isinstance(m, ResidualPolicyMean)]
+    if len(means) != 1:
+        raise ValueError(f"actor has {len(means)} ResidualPolicyMean modules; expected one (a make_actor actor)")
+    mean = means[0]
+    if mean.nominal is None or mean.residual is None or mean.head.command_dim == 0:
+        what = ("has no nominal (a plain MLP policy)" if mean.nominal is None else
+                "has no residual (a nominal-only policy)" if mean.residual is None else
+                "has a residual that outputs gains only")
+        raise ValueError(f"residual_command=false needs a nominal + residual policy; this one {what}")
+    mean.lam = 0.0
+
+
 def find_msvf(actor: nn.Module) -> MSVFNominal | None:
     """The MSVFNominal inside ``actor`` (for its ``fix_center_loss()``), or None."""
     return next((m for m in actor.modules() if isinstance(m, MSVFNominal)), None)

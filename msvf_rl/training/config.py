@@ -181,6 +181,9 @@ class EvaluateConfig:
     # Only these action dims keep their (scaled) noise; the others take the mean action. Needs
     # a tag naming the result.
     noise_dims: Optional[List[int]] = None
+    # false: the residual's command is switched off (gains stay): what the trained nominal does
+    # on its own. Needs a tag naming the result.
+    residual_command: bool = True
     threads: int = 1  # torch intra-op threads, as TrainConfig.threads
 
 

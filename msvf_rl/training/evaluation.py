@@ -184,6 +184,15 @@ def noise_settings(ecfg) -> tuple[float, list[int] | None]:
     return noise, dims
 
 
+def check_residual_command(ecfg) -> bool:
+    """``residual_command`` of an evaluation config: false needs a tag for its result file."""
+    on = bool(ecfg.residual_command)
+    if not on and not ecfg.tag:
+        raise ConfigError("residual_command=false needs a tag=<name> for its result file "
+                          "(e.g. tag=nominal), so it does not overwrite the policy's own result")
+    return on
+
+
 def std_factors(noise: float, dims: list[int] | None, action_dim: int):
     """The action-std multiplier: ``noise`` on every dim, or only on ``dims`` (the others take
     the mean action in effect)."""
@@ -198,11 +207,12 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
     """Evaluate the snapshots of ``run_dir`` (all, or ``ecfg.epoch``) and write one result file
     each (``run_files.result_path``); returns the results. ``ecfg``: an ``EvaluateConfig``."""
     from msvf_rl.build import build_env, build_models, env_info
-    from msvf_rl.modules import scale_action_std
+    from msvf_rl.modules import scale_action_std, switch_off_residual_command
 
     run_dir = Path(run_dir)
     cfg, push = evaluation_config(run_dir, ecfg)
     noise, dims = noise_settings(ecfg)
+    residual_on = check_residual_command(ecfg)
     snaps = snapshots(run_dir)
     if not snaps:
         raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
@@ -221,6 +231,11 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
     results = []
     try:
         factors = std_factors(noise, dims, info["command_dim"] + info["gain_dim"])
+        if not residual_on:  # lam is not in the state dict: loading a snapshot keeps it off
+            try:
+                switch_off_residual_command(actor)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from exc
         for epoch, state in states.items():
             actor.load_state_dict(state["actor"])
             if factors != 1.0:
@@ -237,7 +252,8 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
             print(f"{EVALUATE_PROG}: epoch {epoch}: success {res['success_rate']:.3f}, mean steps "
                   f"{res['mean_steps']:.2f} ({res['episodes']} episodes{', deterministic' if ecfg.deterministic else ''}"
                   f"{f', action std x {noise:g}' if noise != 1.0 else ''}"
-                  f"{f', noise only on dims {dims}' if dims is not None else ''})")
+                  f"{f', noise only on dims {dims}' if dims is not None else ''}"
+                  f"{', residual command off' if not residual_on else ''})")
             results.append(res)
     finally:
         env.close()
@@ -257,6 +273,7 @@ def _result_record(epoch: int, stats: EpisodeStats, run_dir: Path, cfg, ecfg, pu
         "push": push,
         "noise_scale": noise,
         "noise_dims": dims,
+        "residual_command": bool(ecfg.residual_command),
         "eval_seed": ecfg.seed,
         # Results without this field ran one episode per env per round (same estimator, but
         # starts after the first round depended on episode lengths).
