@@ -12,7 +12,11 @@ start region) are those of the evaluation.
 
 Options: ``env=<task>`` (needed for an MCAP recording; else read from the demonstrations and
 checked), ``learn_rotation`` (must match the demonstrations), ``iterations`` (2000), ``lr``,
-``seed``, ``eval_episodes``, ``num_envs``, ``threads``. ``policy.msvf`` defaults to
+``seed``, ``eval_episodes``, ``num_envs``, ``threads``, ``loss`` (``relative``, the default: each
+pair's squared error divided by its target's squared size, so the slow, precise commands in front
+of the opening count as much as the fast approach; ``scaled``: the plain squared error of the
+limited commands, each dim scaled by its limit, which the far field dominates: seed-0 fits alone,
+scaled -> relative, box3d 0.800 -> 0.995, franka_box 0.000 -> 0.910, franka_ubongo 0.561 -> 1.000). ``policy.msvf`` defaults to
 ``speed=min_softplus`` (a gain without a cap, so the fitted field can be as fast as the
 demonstrator near the goal) and ``latent_gain=diagonal`` (one convergence rate per direction:
 an isotropic MSVF approaches the goal along straight lines and cannot line the object up
@@ -28,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Optional
 
+from msvf_rl.registry import FIT_LOSSES
 from msvf_rl.training.cli import fail, parse_dotlist
 
 PROG = "msvf_rl.pretrain"
@@ -47,6 +52,7 @@ class PretrainConfig:
     policy: PretrainPolicy = field(default_factory=PretrainPolicy)
     iterations: int = 2000
     lr: float = 3e-3
+    loss: str = "relative"
     seed: int = 0
     eval_episodes: int = 1000
     num_envs: int = 100
@@ -61,6 +67,8 @@ def main(argv: list[str]) -> None:
     if cfg.iterations < 1 or cfg.eval_episodes < 0 or cfg.num_envs < 1:
         fail(PROG, f"iterations={cfg.iterations} (>= 1), eval_episodes={cfg.eval_episodes} (>= 0) and "
                    f"num_envs={cfg.num_envs} (>= 1) must be valid")
+    if cfg.loss not in FIT_LOSSES:
+        fail(PROG, f"loss={cfg.loss!r} is not valid; choose one of {list(FIT_LOSSES)}")
     import torch
     from omegaconf import OmegaConf
 
@@ -98,7 +106,7 @@ def main(argv: list[str]) -> None:
         limits = tuple(env.base_env.command_limits)
         try:
             fit = fit_msvf(msvf, td["x_hat"], td["command"], limits, iterations=cfg.iterations, lr=cfg.lr,
-                           seed=cfg.seed, progress=cfg.progress)
+                           seed=cfg.seed, progress=cfg.progress, loss=cfg.loss)
         except FloatingPointError as exc:
             fail(PROG, f"{exc}; nothing written")
         n_eps = len(set(td["episode"].tolist()))

@@ -63,6 +63,9 @@ _METHODS: dict[str, Method] = {m.name: m for m in (
 METHODS: tuple[str, ...] = tuple(_METHODS)
 # "both": the residual outputs the velocity correction (+ gains with vic); "gains": gains only.
 RESIDUAL_OUTPUTS: tuple[str, ...] = ("both", "gains")
+# python -m msvf_rl.pretrain loss=: "scaled" squared error of the limited commands, or "relative"
+# to each target's size (msvf_rl.training.pretrain).
+FIT_LOSSES: tuple[str, ...] = ("scaled", "relative")
 
 
 def unknown_name_message(kind: str, value, allowed) -> str:

@@ -169,6 +169,37 @@ def test_fit_lowers_the_error_and_the_prior_initialises_training(tmp_path):
         prior_config(cfg)
 
 
+def test_the_relative_loss_fits_the_slow_commands_near_the_goal_better():
+    from msvf_rl.modules import CommandLimit, MSVFNominal
+    from msvf_rl.training.pretrain import RELATIVE_FLOOR, _scaled_error, _target_weights, fit_msvf
+
+    td, _ = _record("box2d", 3)
+    limits = (0.2, 0.1)
+    limit = CommandLimit("R2xSO2", limits)
+    target = limit(td["command"])
+    size = _scaled_error(target, torch.zeros_like(target), limit)
+    w = _target_weights(target, limit, "relative")
+    torch.testing.assert_close(w.mean(), torch.tensor(1.0))
+    torch.testing.assert_close(w * (size + RELATIVE_FLOOR ** 2), torch.full_like(w, float(w[0] * (size[0] + RELATIVE_FLOOR ** 2))))
+    assert (_target_weights(target, limit, "scaled") == 1).all()
+    with pytest.raises(ValueError, match="loss='abs' is not valid; choose one of \\['scaled', 'relative'\\]"):
+        _target_weights(target, limit, "abs")
+    slow = size <= size.quantile(0.25)  # the last, precise part of each demonstration
+
+    def slow_relative_error(loss):
+        torch.manual_seed(0)
+        msvf = MSVFNominal("R2xSO2", speed="min_softplus", latent_gain="diagonal")
+        fit = fit_msvf(msvf, td["x_hat"], td["command"], limits, iterations=300, lr=1e-2, progress=False, loss=loss)
+        assert fit["loss"] == loss
+        with torch.no_grad():
+            err = _scaled_error(limit(msvf(td["x_hat"])), target, limit)
+        return float((err[slow] / (size[slow] + RELATIVE_FLOOR ** 2)).mean()), fit["final_error"]
+
+    (rel_slow, rel_all), (sc_slow, sc_all) = slow_relative_error("relative"), slow_relative_error("scaled")
+    assert rel_slow < 0.9 * sc_slow, (rel_slow, sc_slow)  # measured: 6.78 against 8.42
+    assert sc_all <= rel_all  # what each loss trades: the scaled loss fits the fast approach better
+
+
 def test_behaviour_cloning_lowers_the_mean_error_and_a_rewritten_prior_is_reread(tmp_path):
     from msvf_rl.modules import MSVFNominal, make_actor
     from msvf_rl.training.config import ConfigError

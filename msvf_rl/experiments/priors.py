@@ -42,7 +42,10 @@ DET_EPOCHS = (10, 50)  # the mean action too (the target: >= 0.95 by epoch 10)
 NOMINAL_TAG = "nominal"  # result tag of the mean action with the residual's command off
 EPISODES = 1000
 DEMOS = 10
-FIT = ("lr=1e-2", "iterations=3000")  # measured: box3d 0.806 alone, the default lr 3e-3 0.030
+# Measured (seed 0, the nominal alone): lr 1e-2 box3d 0.806, the default lr 3e-3 0.030 (both
+# loss=scaled); loss=relative then box3d 0.995, franka_box 0.910, franka_ubongo 1.000 (200
+# episodes; scaled: 0.800, 0.000, 0.561 of 1,000).
+FIT = ("lr=1e-2", "iterations=3000", "loss=relative")
 FIT_EVAL_EPISODES = EPISODES  # the fitted nominal alone
 LOG_STD = -2.5  # benchmarks/prior_noise.py on the box3d prior: sampled 0.980 at -2.5, 0.495 at -2, mean action 0.840
 # arm -> (method, overrides); "{prior}" / "{demos}" are the seed's nominal checkpoint / demonstrations.

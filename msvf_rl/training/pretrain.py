@@ -3,7 +3,9 @@ and start PPO from the result.
 
 The MSVF is fitted to what the env executes: ``limit(nominal(x_hat))`` against
 ``limit(command)``, both through :class:`~msvf_rl.modules.CommandLimit` with the task's
-velocity limits, each dimension scaled by its limit. Beyond the limit only the direction of
+velocity limits, each dimension scaled by its limit, each pair's error relative to its
+target's size by default (``loss="relative"``: the slow commands that line the object up in
+front of the opening decide an insertion, and a plain squared error leaves them to the far field). Beyond the limit only the direction of
 the field matters, which is all a clipped command carries. The fitted field is stable by
 construction (the MSVF's diffeomorphism and latent field), so no stability penalty is needed;
 the policy that uses it runs with ``policy.nominal_limit=true``, the setting it was fitted in.
@@ -20,6 +22,7 @@ import torch
 from torch import nn
 
 from msvf_rl.modules import CommandLimit, MSVFNominal, find_msvf
+from msvf_rl.registry import FIT_LOSSES
 from msvf_rl.training.config import ConfigError
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, load_checkpoint
 
@@ -28,11 +31,27 @@ __all__ = ["NOMINAL_FORMAT", "behaviour_clone", "fit_msvf", "init_from_prior", "
 NOMINAL_FORMAT = "msvf_rl.nominal/1"
 
 
+# loss=relative: a sample's error over its target's (scaled) squared norm plus this squared floor,
+# so the slow, precise commands near the fixture weigh as much as the fast approach.
+RELATIVE_FLOOR = 0.02
+
+
 def _scaled_error(pred: torch.Tensor, target: torch.Tensor, limit: CommandLimit) -> torch.Tensor:
     scale = torch.ones(pred.shape[-1], dtype=pred.dtype)
     scale[: limit.n_lin] = limit.limits[0]
     scale[limit.n_lin :] = limit.limits[1]
     return ((pred - target) / scale).square().sum(-1)
+
+
+def _target_weights(target: torch.Tensor, limit: CommandLimit, loss: str) -> torch.Tensor:
+    """Per-sample weights of the fit's squared error: 1 (``scaled``) or the inverse squared
+    scaled norm of the target plus ``RELATIVE_FLOOR**2`` (``relative``), normalised to mean 1."""
+    if loss not in FIT_LOSSES:
+        raise ValueError(f"loss={loss!r} is not valid; choose one of {list(FIT_LOSSES)}")
+    if loss == "scaled":
+        return torch.ones(target.shape[0], dtype=target.dtype)
+    w = 1.0 / (_scaled_error(target, torch.zeros_like(target), limit) + RELATIVE_FLOOR ** 2)
+    return w / w.mean()
 
 
 def regress(params, loss_of, n: int, *, iterations: int, lr: float, batch_size: int = 1024, seed: int = 0,
@@ -72,11 +91,15 @@ def regress(params, loss_of, n: int, *, iterations: int, lr: float, batch_size: 
 
 
 def fit_msvf(msvf: MSVFNominal, x_hat: torch.Tensor, command: torch.Tensor, limits, *, iterations: int = 2000,
-             lr: float = 3e-3, batch_size: int = 1024, seed: int = 0, progress: bool = True) -> dict:
+             lr: float = 3e-3, batch_size: int = 1024, seed: int = 0, progress: bool = True,
+             loss: str = "relative") -> dict:
     """Fit ``msvf`` in place to demonstrated (x_hat, command) pairs; returns the fit summary
-    (initial and final mean scaled squared error, cosine of the limited commands, seconds)."""
+    (initial and final mean scaled squared error, unweighted whatever ``loss``, cosine of the
+    limited commands, seconds). ``loss="relative"`` weights each pair by its target's inverse
+    squared size (see ``_target_weights``)."""
     limit = CommandLimit(msvf.manifold, limits)
     target = limit(command)
+    weights = _target_weights(target, limit, loss)
 
     def error(idx):
         return _scaled_error(limit(msvf(x_hat[idx])), target[idx], limit)
@@ -85,13 +108,13 @@ def fit_msvf(msvf: MSVFNominal, x_hat: torch.Tensor, command: torch.Tensor, limi
     with torch.no_grad():
         initial = float(error(everything).mean())
     t0 = time.perf_counter()
-    regress(msvf.parameters(), lambda idx: error(idx).mean(), x_hat.shape[0], iterations=iterations, lr=lr,
+    regress(msvf.parameters(), lambda idx: (weights[idx] * error(idx)).mean(), x_hat.shape[0], iterations=iterations, lr=lr,
             batch_size=batch_size, seed=seed, clip_grad=1.0, cosine_lr=True, desc="fit MSVF" if progress else None)
     with torch.no_grad():
         pred = limit(msvf(x_hat))
         final = float(_scaled_error(pred, target, limit).mean())
         cos = nn.functional.cosine_similarity(pred, target, dim=-1)
-    return dict(initial_error=initial, final_error=final, median_cosine=float(cos.median()),
+    return dict(loss=loss, initial_error=initial, final_error=final, median_cosine=float(cos.median()),
                 fit_seconds=time.perf_counter() - t0, iterations=iterations, transitions=int(x_hat.shape[0]))
 
 
