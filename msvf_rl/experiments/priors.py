@@ -14,8 +14,12 @@ for 1,000 episodes with its mean action), in ``<root>/fits/<task>/seed_<s>/``. T
 
 Both starting noises follow one rule, measured with ``benchmarks/prior_noise.py`` on box3d: the
 largest starting log-std at which the sampled epoch-0 policy keeps >= 0.9 of its mean action's
-success. The fitted prior inserts 0.840 with its mean action and keeps 0.980 at -2.5 (0.495 at
--2, 0.000 at -0.5): ``LOG_STD``. The behaviour-cloned MLP inserts 0.000 with its mean action,
+success, on box3d and franka_box (seed-0 priors, ``loss=relative``). The box3d prior inserts
+0.990 with its mean action and keeps 0.980 at -4 (0.745 at -3.5, 0.045 at -2.5; 200 episodes);
+the franka_box prior 0.900, and 0.930 at -4, 0.870 at -3.5 (0.420 at -2.5; 100 episodes): one
+value for every task, ``LOG_STD`` = -4 (sigma 0.018). These priors approach the opening slowly
+and precisely, so they tolerate far less noise than the ``loss=scaled`` fit did (0.980 at -2.5).
+The behaviour-cloned MLP inserts 0.000 with its mean action,
 so nothing is lost at any noise: the grid's -0.5 (with -2.5, PPO diverged at epoch 5). Each snapshot of ``REPORT_EPOCHS`` is evaluated with 1,000
 stochastic episodes, those of ``DET_EPOCHS`` also with 1,000 of the mean action (eval seed 12345). The runs are grid runs
 (block "priors", same layout, resume and archive); the priors are archived beside them
@@ -47,7 +51,7 @@ DEMOS = 10
 # episodes; scaled: 0.800, 0.000, 0.561 of 1,000).
 FIT = ("lr=1e-2", "iterations=3000", "loss=relative")
 FIT_EVAL_EPISODES = EPISODES  # the fitted nominal alone
-LOG_STD = -2.5  # benchmarks/prior_noise.py on the box3d prior: sampled 0.980 at -2.5, 0.495 at -2, mean action 0.840
+LOG_STD = -4.0  # benchmarks/prior_noise.py: box3d prior 0.980 sampled at -4 (mean action 0.990), franka_box 0.930 (0.900)
 # arm -> (method, overrides); "{prior}" / "{demos}" are the seed's nominal checkpoint / demonstrations.
 ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "prior": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior}",
