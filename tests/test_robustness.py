@@ -242,14 +242,15 @@ def test_evaluate_with_the_residual_command_off_writes_its_own_result(tiny_grid,
     run = tmp_path / "run"
     (run / "policy").mkdir(parents=True)
     shutil.copy(src / "config.yaml", run / "config.yaml")
-    shutil.copy(src / "policy" / "epoch_10.pt", run / "policy" / "epoch_10.pt")
+    snap = max((src / "policy").glob("epoch_*.pt"), key=lambda p: int(p.stem.split("_")[1]))  # the archive keeps the last
+    shutil.copy(snap, run / "policy" / snap.name)
     ecfg = OmegaConf.merge(OmegaConf.structured(EvaluateConfig),
-                           {"run": str(run), "episodes": 10, "num_envs": 10, "epoch": 10, "deterministic": True})
+                           {"run": str(run), "episodes": 10, "num_envs": 10, "epoch": "last", "deterministic": True})
     (plain,) = evaluate_run(run, ecfg)
     (off,) = evaluate_run(run, OmegaConf.merge(ecfg, {"residual_command": False, "tag": "nominal"}))
     assert plain["residual_command"] is True and off["residual_command"] is False
-    assert json.loads((run / "eval" / "epoch_10_det_nominal.json").read_text()) == off
-    assert json.loads((run / "eval" / "epoch_10_det.json").read_text()) == plain  # kept
+    assert json.loads((run / "eval" / f"{snap.stem}_det_nominal.json").read_text()) == off
+    assert json.loads((run / "eval" / f"{snap.stem}_det.json").read_text()) == plain  # kept
     # The same starts, another policy: the residual moves this one's mean action.
     assert (off["mean_steps"], off["success_rate"]) != (plain["mean_steps"], plain["success_rate"])
     written = sorted((run / "eval").iterdir())

@@ -9,7 +9,7 @@ policy:
   residual_output: both
   lam: 1.0
   residual_zero_init: true
-  log_std_init: -2.5
+  log_std_init: -4.0
   nominal_limit: true
   nominal_init: outputs/priors/fits/box3d/seed_0/nominal.pt
   freeze_nominal: false

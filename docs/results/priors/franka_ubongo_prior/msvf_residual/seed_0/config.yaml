@@ -9,7 +9,7 @@ policy:
   residual_output: both
   lam: 1.0
   residual_zero_init: true
-  log_std_init: -2.5
+  log_std_init: -4.0
   nominal_limit: true
   nominal_init: outputs/priors/fits/franka_ubongo/seed_0/nominal.pt
   freeze_nominal: false
@@ -66,7 +66,7 @@ force_obs: false
 learn_rotation: true
 clearance: null
 num_envs: 100
-epochs: 5
+epochs: 50
 eval_every: 5
 eval_episodes: 100
 resume: null
