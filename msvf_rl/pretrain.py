@@ -16,9 +16,9 @@ checked), ``learn_rotation`` (must match the demonstrations), ``iterations`` (20
 pair's squared error divided by its target's squared size, so the slow, precise commands in front
 of the opening count as much as the fast approach; ``scaled``: the plain squared error of the
 limited commands, each dim scaled by its limit, which the far field dominates: seed-0 fits alone,
-scaled -> relative, box3d 0.800 -> 0.995, franka_box 0.000 -> 0.910, franka_ubongo 0.561 -> 1.000). ``policy.msvf`` defaults to
-``speed=min_softplus`` (a gain without a cap, so the fitted field can be as fast as the
-demonstrator near the goal) and ``latent_gain=diagonal`` (one convergence rate per direction:
+scaled -> relative, box3d 0.800 -> 0.993, franka_box 0.000 -> 0.897, franka_ubongo 0.561 -> 1.000,
+of 1,000 episodes each). ``policy.msvf`` defaults to ``speed=min_softplus`` (a gain without
+a cap, so the fitted field can be as fast as the demonstrator near the goal) and ``latent_gain=diagonal`` (one convergence rate per direction:
 an isotropic MSVF approaches the goal along straight lines and cannot line the object up
 before it reaches the opening; measured in docs/results.md "Priors from demonstrations");
 any MSVFNominal option may be given.

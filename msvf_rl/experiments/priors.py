@@ -20,8 +20,9 @@ the franka_box prior 0.900, and 0.930 at -4, 0.870 at -3.5 (0.420 at -2.5; 100 e
 value for every task, ``LOG_STD`` = -4 (sigma 0.018). These priors approach the opening slowly
 and precisely, so they tolerate far less noise than the ``loss=scaled`` fit did (0.980 at -2.5).
 The behaviour-cloned MLP inserts 0.000 with its mean action,
-so nothing is lost at any noise: the grid's -0.5 (with -2.5, PPO diverged at epoch 5). Each snapshot of ``REPORT_EPOCHS`` is evaluated with 1,000
-stochastic episodes, those of ``DET_EPOCHS`` also with 1,000 of the mean action (eval seed 12345). The runs are grid runs
+so nothing is lost at any noise: the grid's -0.5 (with -2.5, PPO diverged at epoch 5). Each
+snapshot of ``REPORT_EPOCHS`` is evaluated with 1,000 stochastic episodes, those of
+``DET_EPOCHS`` also with 1,000 of the mean action (eval seed 12345). The runs are grid runs
 (block "priors", same layout, resume and archive); the priors are archived beside them
 (``<archive>/fits``: demonstrations, nominal checkpoint and its fit report, a few hundred kB).
 """
@@ -33,6 +34,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from msvf_rl import registry
 from msvf_rl.experiments.grid import Entry, RunSpec, expand
 from msvf_rl.experiments.state import eval_results
 from msvf_rl.experiments.sweep import ensure_evaluated, run_logged
@@ -137,6 +139,12 @@ def prepare(root: Path, archive: Path):
     return _prepare
 
 
+def _nominal_and_residual(method: str) -> bool:
+    """Whether ``method``'s policy has both parts, so its residual command can be switched off."""
+    m = registry.method(method)
+    return m.nominal is not None and m.residual
+
+
 def evaluate_priors(r: RunSpec, episodes: int) -> None:
     """The report snapshots, sampled, and at ``DET_EPOCHS`` with the mean action too; for the
     nominal + residual arms also the mean action with the residual's command off (the trained
@@ -147,7 +155,7 @@ def evaluate_priors(r: RunSpec, episodes: int) -> None:
                 x = ensure_evaluated(r.dir, e, episodes, deterministic=det)
                 print(f"[{r.id}] @{e}{' mean action' if det else ''}: success {x['success_rate']:.3f}, "
                       f"steps {x['mean_steps']:.1f}", flush=True)
-            if e in DET_EPOCHS and r.method != "mlp":
+            if e in DET_EPOCHS and _nominal_and_residual(r.method):
                 x = ensure_evaluated(r.dir, e, episodes, deterministic=True, extra=["residual_command=false"],
                                      tag=NOMINAL_TAG)
                 print(f"[{r.id}] @{e} mean action, residual command off: success {x['success_rate']:.3f}, "
@@ -202,7 +210,7 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
             cells.append(", ".join(mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in det))
             off = [[x[k] for x in res if (k := f"epoch_{e}_det_{NOMINAL_TAG}") in x] for e in DET_EPOCHS]
             cells.append(", ".join(mean_ci_cell([x["success_rate"] for x in xs], ".3f", 0.0, 1.0) for xs in off)
-                         if rs and rs[0].method != "mlp" else "(no nominal)")
+                         if _nominal_and_residual(ARMS[arm][0]) else "(no nominal)")
             for d in (False, True):
                 cells.append(", ".join(f"s{r.seed}: {_first_over(r, d)}" for r, x in zip(rs, res) if x) or "-")
             out.append(f"| {arm} | " + " | ".join(cells) + " |")

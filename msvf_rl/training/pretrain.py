@@ -5,9 +5,10 @@ The MSVF is fitted to what the env executes: ``limit(nominal(x_hat))`` against
 ``limit(command)``, both through :class:`~msvf_rl.modules.CommandLimit` with the task's
 velocity limits, each dimension scaled by its limit, each pair's error relative to its
 target's size by default (``loss="relative"``: the slow commands that line the object up in
-front of the opening decide an insertion, and a plain squared error leaves them to the far field). Beyond the limit only the direction of
-the field matters, which is all a clipped command carries. The fitted field is stable by
-construction (the MSVF's diffeomorphism and latent field), so no stability penalty is needed;
+front of the opening decide an insertion, and a plain squared error leaves them to the far
+field). Beyond the limit only the direction of the field matters, which is all a clipped
+command carries. The fitted field is stable by construction (the MSVF's diffeomorphism and
+latent field), so no stability penalty is needed;
 the policy that uses it runs with ``policy.nominal_limit=true``, the setting it was fitted in.
 """
 
@@ -108,8 +109,9 @@ def fit_msvf(msvf: MSVFNominal, x_hat: torch.Tensor, command: torch.Tensor, limi
     with torch.no_grad():
         initial = float(error(everything).mean())
     t0 = time.perf_counter()
-    regress(msvf.parameters(), lambda idx: (weights[idx] * error(idx)).mean(), x_hat.shape[0], iterations=iterations, lr=lr,
-            batch_size=batch_size, seed=seed, clip_grad=1.0, cosine_lr=True, desc="fit MSVF" if progress else None)
+    regress(msvf.parameters(), lambda idx: (weights[idx] * error(idx)).mean(), x_hat.shape[0],
+            iterations=iterations, lr=lr, batch_size=batch_size, seed=seed, clip_grad=1.0, cosine_lr=True,
+            desc="fit MSVF" if progress else None)
     with torch.no_grad():
         pred = limit(msvf(x_hat))
         final = float(_scaled_error(pred, target, limit).mean())
