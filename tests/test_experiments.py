@@ -121,6 +121,9 @@ def test_grid_expands_in_sitting_order_and_selects_by_words(tmp_path):
     assert chosen[0].dir == tmp_path / "runs" / "box2d_vic" / "msvf_residual" / "seed_0"
     assert "vic=true" in chosen[0].overrides and chosen[0].frames_planned() == 3_000_000
     assert unknown_words(runs, ["box2d,box4d", "seed_9"]) == ["box4d", "seed_9"]
+    # One quoted argument reads as the words it holds (a shell user's `--only "box2d seed_0"`).
+    assert select(runs, ["box2d,box3d msvf_residual  vic"]) == chosen
+    assert unknown_words(runs, ["box2d seed_9"]) == ["seed_9"]
 
 
 def test_ablation_runs_seed_by_seed_with_their_arms(tmp_path):

@@ -147,12 +147,17 @@ def selection_words(runs: list[RunSpec]) -> set[str]:
     return {w for r in runs for w in r.words}
 
 
+def _terms(only: list[str]) -> list[str]:
+    """``only``'s words, one per term: a quoted ``"box3d seed_0"`` is the two words it reads as."""
+    return [w for arg in only for w in arg.split()]
+
+
 def unknown_words(runs: list[RunSpec], only: list[str]) -> list[str]:
     """The words of ``only`` (commas split a word into alternatives) that match no run."""
     words = selection_words(runs)
-    return [w for arg in only for w in arg.split(",") if w not in words]
+    return [w for term in _terms(only) for w in term.split(",") if w not in words]
 
 
 def select(runs: list[RunSpec], only: list[str]) -> list[RunSpec]:
     """The runs matching every word of ``only``; a word with commas matches any of its parts."""
-    return [r for r in runs if all(set(w.split(",")) & r.words for w in only)]
+    return [r for r in runs if all(set(w.split(",")) & r.words for w in _terms(only))]
