@@ -6,6 +6,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -327,3 +331,37 @@ def test_priors_evaluates_report_snapshots_and_the_mean_action_where_the_target_
     asked.clear()
     priors.evaluate_priors(mlp, 1000)
     assert asked == [(10, False, ""), (10, True, "")]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie (exited, not yet reaped by its parent) counts as ended.
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.is_file() and stat.read_text().split(") ")[-1].startswith("Z"))
+
+
+@pytest.mark.timeout(300)
+def test_a_killed_sitting_stops_the_command_it_was_running(tmp_path):
+    # A sitting killed while its training ran used to leave the training running, which then
+    # wrote into the run directory beside the next sitting's.
+    child_pid = tmp_path / "child.pid"
+    child = f"import os, time; open({str(child_pid)!r}, 'w').write(str(os.getpid())); time.sleep(3600)"
+    parent = ("import sys; from pathlib import Path; from msvf_rl.experiments.sweep import run_logged; "
+              f"run_logged([sys.executable, '-c', {child!r}], Path({str(tmp_path / 'log')!r}))")
+    sitting = subprocess.Popen([sys.executable, "-c", parent])
+    try:
+        deadline = time.monotonic() + 240
+        while not (child_pid.is_file() and child_pid.read_text()):
+            assert sitting.poll() is None and time.monotonic() < deadline, "the command never started"
+            time.sleep(0.1)
+        pid = int(child_pid.read_text())
+        sitting.terminate()
+        assert sitting.wait(240) == 143
+        while _alive(pid):
+            assert time.monotonic() < deadline, f"the command (pid {pid}) outlived its sitting"
+            time.sleep(0.1)
+    finally:
+        sitting.kill()

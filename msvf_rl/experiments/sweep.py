@@ -11,9 +11,12 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -35,9 +38,40 @@ def run_logged(cmd: list[str], log: Path) -> None:
     with open(log, "a") as f:
         f.write(f"\n$ {shlex.join(cmd)}\n")
         f.flush()
-        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
-    if proc.returncode != 0:
-        raise RuntimeError(f"command failed ({proc.returncode}): {shlex.join(cmd)}; see {log}")
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+        with _ends_with_parent(proc):
+            returncode = proc.wait()
+    if returncode != 0:
+        raise RuntimeError(f"command failed ({returncode}): {shlex.join(cmd)}; see {log}")
+
+
+@contextmanager
+def _ends_with_parent(proc: subprocess.Popen, grace_s: float = 60.0):
+    """Stop ``proc`` when the sitting that started it stops (``kill <pid>``, Ctrl-C, an error):
+    left running, a killed sitting's training would go on writing its run directory beside the
+    next sitting's. A SIGTERM becomes ``SystemExit(143)`` for as long as ``proc`` runs, so this
+    ``finally`` runs; the child gets SIGTERM, then SIGKILL after ``grace_s``. The run resumes from
+    its last epoch checkpoint."""
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGTERM) if main else None
+
+    def _exit(signum, frame):
+        raise SystemExit(128 + signum)
+
+    if main:
+        signal.signal(signal.SIGTERM, _exit)
+    try:
+        yield
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
 
 def train_command(run_dir: Path, overrides: list[str]) -> list[str]:
