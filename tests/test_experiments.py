@@ -365,3 +365,25 @@ def test_a_killed_sitting_stops_the_command_it_was_running(tmp_path):
             time.sleep(0.1)
     finally:
         sitting.kill()
+
+
+def test_ablation_reads_the_grid_settings_arms_from_the_grid_archive_until_it_trains_them(tmp_path):
+    grid_archive = tmp_path / "grid_runs"
+    for seed, (at50, at200) in enumerate(((0.90, 0.99), (0.97, 1.0))):
+        d = grid_archive / "box3d_baseline" / "linear_residual" / f"seed_{seed}" / "eval"
+        d.mkdir(parents=True)
+        for e, s in ((50, at50), (200, at200)):
+            (d / f"epoch_{e}.json").write_text(json.dumps({"success_rate": s, "mean_steps": 100.0 * (1 - s) + 50}))
+    specs = ablation.ablation_runs(tmp_path / "root")
+    text = ablation.markdown(specs, grid_archive)
+    row = next(line for line in text.splitlines() if line.startswith("| linear_today |"))
+    # The grid's 200-epoch snapshot lies beyond the ablation's 150 epochs: not a first >= 0.95.
+    assert "0.935 " in row and "(n=2)" in row and row.endswith("| s0: >50, s1: 50 |")
+    assert "box3d linear_today (2 seeds)" in text
+    assert next(line for line in text.splitlines() if line.startswith("| msvf_today |")).count("| - ") == 9  # no grid run of its own
+    # Once the ablation has evaluated its own run of that arm, the grid's are no longer read.
+    own = next(r for r in specs if r.entry.name == "box3d_linear_today" and r.seed == 0)
+    (own.dir / "eval").mkdir(parents=True)
+    (own.dir / "eval" / "epoch_50.json").write_text(json.dumps({"success_rate": 0.5, "mean_steps": 300.0}))
+    row = next(line for line in ablation.markdown(specs, grid_archive).splitlines() if line.startswith("| linear_today |"))
+    assert "0.500 (n=1)" in row and "linear_today (2 seeds)" not in ablation.markdown(specs, grid_archive)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from msvf_rl.experiments.grid import Entry, RunSpec, expand
+from msvf_rl.experiments.grid import GRID_ARCHIVE, Entry, RunSpec, archived_grid_runs, expand
 from msvf_rl.experiments.state import eval_results, snapshots, state_of
 from msvf_rl.training.run_files import epoch_of
 from msvf_rl.experiments.sweep import ensure_evaluated
@@ -36,6 +36,11 @@ ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "linear_today": ("linear_residual", ()),
 }
 LINEAR_ARMS = ("linear_today", "linear_limited")
+# The arms with the grid's own settings: until the ablation trains them, the report reads the
+# grid's archived runs of the same task, method and seeds (300 epochs, snapshots every 50, so
+# no @25 and a first >= 0.95 at 50-epoch resolution; PPO anneals nothing over the run's length,
+# so its first 150 epochs are a 150-epoch run's).
+GRID_ARMS = {"msvf_today": "msvf_residual", "linear_today": "linear_residual"}
 DIAGNOSTICS = ("msvf_speed", "msvf_gain", "msvf_angle_deg", "prior_over_limit")
 BOUNDS = {"msvf_speed": (0.0, None), "msvf_gain": (0.0, None), "msvf_angle_deg": (0.0, 180.0),
           "prior_over_limit": (0.0, 1.0)}
@@ -82,7 +87,8 @@ def _diagnostics(r: RunSpec, epoch: int) -> dict[str, float]:
 
 def _first_over(r: RunSpec, threshold: float = 0.95) -> str:
     res = eval_results(r)
-    evaluated = sorted(e for k in res if (e := epoch_of(f"{k}.json")) is not None)  # keys are file stems
+    # Keys are file stems; a grid run borrowed for a GRID_ARMS arm is read to EPOCHS only.
+    evaluated = sorted(e for k in res if (e := epoch_of(f"{k}.json")) is not None and e <= EPOCHS)
     for e in evaluated:
         if res[f"epoch_{e}"]["success_rate"] >= threshold:
             return str(e)
@@ -142,8 +148,9 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
     return out
 
 
-def markdown(specs: list[RunSpec]) -> str:
-    """The ablation's section of docs/results.md ("What makes the prior help")."""
+def markdown(specs: list[RunSpec], grid_archive: Path = GRID_ARCHIVE) -> str:
+    """The ablation's section of docs/results.md ("What makes the prior help"); the arms of
+    ``GRID_ARMS`` that no run of ``specs`` has evaluated yet come from ``grid_archive``."""
     out = ["## What makes the prior help (ablation, issue #23)", "",
            f"`python benchmarks/prior_ablation.py`: {', '.join(TASKS)}, seeds {', '.join(map(str, SEEDS))}, "
            f"{EPOCHS} epochs x 10,000 env steps, thesis PPO settings, {EPISODES:,} stochastic episodes per "
@@ -154,9 +161,21 @@ def markdown(specs: list[RunSpec]) -> str:
     out.append("")
     by_task: dict[str, dict[str, list[RunSpec]]] = {}
     for r in specs:
-        by_task.setdefault(r.entry.env, {}).setdefault(arm_of(r), []).append(r)
+        if eval_results(r):
+            by_task.setdefault(r.entry.env, {}).setdefault(arm_of(r), []).append(r)
     done = sum(state_of(r)[0] == "done" for r in specs)
     out += [f"State: {done} of {len(specs)} runs trained to {EPOCHS} epochs.", ""]
+    borrowed = []
+    for task in TASKS:
+        for arm, method in GRID_ARMS.items():
+            if task in {r.entry.env for r in specs} and not by_task.get(task, {}).get(arm):
+                if rs := [r for r in archived_grid_runs(f"{task}_baseline", method, grid_archive) if eval_results(r)]:
+                    by_task.setdefault(task, {})[arm] = rs
+                    borrowed.append(f"{task} {arm} ({len(rs)} seeds)")
+    if borrowed:
+        out += [f"Read from the reproduction grid's archived runs ({grid_archive}, the same settings and seeds, "
+                f"300 epochs, snapshots every 50: no @25, first >= 0.95 at 50-epoch resolution): "
+                f"{', '.join(borrowed)}.", ""]
     for task in TASKS:
         out += _task_markdown(task, by_task.get(task, {}))
     return "\n".join(out) + "\n"

@@ -142,6 +142,19 @@ def expand(grid: list[Entry], root: Path, epochs: int | None = None, extra: list
     return runs
 
 
+# The committed copy of the grid's runs (``<archive>/<entry>/<method>/seed_<s>``): other studies
+# compare against it instead of training the grid's settings again.
+GRID_ARCHIVE = Path("docs/results/runs")
+
+
+def archived_grid_runs(entry: str, method: str, archive: Path = GRID_ARCHIVE) -> list[RunSpec]:
+    """The archived runs of one grid cell (``entry``, e.g. "box3d_baseline", x ``method``), seed
+    order, those the archive holds; their ``dir`` is the archive's copy (read-only use)."""
+    (e,) = [e for e in GRID if e.name == entry]
+    return [RunSpec(r.entry, r.method, r.seed, r.epochs, r.overrides, d) for r in expand([e], archive.parent)
+            if r.method == method and (d := archive / e.name / method / f"seed_{r.seed}").is_dir()]
+
+
 def selection_words(runs: list[RunSpec]) -> set[str]:
     """Every word ``select`` can match in ``runs``."""
     return {w for r in runs for w in r.words}

@@ -25,7 +25,7 @@ import json
 import math
 from pathlib import Path
 
-from msvf_rl.experiments.grid import Entry, RunSpec, expand
+from msvf_rl.experiments.grid import Entry, RunSpec, archived_grid_runs, expand
 from msvf_rl.experiments.state import snapshots, state_of
 from msvf_rl.experiments.sweep import ensure_evaluated
 from msvf_rl.training.report import CELL_CAPTION, mean_ci_cell, step_limit
@@ -39,7 +39,6 @@ BUDGETS = (100, 300)  # epochs: 100k and 300k env steps (1M: --epochs 1000)
 SCREEN = 0.85
 EPISODES = 1000
 SAC = ("algo=sac", "policy.nominal_limit=true", "eval_every=25")
-PPO_ARCHIVE = Path("docs/results/runs")
 
 
 def offpolicy_entries(epochs: int = EPOCHS) -> list[Entry]:
@@ -127,8 +126,7 @@ def run_figures(run_dir: Path, frames_per_epoch: int, budgets_frames: tuple[int,
 
 
 def _ppo_dirs(task: str, method: str) -> list[Path]:
-    base = PPO_ARCHIVE / f"{task}_baseline" / method
-    return sorted(p for p in base.glob("seed_*") if p.is_dir())
+    return [r.dir for r in archived_grid_runs(f"{task}_baseline", method)]
 
 
 def markdown(specs: list[RunSpec]) -> str:
