@@ -161,17 +161,17 @@ def markdown(specs: list[RunSpec], grid_archive: Path = GRID_ARCHIVE) -> str:
     out.append("")
     by_task: dict[str, dict[str, list[RunSpec]]] = {}
     for r in specs:
-        if eval_results(r):
-            by_task.setdefault(r.entry.env, {}).setdefault(arm_of(r), []).append(r)
+        by_task.setdefault(r.entry.env, {}).setdefault(arm_of(r), []).append(r)
     done = sum(state_of(r)[0] == "done" for r in specs)
     out += [f"State: {done} of {len(specs)} runs trained to {EPOCHS} epochs.", ""]
     borrowed = []
-    for task in TASKS:
+    for task, arms in by_task.items():
         for arm, method in GRID_ARMS.items():
-            if task in {r.entry.env for r in specs} and not by_task.get(task, {}).get(arm):
-                if rs := [r for r in archived_grid_runs(f"{task}_baseline", method, grid_archive) if eval_results(r)]:
-                    by_task.setdefault(task, {})[arm] = rs
-                    borrowed.append(f"{task} {arm} ({len(rs)} seeds)")
+            if any(eval_results(r) for r in arms.get(arm, [])):
+                continue
+            if rs := [r for r in archived_grid_runs(f"{task}_baseline", method, grid_archive) if eval_results(r)]:
+                arms[arm] = rs
+                borrowed.append(f"{task} {arm} ({len(rs)} seeds)")
     if borrowed:
         out += [f"Read from the reproduction grid's archived runs ({grid_archive}, the same settings and seeds, "
                 f"300 epochs, snapshots every 50: no @25, first >= 0.95 at 50-epoch resolution): "

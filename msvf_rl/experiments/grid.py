@@ -3,7 +3,7 @@ the runs it expands to (``RunSpec``), with the ``--only`` selection of them."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from msvf_rl.experiments.sweep import ensure_evaluated, evaluate_args
@@ -151,8 +151,9 @@ def archived_grid_runs(entry: str, method: str, archive: Path = GRID_ARCHIVE) ->
     """The archived runs of one grid cell (``entry``, e.g. "box3d_baseline", x ``method``), seed
     order, those the archive holds; their ``dir`` is the archive's copy (read-only use)."""
     (e,) = [e for e in GRID if e.name == entry]
-    return [RunSpec(r.entry, r.method, r.seed, r.epochs, r.overrides, d) for r in expand([e], archive.parent)
-            if r.method == method and (d := archive / e.name / method / f"seed_{r.seed}").is_dir()]
+    # The archive mirrors <root>/runs (msvf_rl.experiments.archive): the same relative path.
+    return [replace(r, dir=d) for r in expand([e], archive)
+            if r.method == method and (d := archive / r.dir.relative_to(archive / "runs")).is_dir()]
 
 
 def selection_words(runs: list[RunSpec]) -> set[str]:
