@@ -5,6 +5,7 @@ benchmarks/reproduce.py) end to end on a tiny grid."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import os
@@ -391,6 +392,32 @@ def test_a_trained_run_stopped_before_its_evaluation_keeps_what_finishing_needs(
                 *TINY[2:])
     assert "training" not in out and "epoch 2: success" in out
     assert (fresh.dir / "eval" / "epoch_2.json").is_file()
+
+
+@pytest.mark.slow
+def test_the_archive_waits_only_for_the_snapshots_its_study_evaluates(tiny_grid, tmp_path):
+    """A study that evaluates some snapshots (the priors study: 5, 10, 25, 50 of every 5): a
+    finished run with those evaluated drops its checkpoint and the snapshots nobody evaluates;
+    a study that evaluates every snapshot keeps them until each is evaluated."""
+    root, _ = tiny_grid
+    copy = tmp_path / "copy"
+    shutil.copytree(root / "runs", copy / "runs")
+    every = experiments.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
+    (run,) = experiments.expand([every], copy)
+    shutil.copy2(run.dir / "policy" / "epoch_2.pt", run.dir / "policy" / "epoch_1.pt")  # never evaluated
+    assert experiments.archive_runs(copy, [run], tmp_path / "every") == 1
+    kept = tmp_path / "every" / "box2d_baseline" / "mlp" / "seed_0"
+    assert (kept / "checkpoint.pt").is_file()
+    assert sorted(p.name for p in (kept / "policy").iterdir()) == ["epoch_1.pt", "epoch_2.pt"]
+    some = dataclasses.replace(every, evaluated_epochs=(2,))
+    (run,) = experiments.expand([some], copy)
+    assert experiments.archive_runs(copy, [run], tmp_path / "some") == 1
+    kept = tmp_path / "some" / "box2d_baseline" / "mlp" / "seed_0"
+    assert not (kept / "checkpoint.pt").exists()
+    assert sorted(p.name for p in (kept / "policy").iterdir()) == ["epoch_2.pt"]
+    (fresh,) = experiments.expand([some], tmp_path / "fresh")
+    assert experiments.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "some") == 1
+    assert experiments.state_of(fresh) == ("done", 2)
 
 
 @pytest.mark.slow

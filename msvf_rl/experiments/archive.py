@@ -53,8 +53,9 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
     versions, git commit, per-epoch metrics, training commands, every evaluation result and the
     last policy snapshot (enough for ``python -m msvf_rl.evaluate|record|plot_fields run=<that
     dir>``), a few hundred kB per run; a run short of its declared epochs (``Entry.epochs``) or
-    with a snapshot not yet evaluated also keeps its training checkpoint and every snapshot, so
-    a later sitting elsewhere can resume, extend or finish evaluating it. Returns the number of
+    with a snapshot its study evaluates (``Entry.evaluated_epochs``, default every one) not yet
+    evaluated also keeps its training checkpoint and those snapshots, so a later sitting
+    elsewhere can resume, extend or finish evaluating it. Returns the number of
     runs archived."""
     n = 0
     for g in grid_runs:
@@ -63,9 +64,10 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
         if state == "missing" or out.resolve() == g.dir.resolve():
             continue
         snaps = snapshots(g.dir)
-        # Short of its epochs, or trained but killed before every snapshot was evaluated: keep
-        # what resuming needs (the checkpoint and every snapshot), or those evaluations are lost.
-        unevaluated = set(snaps) - set(evaluated_snapshots(g, eval_results(g)))
+        due = [e for e in snaps if not g.entry.evaluated_epochs or e in g.entry.evaluated_epochs]
+        # Short of its epochs, or trained but killed before every snapshot its study evaluates was
+        # evaluated: keep what resuming needs (the checkpoint and those snapshots), or they are lost.
+        unevaluated = set(due) - set(evaluated_snapshots(g, eval_results(g)))
         short = (have < g.entry.epochs or bool(unevaluated)) and (g.dir / "checkpoint.pt").is_file()
         archived = [e for e in map(epoch_of, (out / "eval").glob("epoch_*.json")) if e is not None]
         if archived and max(archived) > max(snaps, default=0):
@@ -83,7 +85,7 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
                                                            indent=2))
         for res in (g.dir / "eval").glob("epoch_*.json"):
             shutil.copy2(res, tmp / "eval" / res.name)
-        for e in snaps if short else snaps[-1:]:
+        for e in sorted(set(due) | set(snaps[-1:])) if short else snaps[-1:]:
             shutil.copy2(g.dir / "policy" / f"epoch_{e}.pt", tmp / "policy" / f"epoch_{e}.pt")
         _carry_extras(out, tmp, g.id)
         shutil.rmtree(out, ignore_errors=True)  # a mirror: nothing stale (a replaced run's results) survives

@@ -25,6 +25,9 @@ class Entry:
     epochs: int
     block: str = "baseline"  # the thesis table block (msvf_rl.training.report.block_of)
     overrides: tuple[str, ...] = ()  # extra python -m msvf_rl.train overrides
+    # The snapshots its study evaluates (() = every one): the archive keeps a run's checkpoint
+    # and those snapshots while one of them is not evaluated, and only the last once all are.
+    evaluated_epochs: tuple[int, ...] = ()
 
 
 ALL4 = ("mlp", "msvf", "linear_residual", "msvf_residual")

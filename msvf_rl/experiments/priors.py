@@ -70,7 +70,8 @@ def prior_dir(root: Path, task: str, seed: int) -> Path:
 def priors_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:
     """Seed by seed, then task, then arm (a partial study has every arm of seed 0 first); each
     run's overrides name its seed's prior."""
-    entries = [Entry(f"{task}_{arm}", task, (method,), SEEDS, epochs, "priors", ("eval_every=5", *ov))
+    entries = [Entry(f"{task}_{arm}", task, (method,), SEEDS, epochs, "priors", ("eval_every=5", *ov),
+                     evaluated_epochs=REPORT_EPOCHS)
                for task in TASKS for arm, (method, ov) in ARMS.items()]
     specs = expand(entries, root)
     for r in specs:
