@@ -16,6 +16,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+import torch
 import pytest
 from omegaconf import OmegaConf
 from torchrl.envs.utils import step_mdp
@@ -370,6 +371,46 @@ def test_archive_of_a_finished_run_drops_its_checkpoint_and_restores_as_done(tin
     assert experiments.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 1
     assert experiments.state_of(fresh) == ("done", 2)
     assert experiments.restore_runs(tmp_path / "fresh", [fresh], tmp_path / "arch") == 0  # the working copy is kept
+
+
+@pytest.mark.slow
+def test_restoring_brings_a_stale_working_copy_up_to_the_archive(tiny_grid, tmp_path):
+    """A working copy that already holds the run is not simply kept: the same run trained less
+    far here is replaced by the archived one, the same run as far gains the archive's evaluation
+    results it lacks, and a different run (another resolved config) is left alone."""
+    root, _ = tiny_grid
+    entry = experiments.Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
+    (run,) = experiments.expand([entry], root)
+    assert experiments.archive_runs(root, [run], tmp_path / "arch") == 1
+    (work,) = experiments.expand([entry], tmp_path / "work")
+
+    # Stale: a copy of the same run one epoch in (its checkpoint says so), with a recording beside it.
+    shutil.copytree(run.dir, work.dir)
+    (work.dir / "policy" / "epoch_2.pt").rename(work.dir / "policy" / "epoch_1.pt")
+    ckpt = torch.load(work.dir / "checkpoint.pt", weights_only=False)
+    torch.save({**ckpt, "epoch": 1}, work.dir / "checkpoint.pt")
+    for res in (work.dir / "eval").glob("epoch_2*.json"):
+        res.unlink()
+    (work.dir / "recordings").mkdir()
+    (work.dir / "recordings" / "a.mcap").write_bytes(b"kept")
+    assert experiments.state_of(work) == ("partial", 1)
+    assert experiments.restore_runs(tmp_path / "work", [work], tmp_path / "arch") == 1
+    assert experiments.state_of(work) == ("done", 2)
+    assert sorted(p.name for p in (work.dir / "policy").iterdir()) == ["epoch_2.pt"]
+    assert (work.dir / "eval" / "epoch_2.json").is_file() and (work.dir / "recordings" / "a.mcap").read_bytes() == b"kept"
+
+    # As far, lacking one evaluation: it gains that result, and nothing else changes.
+    gone = next((work.dir / "eval").glob("epoch_2_*.json"))
+    gone.unlink()
+    assert experiments.restore_runs(tmp_path / "work", [work], tmp_path / "arch") == 1
+    assert gone.is_file()
+    assert experiments.restore_runs(tmp_path / "work", [work], tmp_path / "arch") == 0
+
+    # Another run (its resolved config differs): the working copy's own, untouched.
+    (work.dir / "config.yaml").write_text((work.dir / "config.yaml").read_text() + "# another run\n")
+    gone.unlink()
+    assert experiments.restore_runs(tmp_path / "work", [work], tmp_path / "arch") == 0
+    assert not gone.exists()
 
 
 @pytest.mark.slow

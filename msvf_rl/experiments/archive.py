@@ -117,16 +117,36 @@ def _carry_extras(old: Path, new: Path, run_id: str) -> None:
 
 
 def restore_runs(root: Path, grid_runs: list[RunSpec], src: Path) -> int:
-    """Copy the archived runs that ``root`` lacks (no checkpoint, no evaluation) back into it, so
-    the grid continues where the archive left it. Returns the number of runs restored."""
+    """Bring ``root`` up to the archive at ``src``, so the grid continues where the archive left
+    it: a run ``root`` lacks (no checkpoint, no evaluation) is copied in; the same run (same
+    resolved config and commit) trained less far here, a stale copy, is replaced by the archived
+    one (what was added beside it, e.g. ``recordings/``, is kept); the same run as far or further
+    here gains the archive's evaluation results it lacks. A different run here (another config or
+    commit) is the working copy's own and is left as it is. Returns the number of runs changed."""
     n = 0
     for g in grid_runs:
         arch = src / g.dir.relative_to(root / "runs")
         if not (arch / "config.yaml").is_file() or arch.resolve() == g.dir.resolve():
             continue
-        if (g.dir / "checkpoint.pt").is_file() or any((g.dir / "eval").glob("epoch_*.json")):
-            continue  # the working copy is ahead of (or equal to) the archive
-        shutil.copytree(arch, g.dir, dirs_exist_ok=True)
-        n += 1
+        if not (g.dir / "checkpoint.pt").is_file() and not any((g.dir / "eval").glob("epoch_*.json")):
+            shutil.copytree(arch, g.dir, dirs_exist_ok=True)
+            n += 1
+        elif not _same_run(arch, g.dir):
+            continue
+        elif max(snapshots(arch), default=0) > max(snapshots(g.dir), default=0):
+            tmp = g.dir.with_name(g.dir.name + ".tmp")
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(arch, tmp)
+            _carry_extras(g.dir, tmp, g.id)
+            shutil.rmtree(g.dir)  # a prefix of the archived run: its checkpoint would resume it backwards
+            tmp.rename(g.dir)
+            print(f"[{g.id}] restored: the archive holds this run trained to epoch {max(snapshots(g.dir))}, "
+                  "the working copy was behind", flush=True)
+            n += 1
+        elif lacking := [r for r in (arch / "eval").glob("epoch_*.json") if not (g.dir / "eval" / r.name).exists()]:
+            (g.dir / "eval").mkdir(exist_ok=True)
+            for res in lacking:
+                shutil.copy2(res, g.dir / "eval" / res.name)
+            n += 1
     _merge_replaced(src / REPLACED, root / REPLACED)
     return n
