@@ -149,6 +149,9 @@ def build_models(cfg, info: dict):
         residual_zero_init=cfg.policy.residual_zero_init,
         log_std_init=cfg.policy.log_std_init,
         nominal_limits=info["command_limits"] if cfg.policy.get("nominal_limit") else None,
+        noise=cfg.policy.get("noise", "constant"),
+        noise_limits=info["command_limits"],
+        noise_floor=cfg.policy.get("noise_floor", 0.05),
     )
     critic_op = make_critic(in_keys=keys, in_dim=in_dim)
     value_norm = RunningValueNorm(shape=1) if cfg.ppo.normalize_value else None
@@ -207,6 +210,8 @@ def build_actor(cfg=None, env=None, *, info: dict | None = None, **policy_kwargs
         # the env's force_obs decides what the residual reads, as in training
         kw = dict(method="msvf_residual", residual_keys=tuple(getattr(env, "policy_keys", ("pose",))))
         kw.update(policy_kwargs)
+        if kw.get("noise") == "nominal_relative":
+            kw.setdefault("noise_limits", info["command_limits"])
         keys = tuple(kw["residual_keys"])
         in_dim = _in_dim(info, keys)
         actor = make_actor(manifold=info["manifold"], command_dim=info["command_dim"], gain_dim=info["gain_dim"],

@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-__all__ = ["BUILTIN_TASKS", "METHODS", "RESIDUAL_OUTPUTS", "Method", "Task", "check_policy_options", "method",
+__all__ = ["BUILTIN_TASKS", "METHODS", "NOISE_KINDS", "RESIDUAL_OUTPUTS", "Method", "Task", "check_policy_options", "method",
            "method_names", "register_task", "task", "task_names", "unknown_name_message", "unregister_task"]
 
 
@@ -63,6 +63,10 @@ _METHODS: dict[str, Method] = {m.name: m for m in (
 METHODS: tuple[str, ...] = tuple(_METHODS)
 # "both": the residual outputs the velocity correction (+ gains with vic); "gains": gains only.
 RESIDUAL_OUTPUTS: tuple[str, ...] = ("both", "gains")
+# policy.noise=: the exploration std is the learned one everywhere ("constant"), or scaled per
+# command part by the nominal command's size against its limit ("nominal_relative",
+# msvf_rl.modules.policy.NominalRelativeScale).
+NOISE_KINDS: tuple[str, ...] = ("constant", "nominal_relative")
 # python -m msvf_rl.pretrain loss=: "scaled" squared error of the limited commands, or "relative"
 # to each target's size (msvf_rl.training.pretrain).
 FIT_LOSSES: tuple[str, ...] = ("scaled", "relative")
@@ -135,11 +139,12 @@ def _names_where(predicate) -> str:
 
 
 def check_policy_options(method_name: str, *, residual_output: str = "both", gains: bool = False,
-                         nominal_limit: bool = False) -> None:
+                         nominal_limit: bool = False, noise: str = "constant") -> None:
     """Raise ``ValueError`` naming the option and the methods that allow it when ``method_name``
     cannot have these options: ``gains`` (VIC: the residual outputs gains), ``nominal_limit``
     (the nominal is scaled into the command limits), ``residual_output="gains"`` (the nominal
-    gives the velocity, the residual only gains, which needs ``gains``)."""
+    gives the velocity, the residual only gains, which needs ``gains``), ``noise`` (one of
+    ``NOISE_KINDS``; "nominal_relative" needs a nominal)."""
     m = method(method_name)
     if residual_output not in RESIDUAL_OUTPUTS:
         raise ValueError(unknown_name_message("policy.residual_output", residual_output, RESIDUAL_OUTPUTS))
@@ -149,6 +154,11 @@ def check_policy_options(method_name: str, *, residual_output: str = "both", gai
     if nominal_limit and m.nominal is None:
         raise ValueError(f"policy.nominal_limit=true limits the nominal command; policy={m.name!r} has no "
                          f"nominal: use {_names_where(lambda k: k.nominal is not None)}")
+    if noise not in NOISE_KINDS:
+        raise ValueError(unknown_name_message("policy.noise", noise, NOISE_KINDS))
+    if noise == "nominal_relative" and m.nominal is None:
+        raise ValueError(f"policy.noise=nominal_relative scales the noise by the nominal command; policy={m.name!r} "
+                         f"has no nominal: use {_names_where(lambda k: k.nominal is not None)}")
     if residual_output == "gains":
         if m.nominal is None or not m.residual:
             raise ValueError("policy.residual_output=gains needs a nominal policy plus a residual; "

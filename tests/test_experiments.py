@@ -149,11 +149,11 @@ def test_priors_runs_start_each_arm_from_its_own_seeds_prior(tmp_path):
     fit = tmp_path / "fits" / "franka_box" / "seed_2"
     prior = by_id["franka_box_prior/msvf_residual/seed_2"].overrides
     assert f"policy.nominal_init={fit / 'nominal.pt'}" in prior and "policy.nominal_limit=true" in prior
-    assert f"policy.log_std_init={priors.LOG_STD}" in prior
+    assert f"policy.log_std_init={priors.LOG_STD}" in prior and "policy.noise=nominal_relative" in prior
     bc = by_id["franka_box_bc_mlp/mlp/seed_2"].overrides
     assert f"policy.bc_init={fit / 'demos'}" in bc and "policy=mlp" in bc and not any("log_std" in o for o in bc)
     scratch = by_id["franka_box_scratch/msvf_residual/seed_2"].overrides
-    assert not any("init" in o or "log_std" in o for o in scratch)
+    assert not any("init" in o or "log_std" in o or "noise" in o for o in scratch)
 
 
 @pytest.mark.parametrize("main", [grid_main, ablation_main, offpolicy_main, priors_main])

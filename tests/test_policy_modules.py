@@ -280,3 +280,84 @@ def test_prior_diagnostics_tell_a_gain_from_a_field():
     expected_gain = (math.exp(math.tanh(0.5)) / (x[::5].norm(dim=-1) ** 2 + 1).sqrt()).median()
     assert d["msvf_gain"] == pytest.approx(float(expected_gain), rel=1e-4)
     assert prior_diagnostics(make_actor("mlp", "R2xSO2", 3, 0, residual_in_dim=3), x, (0.2, 0.1)) == {}
+
+
+@pytest.mark.parametrize("manifold,command_dim,pose_dim", SETUPS)
+def test_nominal_relative_noise_shrinks_with_the_nominal_command(manifold, command_dim, pose_dim):
+    """noise=nominal_relative: per command part the std is exp(log_std) * clamp(|nominal part| /
+    limit, floor, 1), so at the goal (x_hat = 0, a zero command) it is floor times the learned
+    one, far away (the command at its limit) the learned one; the gains keep the learned std.
+    The samples follow that std, the log-probability is the one of that Normal, and no gradient
+    reaches the nominal through the noise."""
+    from msvf_rl.modules import CommandLimit
+
+    torch.manual_seed(0)
+    limits, floor, log_std = (0.2, 0.1), 0.05, -1.0
+    kw = dict(residual_in_dim=pose_dim, nominal_limits=limits, log_std_init=log_std)
+    actor = make_actor("linear_residual", manifold, command_dim, command_dim, noise="nominal_relative",
+                       noise_limits=limits, noise_floor=floor, **kw)
+    td = make_td(command_dim, pose_dim, batch=(3,))
+    td["x_hat"][0] = 0.0  # at the goal
+    td["x_hat"][1] = td["x_hat"][1] * 1e3  # far away: both parts at their limits
+    td["x_hat"][2] = 0.05  # near: a command below the limits, above the floor
+    out = actor(td.clone())
+    sigma = math.exp(log_std)
+    scale, nominal = out["scale"], out["nominal"]
+    torch.testing.assert_close(scale[0, :command_dim], torch.full((command_dim,), sigma * floor))
+    torch.testing.assert_close(scale[1, :command_dim], torch.full((command_dim,), sigma))
+    torch.testing.assert_close(scale[:, command_dim:], torch.full((3, command_dim), sigma))  # the gains
+    n_lin = CommandLimit(manifold, limits).n_lin
+    near = nominal[2, :n_lin].norm() / limits[0]
+    assert floor < near < 1
+    torch.testing.assert_close(scale[2, :n_lin], (sigma * near).expand(n_lin))
+    dist = torch.distributions.Normal(out["loc"], scale)
+    torch.testing.assert_close(out["action_log_prob"], dist.log_prob(out["action"]).sum(-1))
+
+    # The sampled spread follows the scale: 4000 draws at the goal and far away.
+    big = make_td(command_dim, pose_dim, batch=(4000,))
+    big["x_hat"][:2000] = 0.0
+    big["x_hat"][2000:] *= 1e3
+    with set_exploration_type(ExplorationType.RANDOM):
+        s = actor(big)
+    spread = (s["action"] - s["loc"])[:, :command_dim]
+    torch.testing.assert_close(spread[:2000].std(0), torch.full((command_dim,), sigma * floor), rtol=0.08, atol=0)
+    torch.testing.assert_close(spread[2000:].std(0), torch.full((command_dim,), sigma), rtol=0.08, atol=0)
+
+    # Stop-gradient: the log-probability's gradient reaches the nominal's parameters only
+    # through the mean, and log_std as before.
+    msvf = make_actor("msvf_residual", manifold, command_dim, 0, noise="nominal_relative", noise_limits=limits, **kw)
+    x = make_td(command_dim, pose_dim, batch=(16,))
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = msvf(x.clone())
+    fixed = out["action"].detach()
+    loc = out["loc"]
+    scale = out["scale"]
+    assert scale.grad_fn is not None
+    (g_scale,) = torch.autograd.grad(scale.sum(), [p for n, p in msvf.named_parameters() if "log_std" in n])
+    assert torch.isfinite(g_scale).all() and g_scale.abs().sum() > 0
+    nominal_params = list(find_msvf(msvf).parameters())
+    grads = torch.autograd.grad(scale.sum(), nominal_params, allow_unused=True)
+    assert all(g is None for g in grads)
+    grads = torch.autograd.grad(torch.distributions.Normal(loc, scale).log_prob(fixed).sum(), nominal_params,
+                                allow_unused=True)
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)  # through the mean
+
+    # The learned std still answers scale_action_std, and constant noise is unchanged.
+    before = msvf(x.clone())["scale"]
+    scale_action_std(msvf, 0.5)
+    torch.testing.assert_close(msvf(x.clone())["scale"], 0.5 * before)
+    const = make_actor("msvf_residual", manifold, command_dim, 0, **kw)
+    torch.testing.assert_close(const(x.clone())["scale"], torch.full((16, command_dim), sigma))
+
+
+def test_nominal_relative_noise_needs_a_nominal_and_valid_settings():
+    with pytest.raises(ValueError, match="policy.noise=nominal_relative .*policy='mlp' has no nominal"):
+        make_actor("mlp", "R2xSO2", 3, 0, residual_in_dim=3, noise="nominal_relative", noise_limits=(0.2, 0.1))
+    with pytest.raises(ValueError, match="policy.noise.*'gaussian'.*constant.*nominal_relative"):
+        make_actor("msvf_residual", "R2xSO2", 3, 0, residual_in_dim=3, noise="gaussian")
+    with pytest.raises(ValueError, match="needs noise_limits"):
+        make_actor("msvf_residual", "R2xSO2", 3, 0, residual_in_dim=3, noise="nominal_relative")
+    for bad in (0.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match=f"policy.noise_floor={bad!r} is not valid; it must be in \\(0, 1\\]"):
+            make_actor("msvf_residual", "R2xSO2", 3, 0, residual_in_dim=3, noise="nominal_relative",
+                       noise_limits=(0.2, 0.1), noise_floor=bad)

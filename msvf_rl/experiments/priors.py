@@ -7,18 +7,24 @@ for 1,000 episodes with its mean action), in ``<root>/fits/<task>/seed_<s>/``. T
 (thesis settings, ``EPOCHS`` epochs, snapshots every 5) trains the arms of ``ARMS``:
 
 - ``prior``: msvf_residual from the fitted nominal (``policy.nominal_init``, the nominal scaled
-  into the velocity limits as it was fitted), starting noise ``LOG_STD``;
+  into the velocity limits as it was fitted), exploration noise in proportion to the nominal's
+  command (``policy.noise=nominal_relative``, floor 0.05) at starting log-std ``LOG_STD``;
 - ``scratch``: msvf_residual as in the reproduction grid (log-std -0.5);
 - ``bc_mlp``: the MLP behaviour-cloned on the same 10 demonstrations (``policy.bc_init``),
   starting noise as the grid's (log-std -0.5).
 
-Both starting noises follow one rule, measured with ``benchmarks/prior_noise.py`` on box3d: the
-largest starting log-std at which the sampled epoch-0 policy keeps >= 0.9 of its mean action's
-success, on box3d and franka_box (seed-0 priors, ``loss=relative``). The box3d prior inserts
-0.990 with its mean action and keeps 0.980 at -4 (0.745 at -3.5, 0.045 at -2.5; 200 episodes);
-the franka_box prior 0.900, and 0.930 at -4, 0.870 at -3.5 (0.420 at -2.5; 100 episodes): one
-value for every task, ``LOG_STD`` = -4 (sigma 0.018). These priors approach the opening slowly
-and precisely, so they tolerate far less noise than the ``loss=scaled`` fit did (0.980 at -2.5).
+Both starting noises follow one rule, measured with ``benchmarks/prior_noise.py``: the largest
+starting log-std at which the sampled epoch-0 policy keeps >= 0.9 of its mean action's success,
+on every task (seed-0 priors, ``loss=relative``, 100 episodes). These priors approach the
+opening slowly and precisely; a constant std is several times their command there and walks the
+object off its line (session 22: 0.860 of the Ubongo prior's 1.000 kept at log-std -4, and the
+franka_box seed-1 prior 0.140 of its 0.840). With the noise scaled by the command: franka_ubongo
+1.000 (mean action) and 1.000 / 0.970 / 0.860 sampled at -3 / -2 / -1.5; franka_box 0.900 and
+0.990 / 0.990 / 1.000 / 0.910 at -3 / -2 / -1.5 / -1; box3d 1.000 and 1.000 / 1.000 / 0.580 at -2
+/ -1.5 / -1. One value for every task, the smallest of the three: ``LOG_STD`` = -2 (sigma 0.135
+where the prior's command is at its limit, 0.007 at the goal). Until session 23 the prior arm
+ran with a constant std at -4; those runs were moved aside (git history and
+docs/results/priors_from_demos.md keep their figures).
 The behaviour-cloned MLP inserts 0.000 with its mean action,
 so nothing is lost at any noise: the grid's -0.5 (with -2.5, PPO diverged at epoch 5). Each
 snapshot of ``REPORT_EPOCHS`` is evaluated with 1,000 stochastic episodes, those of
@@ -53,11 +59,12 @@ DEMOS = 10
 # episodes; scaled: 0.800, 0.000, 0.561 of 1,000).
 FIT = ("lr=1e-2", "iterations=3000", "loss=relative")
 FIT_EVAL_EPISODES = EPISODES  # the fitted nominal alone
-LOG_STD = -4.0  # benchmarks/prior_noise.py: box3d prior 0.980 sampled at -4 (mean action 0.990), franka_box 0.930 (0.900)
+LOG_STD = -2.0  # benchmarks/prior_noise.py with NOISE: the largest log-std keeping >= 0.9 on every task (see above)
+NOISE = ("policy.noise=nominal_relative",)
 # arm -> (method, overrides); "{prior}" / "{demos}" are the seed's nominal checkpoint / demonstrations.
 ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "prior": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior}",
-                                f"policy.log_std_init={LOG_STD}")),
+                                f"policy.log_std_init={LOG_STD}", *NOISE)),
     "scratch": ("msvf_residual", ()),
     "bc_mlp": ("mlp", ("policy.bc_init={demos}",)),
 }
@@ -181,7 +188,7 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
            f"`python benchmarks/priors_from_demos.py` (msvf_rl/experiments/priors.py): per task and seed, "
            f"{DEMOS} demonstrations, the MSVF fitted to them (`python -m msvf_rl.pretrain {' '.join(FIT)}`), then "
            f"PPO (thesis settings, {EPOCHS} epochs x 10,000 env steps) from that prior (`prior`: "
-           f"`policy.nominal_init`, `policy.nominal_limit=true`, starting log-std {LOG_STD}), from scratch "
+           f"`policy.nominal_init`, `policy.nominal_limit=true`, `policy.noise=nominal_relative`, starting log-std {LOG_STD}), from scratch "
            f"(`scratch`: msvf_residual as in the grid, log-std -0.5) and from the MLP behaviour-cloned on the same "
            f"demonstrations (`bc_mlp`: `policy=mlp policy.bc_init`, log-std -0.5: it inserts 0.000 alone, so the rule "
            f"that chose {LOG_STD} for the prior keeps the grid's noise). 1,000 episodes per "

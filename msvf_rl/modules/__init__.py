@@ -1,14 +1,14 @@
 """Policy modules: nominal fields (linear, MSVF), residual MLP, impedance head, actor/critic."""
 
 from .nominal import ROTATION_SLICE, LinearNominal, MSVFNominal
-from .policy import (METHODS, RESIDUAL_OUTPUTS, CommandLimit, ResidualPolicyMean, StateIndependentScale,
+from .policy import (METHODS, RESIDUAL_OUTPUTS, CommandLimit, NominalRelativeScale, ResidualPolicyMean, StateIndependentScale,
                      find_msvf, make_actor, make_critic, nominal_module, per_env_spec, prior_diagnostics,
                      residual_module, scale_action_std, switch_off_residual_command)
 from .residual import ImpedanceHead, MLPResidual, check_features
 
 __all__ = [
     "ROTATION_SLICE", "LinearNominal", "MSVFNominal",
-    "METHODS", "RESIDUAL_OUTPUTS", "CommandLimit", "ResidualPolicyMean", "StateIndependentScale",
+    "METHODS", "RESIDUAL_OUTPUTS", "CommandLimit", "NominalRelativeScale", "ResidualPolicyMean", "StateIndependentScale",
     "find_msvf", "make_actor", "make_critic", "nominal_module", "per_env_spec", "prior_diagnostics",
     "residual_module", "scale_action_std", "switch_off_residual_command",
     "ImpedanceHead", "MLPResidual", "check_features",

@@ -11,6 +11,11 @@ velocity limits (:class:`CommandLimit`, the env's own norm clip made differentia
 recorded ``nominal`` is the limited one. Without it a far-away nominal can be many times the
 limit and the residual, added before the env's clip, can hardly turn it (thesis 4.4 clips the
 linear nominal the same way).
+
+The exploration std is learned (``log_std``, one per action dimension). With
+``noise="nominal_relative"`` it is scaled in each command part by the nominal command's size
+against that part's limit (:class:`NominalRelativeScale`): a fitted prior slows down as it
+lines the object up with the opening, and a constant std there is several times its command.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ __all__ = [
     "METHODS",
     "RESIDUAL_OUTPUTS",
     "ResidualPolicyMean",
+    "NominalRelativeScale",
     "StateIndependentScale",
     "make_actor",
     "make_critic",
@@ -187,6 +193,49 @@ class StateIndependentScale(nn.Module):
         return loc, self.log_std.exp().expand_as(loc)
 
 
+class NominalRelativeScale(StateIndependentScale):
+    """``(loc, nominal) -> (loc, exp(log_std) * f)`` with, per command part (linear, angular),
+    ``f = clamp(|nominal part| / limit, floor, 1)``; the gain dimensions keep ``f = 1``.
+
+    Why: a prior fitted to demonstrations approaches the opening slowly and precisely, so near
+    it a constant std is several times its command and, summed over a hundred steps, walks the
+    object off its line (benchmarks/prior_noise.py: the franka_box seed-1 prior inserts 0.84
+    with its mean action and 0.14 with sampled actions at sigma 0.018). Scaled by the command,
+    the noise keeps the same size relative to what the prior asks for; ``floor`` keeps some
+    exploration at the goal, where the command vanishes. The scale depends on the state, and
+    the log-probability uses it, so PPO's ratio and SAC's entropy see the std that was sampled.
+    The nominal enters detached: the loss should not move the prior to change its own noise
+    (growing its command where noise pays, shrinking it where noise costs).
+    """
+
+    def __init__(self, action_dim: int, log_std_init: float, manifold: str, limits: Sequence[float],
+                 floor: float = 0.05) -> None:
+        super().__init__(action_dim, log_std_init)
+        if not 0.0 < float(floor) <= 1.0:
+            raise ValueError(f"policy.noise_floor={floor!r} is not valid; it must be in (0, 1]")
+        self.limit = CommandLimit(manifold, limits)  # its part split and limits, not its clip
+        self.command_dim = TANGENT_DIM[manifold]
+        self.floor = float(floor)
+
+    def _factor(self, part: torch.Tensor, limit: float) -> torch.Tensor:
+        size = torch.linalg.vector_norm(part, dim=-1, keepdim=True) / limit
+        return size.clamp(self.floor, 1.0).expand_as(part)
+
+    def forward(self, loc: torch.Tensor, nominal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        n_lin, (lin, ang) = self.limit.n_lin, self.limit.limits
+        nominal = nominal.detach()
+        parts = [self._factor(nominal[..., :n_lin], lin)]
+        if self.command_dim > n_lin:
+            parts.append(self._factor(nominal[..., n_lin:self.command_dim], ang))
+        gains = nominal.shape[-1] - self.command_dim
+        if gains:
+            parts.append(nominal.new_ones(*nominal.shape[:-1], gains))
+        return loc, self.log_std.exp() * torch.cat(parts, dim=-1)
+
+    def extra_repr(self) -> str:
+        return f"limits={self.limit.limits}, floor={self.floor}"
+
+
 class ActionNormal(IndependentNormal):
     """The actor's distribution: TorchRL's ``IndependentNormal`` (event dim 1) whose
     ``log_prob`` and ``entropy`` also work on an empty batch. torch's ``Independent`` sums by
@@ -222,6 +271,9 @@ def make_actor(
     log_std_init: float = -0.5,
     residual_hidden: Sequence[int] = (64, 64),
     nominal_limits: Sequence[float] | None = None,
+    noise: str = "constant",
+    noise_limits: Sequence[float] | None = None,
+    noise_floor: float = 0.05,
     spec=None,
 ) -> ProbabilisticActor:
     """Gaussian actor writing ``action``, ``action_log_prob``, ``loc``, ``scale``, ``nominal``,
@@ -234,6 +286,8 @@ def make_actor(
     ``residual_zero_init`` is ignored (an all-zero standalone policy is no prior).
     ``nominal_limits=(linear, angular)``: scale the nominal command into these norm limits
     before the residual is added (:class:`CommandLimit`; not for "mlp", which has no nominal).
+    ``noise="nominal_relative"``: the std scaled by the nominal command's size against
+    ``noise_limits=(linear, angular)``, floored at ``noise_floor`` (:class:`NominalRelativeScale`).
 
     ``spec``: the action spec, for TorchRL losses that read it: ``SACLoss``' automatic target
     entropy (``-action_dim``) and ``TD3Loss``' bounds. Give the env's ``action_spec``,
@@ -244,7 +298,9 @@ def make_actor(
     """
     parts = registry.method(method)
     registry.check_policy_options(method, residual_output=residual_output, gains=gain_dim > 0,
-                                  nominal_limit=nominal_limits is not None)
+                                  nominal_limit=nominal_limits is not None, noise=noise)
+    if noise == "nominal_relative" and noise_limits is None:
+        raise ValueError("noise='nominal_relative' needs noise_limits=(linear, angular), the task's command limits")
     spec = per_env_spec(spec, command_dim + gain_dim)
     if manifold not in TANGENT_DIM:
         raise ValueError(f"unknown manifold {manifold!r}; valid: {sorted(TANGENT_DIM)}")
@@ -279,6 +335,10 @@ def make_actor(
         TensorDictModule(
             StateIndependentScale(command_dim + gain_dim, log_std_init),
             in_keys=["loc"],
+            out_keys=["loc", "scale"],
+        ) if noise == "constant" else TensorDictModule(
+            NominalRelativeScale(command_dim + gain_dim, log_std_init, manifold, noise_limits, noise_floor),
+            in_keys=["loc", "nominal"],
             out_keys=["loc", "scale"],
         ),
     )

@@ -47,6 +47,11 @@ class PolicyConfig:
     lam: float = 1.0
     residual_zero_init: bool = True
     log_std_init: float = -0.5
+    # The exploration std: "constant" (learned, the same in every state) or "nominal_relative"
+    # (scaled per command part by |nominal| / limit, at least noise_floor: noise that keeps its
+    # size relative to a fitted prior's command as it slows down at the opening).
+    noise: str = "constant"
+    noise_floor: float = 0.05
     # Scale the nominal command into the task's velocity limits before the residual is added
     # (residual authority); false keeps the nominal unclipped (the grid's runs).
     nominal_limit: bool = False
@@ -223,6 +228,8 @@ def validate_config(cfg) -> None:
     _choice("env", cfg.env.name, registry.task_names())
     _choice("policy", cfg.policy.method, METHODS)
     _choice("policy.residual_output", cfg.policy.residual_output, RESIDUAL_OUTPUTS)
+    if not 0.0 < cfg.policy.get("noise_floor", 0.05) <= 1.0:
+        raise ConfigError(f"policy.noise_floor={cfg.policy.noise_floor!r} is not valid; it must be in (0, 1]")
     _choice("device", cfg.device, DEVICES)
     if cfg.device == "cuda":
         import torch  # here, not at the top: the other checks run before torch is imported
@@ -257,7 +264,8 @@ def validate_config(cfg) -> None:
         raise ConfigError(f"clearance={cfg.clearance!r} is not valid; it must be in (0, 0.05) metres")
     try:
         registry.check_policy_options(cfg.policy.method, residual_output=cfg.policy.residual_output,
-                                      gains=bool(cfg.vic), nominal_limit=bool(cfg.policy.get("nominal_limit")))
+                                      gains=bool(cfg.vic), nominal_limit=bool(cfg.policy.get("nominal_limit")),
+                                      noise=cfg.policy.get("noise", "constant"))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
