@@ -13,7 +13,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from msvf_rl import registry
 from msvf_rl.modules import (ImpedanceHead, LinearNominal, MLPResidual, MSVFNominal, find_msvf,
-                             make_actor, make_critic, scale_action_std, switch_off_residual_command)
+                             make_actor, make_critic, reset_noise_reference, scale_action_std,
+                             switch_off_residual_command)
 
 # (manifold, command_dim, pose_dim): full rotation and fixed-rotation (learn_rotation=False) modes
 SETUPS = [("R2xSO2", 3, 3), ("R3xSO3", 6, 7), ("R2", 2, 3), ("R3", 3, 7)]
@@ -283,12 +284,11 @@ def test_prior_diagnostics_tell_a_gain_from_a_field():
 
 
 @pytest.mark.parametrize("manifold,command_dim,pose_dim", SETUPS)
-def test_nominal_relative_noise_shrinks_with_the_nominal_command(manifold, command_dim, pose_dim):
-    """noise=nominal_relative: per command part the std is exp(log_std) * clamp(|nominal part| /
-    limit, floor, 1), so at the goal (x_hat = 0, a zero command) it is floor times the learned
-    one, far away (the command at its limit) the learned one; the gains keep the learned std.
-    The samples follow that std, the log-probability is the one of that Normal, and no gradient
-    reaches the nominal through the noise."""
+def test_nominal_relative_noise_shrinks_with_the_priors_command(manifold, command_dim, pose_dim):
+    """noise=nominal_relative: per command part the std is exp(log_std) * clamp(|prior command
+    part| / limit, floor, 1), so at the goal (x_hat = 0, a zero command) it is floor times the
+    learned one, far away (the command at its limit) the learned one; the gains keep the learned
+    std. The samples follow that std and the log-probability is the one of that Normal."""
     from msvf_rl.modules import CommandLimit
 
     torch.manual_seed(0)
@@ -323,31 +323,52 @@ def test_nominal_relative_noise_shrinks_with_the_nominal_command(manifold, comma
     torch.testing.assert_close(spread[:2000].std(0), torch.full((command_dim,), sigma * floor), rtol=0.08, atol=0)
     torch.testing.assert_close(spread[2000:].std(0), torch.full((command_dim,), sigma), rtol=0.08, atol=0)
 
-    # Stop-gradient: the log-probability's gradient reaches the nominal's parameters only
-    # through the mean, and log_std as before.
-    msvf = make_actor("msvf_residual", manifold, command_dim, 0, noise="nominal_relative", noise_limits=limits, **kw)
-    x = make_td(command_dim, pose_dim, batch=(16,))
-    with set_exploration_type(ExplorationType.RANDOM):
-        out = msvf(x.clone())
-    fixed = out["action"].detach()
-    loc = out["loc"]
-    scale = out["scale"]
-    assert scale.grad_fn is not None
-    (g_scale,) = torch.autograd.grad(scale.sum(), [p for n, p in msvf.named_parameters() if "log_std" in n])
-    assert torch.isfinite(g_scale).all() and g_scale.abs().sum() > 0
-    nominal_params = list(find_msvf(msvf).parameters())
-    grads = torch.autograd.grad(scale.sum(), nominal_params, allow_unused=True)
-    assert all(g is None for g in grads)
-    grads = torch.autograd.grad(torch.distributions.Normal(loc, scale).log_prob(fixed).sum(), nominal_params,
-                                allow_unused=True)
-    assert any(g is not None and g.abs().sum() > 0 for g in grads)  # through the mean
 
-    # The learned std still answers scale_action_std, and constant noise is unchanged.
-    before = msvf(x.clone())["scale"]
-    scale_action_std(msvf, 0.5)
-    torch.testing.assert_close(msvf(x.clone())["scale"], 0.5 * before)
-    const = make_actor("msvf_residual", manifold, command_dim, 0, **kw)
-    torch.testing.assert_close(const(x.clone())["scale"], torch.full((16, command_dim), sigma))
+@pytest.mark.parametrize("manifold,command_dim,pose_dim", SETUPS[:2])
+def test_nominal_relative_noise_follows_the_prior_not_the_trained_nominal(manifold, command_dim, pose_dim):
+    """The std's reference is the nominal as built or as reset after loading a prior, kept in
+    the actor's state: training the nominal changes the mean, not the std (PPO recomputes the
+    log-probability of collected actions after the nominal moved); no gradient reaches the
+    nominal through the std; a loaded actor has the same std."""
+    torch.manual_seed(0)
+    limits = (0.2, 0.1)
+    kw = dict(residual_in_dim=pose_dim, nominal_limits=limits, noise="nominal_relative", noise_limits=limits)
+    actor = make_actor("msvf_residual", manifold, command_dim, 0, **kw)
+    msvf = find_msvf(actor)
+    x = make_td(command_dim, pose_dim, batch=(16,))
+    x["x_hat"] = x["x_hat"] * 0.1  # near the goal: the factor is between floor and 1
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = actor(x.clone())
+    before = out["scale"].detach().clone()
+    assert (before[:, 0] < math.exp(-0.5)).all()
+
+    grads = torch.autograd.grad(out["scale"].sum(), list(msvf.parameters()), allow_unused=True)
+    assert all(g is None for g in grads)
+    grads = torch.autograd.grad(torch.distributions.Normal(out["loc"], out["scale"]).log_prob(out["action"].detach())
+                                .sum(), list(msvf.parameters()), allow_unused=True)
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)  # through the mean
+    (g_scale,) = torch.autograd.grad(out["scale"].sum(), [actor.module[0][1].module.log_std])
+    assert g_scale.abs().sum() > 0
+
+    with torch.no_grad():  # "training" moves the nominal
+        for p in msvf.parameters():
+            p.mul_(3.0).add_(0.1)
+    moved = actor(x.clone())
+    assert not torch.allclose(moved["nominal"], out["nominal"])
+    torch.testing.assert_close(moved["scale"], before)
+    reset_noise_reference(actor)  # as init_from_prior does after loading a fitted nominal
+    reset = actor(x.clone())["scale"]
+    assert not torch.allclose(reset, before)
+
+    twin = make_actor("msvf_residual", manifold, command_dim, 0, **kw)
+    twin.load_state_dict(actor.state_dict())
+    torch.testing.assert_close(twin(x.clone())["scale"], reset)
+    assert find_msvf(twin) is twin.module[0][0].module.nominal  # the reference is no second MSVF
+    assert sum(isinstance(m, MSVFNominal) for m in twin.modules()) == 1
+
+    before = actor(x.clone())["scale"]
+    scale_action_std(actor, 0.5)  # the learned std still answers scale_action_std
+    torch.testing.assert_close(actor(x.clone())["scale"], 0.5 * before)
 
 
 def test_nominal_relative_noise_needs_a_nominal_and_valid_settings():

@@ -13,9 +13,10 @@ limit and the residual, added before the env's clip, can hardly turn it (thesis 
 linear nominal the same way).
 
 The exploration std is learned (``log_std``, one per action dimension). With
-``noise="nominal_relative"`` it is scaled in each command part by the nominal command's size
-against that part's limit (:class:`NominalRelativeScale`): a fitted prior slows down as it
-lines the object up with the opening, and a constant std there is several times its command.
+``noise="nominal_relative"`` it is scaled in each command part by the size of the prior's
+command (the nominal at its initial or fitted weights) against that part's limit
+(:class:`NominalRelativeScale`): a fitted prior slows down as it lines the object up with the
+opening, and a constant std there is several times its command.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ __all__ = [
     "ResidualPolicyMean",
     "NominalRelativeScale",
     "StateIndependentScale",
+    "reset_noise_reference",
     "make_actor",
     "make_critic",
     "per_env_spec",
@@ -194,46 +196,72 @@ class StateIndependentScale(nn.Module):
 
 
 class NominalRelativeScale(StateIndependentScale):
-    """``(loc, nominal) -> (loc, exp(log_std) * f)`` with, per command part (linear, angular),
-    ``f = clamp(|nominal part| / limit, floor, 1)``; the gain dimensions keep ``f = 1``.
+    """``(loc, x_hat) -> (loc, exp(log_std) * f)`` with, per command part (linear, angular),
+    ``f = clamp(|reference command part| / limit, floor, 1)``; the gain dimensions keep ``f = 1``.
 
     Why: a prior fitted to demonstrations approaches the opening slowly and precisely, so near
     it a constant std is several times its command and, summed over a hundred steps, walks the
     object off its line (benchmarks/prior_noise.py: the franka_box seed-1 prior inserts 0.84
     with its mean action and 0.14 with sampled actions at sigma 0.018). Scaled by the command,
-    the noise keeps the same size relative to what the prior asks for; ``floor`` keeps some
-    exploration at the goal, where the command vanishes. The scale depends on the state, and
-    the log-probability uses it, so PPO's ratio and SAC's entropy see the std that was sampled.
-    The nominal enters detached: the loss should not move the prior to change its own noise
-    (growing its command where noise pays, shrinking it where noise costs).
+    the noise keeps its size relative to what the prior asks for; ``floor`` keeps some
+    exploration at the goal, where the command vanishes.
+
+    The reference command is the nominal's with its parameters as they were when the actor was
+    built or :meth:`reset_reference` was last called (``init_from_prior`` calls it after loading
+    a fitted nominal): a snapshot kept as buffers, so it is saved and restored with the actor.
+    Not the nominal being trained: PPO recomputes the log-probability of collected actions after
+    the nominal has moved, and where its command is small its relative change is large, so a std
+    that followed it would differ from the one that was sampled by orders of magnitude (a run
+    whose std followed the trained nominal overflowed its ratio at epoch 32, franka_ubongo).
+    With the snapshot the std is a fixed function of the state times the learned ``log_std``.
     """
 
-    def __init__(self, action_dim: int, log_std_init: float, manifold: str, limits: Sequence[float],
+    def __init__(self, action_dim: int, log_std_init: float, nominal: nn.Module, limits: Sequence[float],
                  floor: float = 0.05) -> None:
         super().__init__(action_dim, log_std_init)
         if not 0.0 < float(floor) <= 1.0:
             raise ValueError(f"policy.noise_floor={floor!r} is not valid; it must be in (0, 1]")
-        self.limit = CommandLimit(manifold, limits)  # its part split and limits, not its clip
-        self.command_dim = TANGENT_DIM[manifold]
+        self._nominal = [nominal]  # a list: the mean's own module, not registered a second time
+        self.limit = CommandLimit(nominal.manifold, limits)
+        self.command_dim = TANGENT_DIM[nominal.manifold]
         self.floor = float(floor)
+        self._names = [n for n, _ in nominal.named_parameters()]
+        for i, (_, p) in enumerate(nominal.named_parameters()):
+            self.register_buffer(f"reference_{i}", p.detach().clone())
+
+    @torch.no_grad()
+    def reset_reference(self) -> None:
+        """Take the nominal's current parameters as the reference (after loading a prior)."""
+        for i, (_, p) in enumerate(self._nominal[0].named_parameters()):
+            getattr(self, f"reference_{i}").copy_(p)
 
     def _factor(self, part: torch.Tensor, limit: float) -> torch.Tensor:
         size = torch.linalg.vector_norm(part, dim=-1, keepdim=True) / limit
         return size.clamp(self.floor, 1.0).expand_as(part)
 
-    def forward(self, loc: torch.Tensor, nominal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, loc: torch.Tensor, x_hat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        reference = {n: getattr(self, f"reference_{i}") for i, n in enumerate(self._names)}
+        with torch.no_grad():
+            command = torch.func.functional_call(self._nominal[0], reference, (x_hat,), {"validate": False})
         n_lin, (lin, ang) = self.limit.n_lin, self.limit.limits
-        nominal = nominal.detach()
-        parts = [self._factor(nominal[..., :n_lin], lin)]
+        parts = [self._factor(command[..., :n_lin], lin)]
         if self.command_dim > n_lin:
-            parts.append(self._factor(nominal[..., n_lin:self.command_dim], ang))
-        gains = nominal.shape[-1] - self.command_dim
+            parts.append(self._factor(command[..., n_lin:], ang))
+        gains = loc.shape[-1] - self.command_dim
         if gains:
-            parts.append(nominal.new_ones(*nominal.shape[:-1], gains))
+            parts.append(loc.new_ones(*loc.shape[:-1], gains))
         return loc, self.log_std.exp() * torch.cat(parts, dim=-1)
 
     def extra_repr(self) -> str:
         return f"limits={self.limit.limits}, floor={self.floor}"
+
+
+def reset_noise_reference(actor: nn.Module) -> None:
+    """After a nominal's weights were loaded into ``actor``: its ``NominalRelativeScale`` (if
+    any) takes them as its reference."""
+    for m in actor.modules():
+        if isinstance(m, NominalRelativeScale):
+            m.reset_reference()
 
 
 class ActionNormal(IndependentNormal):
@@ -286,8 +314,9 @@ def make_actor(
     ``residual_zero_init`` is ignored (an all-zero standalone policy is no prior).
     ``nominal_limits=(linear, angular)``: scale the nominal command into these norm limits
     before the residual is added (:class:`CommandLimit`; not for "mlp", which has no nominal).
-    ``noise="nominal_relative"``: the std scaled by the nominal command's size against
-    ``noise_limits=(linear, angular)``, floored at ``noise_floor`` (:class:`NominalRelativeScale`).
+    ``noise="nominal_relative"``: the std scaled by the size of the nominal's command at its
+    initial (or :func:`reset_noise_reference`) weights against ``noise_limits=(linear,
+    angular)``, floored at ``noise_floor`` (:class:`NominalRelativeScale`).
 
     ``spec``: the action spec, for TorchRL losses that read it: ``SACLoss``' automatic target
     entropy (``-action_dim``) and ``TD3Loss``' bounds. Give the env's ``action_spec``,
@@ -337,8 +366,8 @@ def make_actor(
             in_keys=["loc"],
             out_keys=["loc", "scale"],
         ) if noise == "constant" else TensorDictModule(
-            NominalRelativeScale(command_dim + gain_dim, log_std_init, manifold, noise_limits, noise_floor),
-            in_keys=["loc", "nominal"],
+            NominalRelativeScale(command_dim + gain_dim, log_std_init, nominal, noise_limits, noise_floor),
+            in_keys=["loc", nominal_key],
             out_keys=["loc", "scale"],
         ),
     )

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from msvf_rl.modules import CommandLimit, MSVFNominal, find_msvf
+from msvf_rl.modules import CommandLimit, MSVFNominal, find_msvf, reset_noise_reference
 from msvf_rl.registry import FIT_LOSSES
 from msvf_rl.training.config import ConfigError
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, load_checkpoint
@@ -193,6 +193,7 @@ def init_from_prior(cfg, actor, info: dict) -> dict:
                               f"{info['manifold']!r}")
         msvf = find_msvf(actor)
         msvf.load_state_dict(state["state_dict"])
+        reset_noise_reference(actor)  # policy.noise=nominal_relative: the std follows the fitted prior
         if pol.get("freeze_nominal"):
             msvf.requires_grad_(False)
         return {"nominal_init": str(pol.nominal_init), "frozen": bool(pol.get("freeze_nominal"))}
