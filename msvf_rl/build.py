@@ -150,7 +150,7 @@ def build_models(cfg, info: dict):
         log_std_init=cfg.policy.log_std_init,
         nominal_limits=info["command_limits"] if cfg.policy.get("nominal_limit") else None,
         noise=cfg.policy.get("noise", "constant"),
-        noise_limits=info["command_limits"],
+        noise_limits=info["command_limits"] if cfg.policy.get("noise") == "nominal_relative" else None,
         noise_floor=cfg.policy.get("noise_floor", 0.05),
     )
     critic_op = make_critic(in_keys=keys, in_dim=in_dim)

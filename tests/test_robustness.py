@@ -239,8 +239,8 @@ def test_evaluate_noise_scale_writes_its_own_result_and_rejects_bad_values(tiny_
 def test_evaluate_with_the_residual_command_off_writes_its_own_result(tiny_grid, tmp_path):
     from msvf_rl.training.evaluation import evaluate_run
 
-    # The priors study's box3d prior run (archived): its nominal was fitted to demonstrations.
-    src = REPO / "docs" / "results" / "priors" / "box3d_prior" / "msvf_residual" / "seed_0"
+    # The priors study's box3d scratch run (archived): an MSVF + residual trained 50 epochs.
+    src = REPO / "docs" / "results" / "priors" / "box3d_scratch" / "msvf_residual" / "seed_0"
     run = tmp_path / "run"
     (run / "policy").mkdir(parents=True)
     shutil.copy(src / "config.yaml", run / "config.yaml")
