@@ -211,8 +211,9 @@ class NominalRelativeScale(StateIndependentScale):
     a fitted nominal): a snapshot kept as buffers, so it is saved and restored with the actor.
     Not the nominal being trained: PPO recomputes the log-probability of collected actions after
     the nominal has moved, and where its command is small its relative change is large, so a std
-    that followed it would differ from the one that was sampled by orders of magnitude (a run
-    whose std followed the trained nominal overflowed its ratio at epoch 32, franka_ubongo).
+    that followed it could differ from the one that was sampled by orders of magnitude (a
+    franka_ubongo run whose std followed the trained nominal stopped at epoch 32 on an infinite
+    actor gradient).
     With the snapshot the std is a fixed function of the state times the learned ``log_std``.
     """
 
