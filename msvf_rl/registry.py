@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-__all__ = ["BUILTIN_TASKS", "METHODS", "NOISE_KINDS", "RESIDUAL_OUTPUTS", "Method", "Task", "check_policy_options", "method",
+__all__ = ["BUILTIN_TASKS", "METHODS", "NOISE_KINDS", "RESIDUAL_OUTPUTS", "Method", "Task", "check_noise_floor", "check_policy_options", "method",
            "method_names", "register_task", "task", "task_names", "unknown_name_message", "unregister_task"]
 
 
@@ -138,13 +138,21 @@ def _names_where(predicate) -> str:
     return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
 
 
+def check_noise_floor(floor: float) -> None:
+    """``policy.noise_floor`` must be in (0, 1]: the smallest std scale of ``noise=nominal_relative``."""
+    if not 0.0 < float(floor) <= 1.0:
+        raise ValueError(f"policy.noise_floor={floor!r} is not valid; it must be in (0, 1]")
+
+
 def check_policy_options(method_name: str, *, residual_output: str = "both", gains: bool = False,
-                         nominal_limit: bool = False, noise: str = "constant") -> None:
+                         nominal_limit: bool = False, noise: str = "constant",
+                         noise_floor: float | None = None) -> None:
     """Raise ``ValueError`` naming the option and the methods that allow it when ``method_name``
     cannot have these options: ``gains`` (VIC: the residual outputs gains), ``nominal_limit``
     (the nominal is scaled into the command limits), ``residual_output="gains"`` (the nominal
     gives the velocity, the residual only gains, which needs ``gains``), ``noise`` (one of
-    ``NOISE_KINDS``; "nominal_relative" needs a nominal)."""
+    ``NOISE_KINDS``; "nominal_relative" needs a nominal), ``noise_floor`` (when given:
+    :func:`check_noise_floor`)."""
     m = method(method_name)
     if residual_output not in RESIDUAL_OUTPUTS:
         raise ValueError(unknown_name_message("policy.residual_output", residual_output, RESIDUAL_OUTPUTS))
@@ -159,6 +167,8 @@ def check_policy_options(method_name: str, *, residual_output: str = "both", gai
     if noise == "nominal_relative" and m.nominal is None:
         raise ValueError(f"policy.noise=nominal_relative scales the noise by the nominal command; policy={m.name!r} "
                          f"has no nominal: use {_names_where(lambda k: k.nominal is not None)}")
+    if noise_floor is not None:
+        check_noise_floor(noise_floor)
     if residual_output == "gains":
         if m.nominal is None or not m.residual:
             raise ValueError("policy.residual_output=gains needs a nominal policy plus a residual; "

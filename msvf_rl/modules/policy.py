@@ -220,8 +220,7 @@ class NominalRelativeScale(StateIndependentScale):
     def __init__(self, action_dim: int, log_std_init: float, nominal: nn.Module, limits: Sequence[float],
                  floor: float = 0.05) -> None:
         super().__init__(action_dim, log_std_init)
-        if not 0.0 < float(floor) <= 1.0:
-            raise ValueError(f"policy.noise_floor={floor!r} is not valid; it must be in (0, 1]")
+        registry.check_noise_floor(floor)
         self._nominal = [nominal]  # a list: the mean's own module, not registered a second time
         self.limit = CommandLimit(nominal.manifold, limits)
         self.command_dim = TANGENT_DIM[nominal.manifold]

@@ -228,8 +228,6 @@ def validate_config(cfg) -> None:
     _choice("env", cfg.env.name, registry.task_names())
     _choice("policy", cfg.policy.method, METHODS)
     _choice("policy.residual_output", cfg.policy.residual_output, RESIDUAL_OUTPUTS)
-    if not 0.0 < cfg.policy.get("noise_floor", 0.05) <= 1.0:
-        raise ConfigError(f"policy.noise_floor={cfg.policy.noise_floor!r} is not valid; it must be in (0, 1]")
     _choice("device", cfg.device, DEVICES)
     if cfg.device == "cuda":
         import torch  # here, not at the top: the other checks run before torch is imported
@@ -265,7 +263,8 @@ def validate_config(cfg) -> None:
     try:
         registry.check_policy_options(cfg.policy.method, residual_output=cfg.policy.residual_output,
                                       gains=bool(cfg.vic), nominal_limit=bool(cfg.policy.get("nominal_limit")),
-                                      noise=cfg.policy.get("noise", "constant"))
+                                      noise=cfg.policy.get("noise", "constant"),
+                                      noise_floor=cfg.policy.get("noise_floor", 0.05))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
