@@ -10,3 +10,20 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
     os.environ["OMP_NUM_THREADS"] = "1"
     torch.set_num_threads(1)
+
+
+import random  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _seed_every_test():
+    """Every test starts from the same seeds, whatever ran before it on its xdist worker: a test
+    that draws inputs without seeding sees the same draw in every run, so a rare draw cannot turn
+    CI red at random (one did: 500 uniform points with none inside the limits)."""
+    random.seed(0)
+    np.random.seed(0)
+    torch.manual_seed(0)

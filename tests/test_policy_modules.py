@@ -261,11 +261,17 @@ def test_limited_nominal_is_what_is_recorded_and_summed(method):
 def test_prior_diagnostics_tell_a_gain_from_a_field():
     from msvf_rl.modules import prior_diagnostics
 
-    x = torch.rand(500, 3) * 2 - 1
+    # seeded, and a fifth of the points placed inside the limits on purpose: with 500 uniform
+    # points alone, about one in five draws had none inside and the fraction was exactly 1
+    x = torch.rand(500, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    x[:100] *= torch.tensor([0.1, 0.1, 0.05])  # |x_pos| <= 0.14 < 0.2, |theta| <= 0.05 < 0.1
     lin = make_actor("linear_residual", "R2xSO2", 3, 0, residual_in_dim=3)
     d = prior_diagnostics(lin, x, limits=(0.2, 0.1))
-    # -x_hat exceeds 0.2 / 0.1 wherever |x_pos| > 0.2 or |theta| > 0.1: most of [-1, 1]^3
-    assert set(d) == {"prior_over_limit"} and 0.8 < d["prior_over_limit"] < 1.0
+    # -x_hat exceeds 0.2 / 0.1 exactly where |x_pos| > 0.2 or |theta| > 0.1
+    outside = (x[:, :2].norm(dim=-1) > 0.2) | (x[:, 2].abs() > 0.1)
+    assert not outside[:100].any() and outside[100:].float().mean() > 0.95
+    assert set(d) == {"prior_over_limit"}
+    assert d["prior_over_limit"] == pytest.approx(float(outside.float().mean()))
     torch.manual_seed(0)
     msvf_actor = make_actor("msvf_residual", "R2xSO2", 3, 0, residual_in_dim=3)
     m = find_msvf(msvf_actor)
