@@ -60,6 +60,19 @@ def _override_keys(argv: list[str]) -> set[str]:
     return {a.split("=", 1)[0].lstrip("+~") for a in argv if "=" in a and not a.startswith("-")}
 
 
+def refuse_to_overwrite(run_dir: Path) -> None:
+    """A new run into a directory that holds one (a checkpoint) would write its metrics and
+    checkpoint over the old run's; the old run is continued with ``resume=``, not restarted."""
+    ckpt = Path(run_dir) / "checkpoint.pt"
+    if ckpt.is_file():
+        try:
+            held = f"a run trained to epoch {load_checkpoint(ckpt, required=('epoch',))['epoch']}"
+        except CheckpointError:
+            held = "a run (its checkpoint.pt does not load)"
+        raise ConfigError(f"hydra.run.dir={run_dir} already holds {held}; a new run would overwrite it: continue "
+                          f"it with python -m {PROG} resume={run_dir}, or give another hydra.run.dir (nothing was written)")
+
+
 def precheck(argv: list[str]) -> list[str]:
     """Everything that can be checked before Hydra creates the run directory, in seconds (no
     env is built, torchrl is not imported): a bad value ends here with one line and leaves no
@@ -79,6 +92,9 @@ def precheck(argv: list[str]) -> list[str]:
                                   f"cannot change (only {', '.join(RESUME_OVERRIDES)} may be given)")
         else:
             check_algo_overrides(cfg, _override_keys(argv))
+            for a in argv:
+                if a.startswith("hydra.run.dir="):
+                    refuse_to_overwrite(Path(a.split("=", 1)[1]))
         validate_config(cfg)
         if not cfg.resume and any(cfg.policy.get(k) for k in ("nominal_init", "freeze_nominal", "bc_init")):
             from msvf_rl.training.pretrain import prior_config
@@ -118,6 +134,7 @@ def main(cfg) -> float | None:
             run_dir = Path(cfg.resume)
         else:
             run_dir = Path(HydraConfig.get().runtime.output_dir)
+            refuse_to_overwrite(run_dir)  # a sweep's job dir, which the precheck does not see
             check_algo_overrides(cfg, {o.split("=", 1)[0] for o in HydraConfig.get().overrides.task})
         validate_config(cfg)
         if not cfg.resume:  # a resumed run's config already holds its prior's MSVF options

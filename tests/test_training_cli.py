@@ -214,6 +214,16 @@ def test_seed_sweep_runs_every_job(launcher, tmp_path):
         run = tmp_path / f"box2d_ppo_msvf_residual_vicFalse_s{seed}"
         assert OmegaConf.load(run / "config.yaml").seed == seed
         assert torch.load(run / "checkpoint.pt", weights_only=False)["epoch"] == 1
+    if launcher == "local":  # the same sweep again: each job finds its run and leaves it as it is
+        before = {s: _digest(tmp_path / f"box2d_ppo_msvf_residual_vicFalse_s{s}") for s in (0, 1)}
+        again = run_cli("msvf_rl.train", "-m", f"hydra/launcher={launcher}", "seed=0,1", *tiny,
+                        f"hydra.sweep.dir={tmp_path}")
+        assert again.returncode != 0
+        assert "already holds a run trained to epoch 1; a new run would overwrite it" in again.stdout + again.stderr
+        for s in (0, 1):  # Hydra rewrites its own .hydra/ record; the run's files are untouched
+            after = _digest(tmp_path / f"box2d_ppo_msvf_residual_vicFalse_s{s}")
+            kept = {k: v for k, v in before[s].items() if not k.startswith(".hydra")}
+            assert {k: after[k] for k in kept} == kept
 
 
 def _csv(path: Path):
@@ -238,6 +248,13 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
     for noise in ("OpenGL.acceleratesupport", "[absl]", "MUJOCO_GL="):
         assert noise not in first.stdout + first.stderr
     hydra_before = _digest(run / ".hydra")
+    run_before = _digest(run)
+    restarted = run_cli("msvf_rl.train", *SMALL, "epochs=1", f"hydra.run.dir={run}", cwd=tmp_path, timeout=300)
+    assert error_line(restarted) == (
+        f"msvf_rl.train: error: hydra.run.dir={run} already holds a run trained to epoch 1; a new run would "
+        f"overwrite it: continue it with python -m msvf_rl.train resume={run}, or give another hydra.run.dir "
+        "(nothing was written)")
+    assert _digest(run) == run_before
     refused = run_cli("msvf_rl.train", f"resume={run}", "env=box3d", "ppo.lr_actor=1e-3", cwd=tmp_path, timeout=300)
     assert (f"resume= continues {run} with its own configuration: env, ppo.lr_actor cannot change "
             "(only epochs, threads, progress may be given)") in error_line(refused)
