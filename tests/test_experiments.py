@@ -387,3 +387,26 @@ def test_ablation_reads_the_grid_settings_arms_from_the_grid_archive_until_it_tr
     (own.dir / "eval" / "epoch_50.json").write_text(json.dumps({"success_rate": 0.5, "mean_steps": 300.0}))
     row = next(line for line in ablation.markdown(specs, grid_archive).splitlines() if line.startswith("| linear_today |"))
     assert "0.500 (n=1)" in row and "linear_today (2 seeds)" not in ablation.markdown(specs, grid_archive)
+
+
+def test_a_study_run_whose_training_fails_still_has_its_snapshots_evaluated(tmp_path, monkeypatch):
+    """A prior-arm run that diverged at epoch 48 holds snapshots @5..@45: the sitting reports the
+    failure and evaluates those snapshots anyway (before, the failure skipped its evaluation, and
+    every later sitting failed the same way)."""
+    from msvf_rl.experiments import runner
+
+    r, other = priors.priors_runs(tmp_path)[:2]
+
+    def train(run_dir, overrides, epochs):
+        if Path(run_dir) == r.dir:
+            raise RuntimeError("command failed (1): ... the update diverged")
+
+    evaluated = []
+    monkeypatch.setattr(runner, "ensure_trained", train)
+    monkeypatch.setattr(runner, "archive_runs", lambda *a, **k: 0)
+    failures = runner.study_sitting([r, other], [r, other], tmp_path, tmp_path / "archive", tmp_path / "out.md",
+                                    episodes=7, max_runs=None, evaluate=lambda run, n: evaluated.append((run.id, n)),
+                                    markdown=lambda specs: "report")
+    assert len(failures) == 1 and failures[0].startswith(f"{r.id}: command failed") and "diverged" in failures[0]
+    assert evaluated == [(r.id, 7), (other.id, 7)]
+    assert (tmp_path / "out.md").read_text() == "report"

@@ -42,8 +42,14 @@ def study_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archi
                 ensure_trained(r.dir, r.overrides, r.epochs)
                 trained += 1
                 print(f"[{r.id}] trained, {(time.time() - t0) / 60:.1f} min", flush=True)
-            evaluate(r, episodes)
         except Exception as exc:  # one failing run must not stop the sitting
+            failures.append(f"{r.id}: {exc}")
+            traceback.print_exc()
+        # A run whose training failed (e.g. diverged at epoch 48) still has its earlier snapshots:
+        # they are evaluated as any run's are, and the report shows how far it got.
+        try:
+            evaluate(r, episodes)
+        except Exception as exc:
             failures.append(f"{r.id}: {exc}")
             traceback.print_exc()
         archive_runs(root, [r], archive)
