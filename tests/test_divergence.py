@@ -41,3 +41,57 @@ def test_a_diverging_run_stops_with_one_error_and_writes_no_nan_checkpoint(tmp_p
     assert len(line) == 1 and "epoch 1: the update diverged (" in line[0] and "nothing to resume" in line[0]
     assert "Traceback" not in proc.stderr
     assert not (run / "checkpoint.pt").exists() and not list((run / "policy").glob("*.pt"))
+
+
+def _update_and_batch(cap):
+    """The PPO update (make_update) of the box3d MSVF run kept under tests/data, with
+    ppo.max_importance_ratio=``cap``, and a batch of 64 states with actions sampled by its actor
+    and a positive advantage."""
+    from omegaconf import OmegaConf
+    from tensordict import TensorDict
+
+    from msvf_rl.build import build_models
+    from msvf_rl.training import run_files
+    from msvf_rl.training.checkpoint import load_resume_state
+    from msvf_rl.training.config import TrainConfig
+    from msvf_rl.training.ppo import make_update
+
+    run = Path(__file__).resolve().parent / "data/old_critic_run"
+    cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), run_files.load_run_config(run))
+    cfg.ppo.max_importance_ratio = cap
+    info = load_resume_state(run)["info"]
+    torch.manual_seed(0)
+    actor, critic, value_norm = build_models(cfg, info)
+    u = make_update(cfg, info, actor, critic, value_norm)
+    n = 64
+    pose = torch.cat([torch.randn(n, 3) * 0.2, torch.nn.functional.normalize(torch.randn(n, 4), dim=-1)], -1)
+    batch = TensorDict({"pose": pose, "x_hat": torch.randn(n, 6) * 0.2}, [n])
+    with torch.no_grad():
+        batch = actor(batch)
+    batch["advantage"] = torch.rand(n, 1) + 0.1
+    batch["value_target"] = torch.randn(n, 1)
+    return u, actor, batch.detach()
+
+
+def test_max_importance_ratio_keeps_an_overflowing_ratio_finite():
+    """One sample whose log-ratio is 200 (exp overflows float32) with a positive advantage: the
+    clipped objective is finite, yet its gradient is NaN (0 * inf through exp) without a cap, as
+    in the prior-arm run that stopped at epoch 48. With ppo.max_importance_ratio=100 the gradient
+    is finite; on a batch whose ratios all stay below the cap, loss and gradient are exactly those
+    without it (the cap changes nothing else)."""
+
+    def loss_and_grad(cap, shift):
+        u, actor, batch = _update_and_batch(cap)
+        batch["action_log_prob"][0] -= shift  # the behaviour policy gave sample 0 e^-shift less mass
+        losses = u.loss(batch)
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        actor.zero_grad()
+        total.backward()
+        return total.detach(), torch.cat([p.grad.flatten() for p in actor.parameters() if p.grad is not None])
+
+    loss, g = loss_and_grad(None, 200.0)
+    assert torch.isfinite(loss) and not torch.isfinite(g).all()
+    loss, g = loss_and_grad(100.0, 200.0)
+    assert torch.isfinite(loss) and torch.isfinite(g).all() and g.abs().sum() > 0
+    (l0, g0), (l1, g1) = loss_and_grad(None, 2.0), loss_and_grad(100.0, 2.0)
+    assert torch.equal(l0, l1) and torch.equal(g0, g1)

@@ -69,6 +69,7 @@ def error_line(proc) -> str:
         ("algo=td3", ["algo/td3", "ppo", "sac"]),
         ("sac.utd=1", ["'sac.utd'", "did you mean 'sac.utd_ratio'"]),
         ("sac.batch_size=x", ["sac.batch_size=x", "Integer"]),
+        ("ppo.max_importance_ratio=0.5", ["ppo.max_importance_ratio=0.5", "must be > 1", "null for none"]),
     ],
 )
 def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):

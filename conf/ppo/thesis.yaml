@@ -15,3 +15,5 @@ normalize_value: true
 quaternion_duplication: true
 fix_center_coef: 1.0
 max_grad_norm: 1.0
+# not in the thesis: a cap on pi / pi_behav (e.g. 100) keeps a tiny-std policy's update finite (README, Training)
+max_importance_ratio: null

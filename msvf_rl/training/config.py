@@ -83,6 +83,10 @@ class PPOConfig:
     quaternion_duplication: bool = True
     fix_center_coef: float = 1.0
     max_grad_norm: float = 1.0
+    # Cap on pi_theta / pi_behav (TorchRL ClipPPOLoss's max_importance_ratio; null: none, as in
+    # the thesis). With a small std a sample's log-ratio can pass 88, exp overflows, and the
+    # clipped branch's zero gradient times that inf is NaN: the run stops (a prior arm did at epoch 48).
+    max_importance_ratio: Optional[float] = None
 
 
 ALGOS = ("ppo", "sac")
@@ -245,6 +249,10 @@ def validate_config(cfg) -> None:
     _positive("ppo.minibatch_size", cfg.ppo.minibatch_size)
     _positive("ppo.lr_actor", cfg.ppo.lr_actor)
     _positive("ppo.lr_critic", cfg.ppo.lr_critic)
+    cap = cfg.ppo.get("max_importance_ratio")
+    if cap is not None and not cap > 1.0:
+        raise ConfigError(f"ppo.max_importance_ratio={cap!r} is not valid; it must be > 1 (a cap on the "
+                          "importance ratio pi / pi_behav, which is 1 on fresh data), or null for none")
     _validate_sac(cfg)
     if cfg.env.get("full_osc") and not registry.task(cfg.env.name).has_arm:
         arms = " or ".join(f"env={t}" for t in registry.task_names() if registry.task(t).has_arm)

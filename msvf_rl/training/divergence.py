@@ -30,4 +30,5 @@ def diverged_in_epoch(exc: TrainingDiverged, epoch: int, run_dir) -> TrainingDiv
     kept = (f"{Path(run_dir) / 'checkpoint.pt'} holds epoch {epoch - 1}" if epoch > 1
             else "no epoch had finished, there is nothing to resume")
     return TrainingDiverged(f"epoch {epoch}: {exc}; {kept}. A policy that already inserts is usually started "
-                            "with too little noise for the update's step (policy.log_std_init: benchmarks/prior_noise.py; ppo.lr_actor)")
+                            "with too little noise for the update's step (policy.log_std_init: benchmarks/prior_noise.py; ppo.lr_actor; "
+                            "ppo.max_importance_ratio=100 where the losses are finite and a gradient is not)")

@@ -162,6 +162,7 @@ def make_update(cfg, info: dict, actor, critic, value_norm) -> Update:
         actor, critic, value_norm=value_norm, msvf=find_msvf(actor), fix_center_coef=cfg.ppo.fix_center_coef,
         clip_epsilon=cfg.ppo.clip_epsilon, entropy_coeff=cfg.ppo.entropy_coef, critic_coeff=cfg.ppo.critic_coef,
         normalize_advantage=cfg.ppo.normalize_advantage, loss_critic_type="l2",
+        max_importance_ratio=cfg.ppo.get("max_importance_ratio"),  # absent in older runs' configs: none
     )
     # deactivate_vmap: the modules check their input for NaN rows (data-dependent control flow).
     gae = GAE(gamma=cfg.ppo.gamma, lmbda=cfg.ppo.gae_lambda, value_network=critic, average_gae=False,
