@@ -92,9 +92,11 @@ def precheck(argv: list[str]) -> list[str]:
                                   f"cannot change (only {', '.join(RESUME_OVERRIDES)} may be given)")
         else:
             check_algo_overrides(cfg, _override_keys(argv))
-            for a in argv:
-                if a.startswith("hydra.run.dir="):
-                    refuse_to_overwrite(Path(a.split("=", 1)[1]))
+            from hydra.core.override_parser.overrides_parser import OverridesParser
+
+            # Hydra's parser: the value may be quoted (hydra.run.dir='a b'), as quote_override writes it
+            for o in OverridesParser.create().parse_overrides([a for a in argv if a.startswith("hydra.run.dir=")]):
+                refuse_to_overwrite(Path(str(o.value())))
         validate_config(cfg)
         if not cfg.resume and any(cfg.policy.get(k) for k in ("nominal_init", "freeze_nominal", "bc_init")):
             from msvf_rl.training.pretrain import prior_config

@@ -255,6 +255,8 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
         f"msvf_rl.train: error: hydra.run.dir={run} already holds a run trained to epoch 1; a new run would "
         f"overwrite it: continue it with python -m msvf_rl.train resume={run}, or give another hydra.run.dir "
         "(nothing was written)")
+    quoted = run_cli("msvf_rl.train", *SMALL, "epochs=1", f"hydra.run.dir='{run}'", cwd=tmp_path, timeout=300)
+    assert error_line(quoted) == error_line(restarted)  # Hydra's quoting, as quote_override writes it
     assert _digest(run) == run_before
     refused = run_cli("msvf_rl.train", f"resume={run}", "env=box3d", "ppo.lr_actor=1e-3", cwd=tmp_path, timeout=300)
     assert (f"resume= continues {run} with its own configuration: env, ppo.lr_actor cannot change "

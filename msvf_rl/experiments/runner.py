@@ -24,7 +24,8 @@ def study_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archi
                   episodes: int, max_runs: int | None, evaluate, markdown, prepare=None) -> list[str]:
     """Train (at most ``max_runs``) and ``evaluate(run, episodes)`` the ``chosen`` runs of a
     study, archiving each run and rewriting ``out`` (``markdown(specs)``, the study's section
-    over all its runs) after it; returns one line per failed run (the others go on).
+    over all its runs) after it; returns one line per failure, training or evaluation (the
+    other runs go on). A run whose training failed still has its existing snapshots evaluated.
     ``prepare(run)``, if given, runs before a run trains (e.g. fitting the prior it starts from)."""
     from msvf_rl.training.run_files import atomic_write_text
 
