@@ -19,7 +19,7 @@ from omegaconf.errors import OmegaConfBaseException
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail, quote_override
 from msvf_rl.training.config import ConfigError, TrainConfig, check_algo_overrides, register_configs, validate_config
 from msvf_rl.training.divergence import TrainingDiverged
-from msvf_rl.training.run_files import CheckpointError, DiskFullError, load_checkpoint, load_run_config
+from msvf_rl.training.run_files import CheckpointError, DiskFullError, checkpoint_epoch, load_checkpoint, load_run_config
 
 PROG = "msvf_rl.train"
 register_configs()
@@ -63,12 +63,9 @@ def _override_keys(argv: list[str]) -> set[str]:
 def refuse_to_overwrite(run_dir: Path) -> None:
     """A new run into a directory that holds one (a checkpoint) would write its metrics and
     checkpoint over the old run's; the old run is continued with ``resume=``, not restarted."""
-    ckpt = Path(run_dir) / "checkpoint.pt"
-    if ckpt.is_file():
-        try:
-            held = f"a run trained to epoch {load_checkpoint(ckpt, required=('epoch',))['epoch']}"
-        except CheckpointError:
-            held = "a run (its checkpoint.pt does not load)"
+    if (Path(run_dir) / "checkpoint.pt").is_file():
+        epoch = checkpoint_epoch(run_dir)
+        held = "a run (its checkpoint.pt does not load)" if epoch is None else f"a run trained to epoch {epoch}"
         raise ConfigError(f"hydra.run.dir={run_dir} already holds {held}; a new run would overwrite it: continue "
                           f"it with python -m {PROG} resume={run_dir}, or give another hydra.run.dir (nothing was written)")
 
@@ -113,10 +110,8 @@ def _interrupted(run_dir: Path):
     """Ctrl-C: one line saying what is on disk and how to continue, instead of a traceback."""
     ckpt = run_dir / "checkpoint.pt"
     if ckpt.is_file():
-        try:
-            held = f"epoch {load_checkpoint(ckpt, required=('epoch',))['epoch']}"
-        except CheckpointError:
-            held = "the last finished epoch"
+        epoch = checkpoint_epoch(run_dir)
+        held = "the last finished epoch" if epoch is None else f"epoch {epoch}"
         msg = f"interrupted; {ckpt} holds {held}: continue with python -m {PROG} resume={run_dir}"
     else:
         msg = f"interrupted before the first epoch finished; {run_dir} holds no checkpoint to resume"

@@ -21,14 +21,11 @@ from pathlib import Path
 
 import torch
 
-from msvf_rl.training.run_files import CheckpointError, load_checkpoint, result_path
+from msvf_rl.training.run_files import checkpoint_epoch, result_path
 
 
 def finished_epochs(run_dir: Path) -> int:
-    try:
-        return int(load_checkpoint(Path(run_dir) / "checkpoint.pt", required=("format", "epoch"))["epoch"])
-    except CheckpointError:
-        return 0
+    return checkpoint_epoch(run_dir) or 0
 
 
 def run_logged(cmd: list[str], log: Path) -> None:

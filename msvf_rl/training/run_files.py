@@ -129,6 +129,14 @@ def load_checkpoint(path: Path, required=("format",)) -> dict:
     return state
 
 
+def checkpoint_epoch(run_dir: Path) -> int | None:
+    """The epoch ``run_dir/checkpoint.pt`` holds; None where there is none or it does not load."""
+    try:
+        return int(load_checkpoint(Path(run_dir) / "checkpoint.pt", required=("format", "epoch"))["epoch"])
+    except CheckpointError:
+        return None
+
+
 def package_versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
     for name in PACKAGES:
