@@ -95,3 +95,46 @@ def test_max_importance_ratio_keeps_an_overflowing_ratio_finite():
     assert torch.isfinite(loss) and torch.isfinite(g).all() and g.abs().sum() > 0
     (l0, g0), (l1, g1) = loss_and_grad(None, 2.0), loss_and_grad(100.0, 2.0)
     assert torch.equal(l0, l1) and torch.equal(g0, g1)
+
+
+@pytest.mark.parametrize("target_kl, kl_after, expected", [(None, 3, 20), (0.5, 3, 3), (0.5, 0, 1), (2.0, 3, 20)])
+def test_target_kl_stops_the_epochs_update_at_the_first_minibatch_past_it(target_kl, kl_after, expected,
+                                                                          tmp_path, monkeypatch):
+    """ppo.target_kl: the update stops at the first minibatch whose kl_approx passes the target,
+    before that minibatch's step; the first step is always taken. The loss reports KL 0 for its
+    first ``kl_after`` calls and 1.0 after that; 2 mini-epochs x 10 minibatches = 20 steps at most.
+    metrics.csv gains the steps taken as ``updates`` only where target_kl is set (the header of
+    existing runs stays as it was)."""
+    import csv
+
+    from hydra import compose, initialize_config_dir
+
+    from msvf_rl.training import ppo
+    from msvf_rl.training.cli import CONF_DIR
+    from msvf_rl.training.config import register_configs
+
+    calls = []
+    real_forward = ppo.InsertionPPOLoss.forward
+
+    def scripted_kl(self, tensordict):
+        out = real_forward(self, tensordict)
+        out.set("kl_approx", torch.tensor(0.0 if len(calls) < kl_after else 1.0))
+        calls.append(1)
+        return out
+
+    monkeypatch.setattr(ppo.InsertionPPOLoss, "forward", scripted_kl)
+    register_configs()
+    overrides = [*TINY, "ppo.mini_epochs=2", "ppo.minibatch_size=10", "epochs=1", "threads=1"]
+    if target_kl is not None:
+        overrides.append(f"ppo.target_kl={target_kl}")
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    ppo.train(cfg, tmp_path)
+    with open(tmp_path / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    if target_kl is None:
+        assert "updates" not in rows[0] and len(calls) == expected
+    else:
+        # the minibatch that passed the target was evaluated, not stepped on
+        assert int(rows[0]["updates"]) == expected
+        assert len(calls) == expected + (expected < 20)

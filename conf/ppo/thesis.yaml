@@ -17,3 +17,5 @@ fix_center_coef: 1.0
 max_grad_norm: 1.0
 # not in the thesis: a cap on pi / pi_behav (e.g. 100) keeps a tiny-std policy's update finite (README, Training)
 max_importance_ratio: null
+# not in the thesis: stop an epoch's update once the approximate KL passes this (e.g. 0.05)
+target_kl: null

@@ -87,6 +87,10 @@ class PPOConfig:
     # the thesis). With a small std a sample's log-ratio can pass 88, exp overflows, and the
     # clipped branch's zero gradient times that inf is NaN: the run stops (a prior arm did at epoch 48).
     max_importance_ratio: Optional[float] = None
+    # Stop an epoch's update at the first minibatch whose approximate KL to the behaviour policy
+    # (ClipPPOLoss's kl_approx) passes this, before its step (CleanRL/SB3's target_kl; null: all
+    # mini_epochs, as in the thesis). A prior arm's KL per epoch grew to 0.2-2.1 after epoch ~25.
+    target_kl: Optional[float] = None
 
 
 ALGOS = ("ppo", "sac")
@@ -253,6 +257,10 @@ def validate_config(cfg) -> None:
     if cap is not None and not cap > 1.0:
         raise ConfigError(f"ppo.max_importance_ratio={cap!r} is not valid; it must be > 1 (a cap on the "
                           "importance ratio pi / pi_behav, which is 1 on fresh data), or null for none")
+    target_kl = cfg.ppo.get("target_kl")
+    if target_kl is not None and not target_kl > 0.0:
+        raise ConfigError(f"ppo.target_kl={target_kl!r} is not valid; it must be > 0 (the approximate KL "
+                          "at which an epoch's update stops), or null for none")
     _validate_sac(cfg)
     if cfg.env.get("full_osc") and not registry.task(cfg.env.name).has_arm:
         arms = " or ".join(f"env={t}" for t in registry.task_names() if registry.task(t).has_arm)

@@ -34,8 +34,11 @@ def metrics_columns(cfg) -> list[str]:
             *(SAC_LOSS_COLUMNS if sac else PPO_LOSS_COLUMNS)]
     if method.has_msvf and (cfg.sac if sac else cfg.ppo).fix_center_coef > 0:
         cols.append("loss_fix_center")
-    cols += ["log_std", "updates", "buffer", "fps", "collect_s", "update_s", "wall_s"] if sac else \
-        ["log_std", "fps", "collect_s", "wall_s"]
+    if sac:
+        cols += ["log_std", "updates", "buffer", "fps", "collect_s", "update_s", "wall_s"]
+    else:  # updates: the minibatch steps taken, where ppo.target_kl may stop an epoch's early
+        cols += ["log_std", *(["updates"] if cfg.ppo.get("target_kl") is not None else []),
+                 "fps", "collect_s", "wall_s"]
     if method.nominal is not None:  # policies with a nominal (modules.prior_diagnostics)
         cols.append("prior_over_limit")
         if method.has_msvf:

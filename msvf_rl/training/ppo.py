@@ -190,8 +190,9 @@ def make_collector(cfg, env, actor, device: torch.device, resume_state: dict | N
 # ----------------------------------------------------------------------------- one epoch
 def update(u: Update, data):
     """One PPO update on the batch: duplication, GAE, value statistics, then ``mini_epochs``
-    passes of shuffled minibatches. Returns the batch as trained on (duplicated where asked)
-    and ClipPPOLoss's outputs averaged over the minibatches."""
+    passes of shuffled minibatches (fewer with ``ppo.target_kl``). Returns the batch as trained
+    on (duplicated where asked) and ClipPPOLoss's outputs averaged over the minibatches stepped
+    on, with their number (``updates``) where ``ppo.target_kl`` is set."""
     if u.duplicate is not None:
         data = u.duplicate(data)
         recompute_log_prob(u.actor, data, u.loss.tensor_keys.sample_log_prob)
@@ -200,11 +201,17 @@ def update(u: Update, data):
     if u.value_norm is not None:
         u.value_norm.update(data.get("value_target").reshape(-1, 1))
     flat = data.reshape(-1)
+    target_kl = u.cfg.ppo.get("target_kl")  # absent in older runs' configs: none
     sums: dict[str, float] = {}
     n_updates = 0
+    stop = False
     for _ in range(u.cfg.ppo.mini_epochs):
         for idx in torch.randperm(flat.numel(), device=flat.device).split(u.cfg.ppo.minibatch_size):
             losses = u.loss(flat[idx])
+            # The first step is always taken: on fresh data the KL is 0 up to rounding.
+            if target_kl is not None and n_updates and float(losses["kl_approx"]) > target_kl:
+                stop = True
+                break
             total = sum(v for k, v in losses.items() if k.startswith("loss_"))
             u.optim.zero_grad()
             total.backward()
@@ -216,7 +223,12 @@ def update(u: Update, data):
                 if k.startswith("loss_") or k in ("entropy", "kl_approx", "clip_fraction"):
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
             n_updates += 1
-    return data, {k: v / n_updates for k, v in sums.items()}
+        if stop:
+            break
+    out = {k: v / n_updates for k, v in sums.items()}
+    if target_kl is not None:
+        out["updates"] = n_updates
+    return data, out
 
 
 def _mean_log_std(actor) -> float:
