@@ -66,3 +66,42 @@ def test_every_policy_sees_the_same_starts(env):
         for a, b in zip(slow, fast):
             assert torch.equal(a, b)
     assert not torch.equal(runs[0.0][0][0], runs[0.0][0][1])  # successive starts differ
+
+
+def test_failures_end_where_the_episodes_ended():
+    """failures_end summarises the last goal-frame error of the failed episodes: a policy that
+    holds the box at a free point beside the slot ends every episode there, and one that aims
+    into the fixture with the box tilted ends against it (the box cannot pass the wall), not at
+    its aim.
+    Successful episodes and a blown-up episode's non-finite state are left out."""
+    from tensordict.nn import TensorDictModule
+
+    from msvf_rl.training.evaluation import EpisodeStats
+
+    e = make_env("box2d", num_envs=10, seed=3, max_steps=300)
+    try:
+        ends = {}
+        for name, aim in {"free": (0.6, 0.3, 0.3), "into the fixture, tilted": (0.15, 0.10, 0.3)}.items():
+            aim = torch.tensor(aim)
+            hold = TensorDictModule(lambda x, aim=aim: (-3.0 * (x - aim)).clamp(-0.2, 0.2),
+                                    in_keys=["x_hat"], out_keys=["action"])
+            e.set_seed(3)
+            stats = run_episodes(e, hold, episodes=20, deterministic=True, max_steps=300)
+            assert stats.success_rate == 0.0 and stats.failures_end["episodes"] == 20
+            ends[name] = stats.failures_end
+    finally:
+        e.close()
+    free = ends["free"]
+    for q in ("x_hat_p10", "x_hat_median", "x_hat_p90"):
+        assert free[q] == pytest.approx([0.6, 0.3, 0.3], abs=2e-3)
+    # Tilted 0.3 rad, the box cannot enter: it stops at the fixture (x 0.207-0.280 for 10-90 %
+    # measured, median y 0.02: some slid to the slot's mouth and jam there), none near x = 0.15.
+    blocked = ends["into the fixture, tilted"]
+    assert blocked["x_hat_p10"][0] > 0.19 and blocked["x_hat_median"][2] == pytest.approx(0.3, abs=0.02)
+
+    steps = torch.tensor([[5, 30], [30, 30], [30, -1]])
+    success = torch.tensor([[True, False], [False, False], [False, False]])
+    final = torch.tensor([[[9.0], [1.0]], [[2.0], [float("nan")]], [[3.0], [7.0]]])
+    stats = EpisodeStats.from_rounds(steps, success, deterministic=True, max_steps=30, unstable=1, final_x_hat=final)
+    assert stats.failures_end == {"episodes": 3, "x_hat_median": [2.0], "x_hat_p10": [1.2], "x_hat_p90": [2.8]}
+    assert EpisodeStats.from_rounds(steps, success, deterministic=True, max_steps=30, unstable=1).failures_end is None

@@ -33,16 +33,30 @@ class EpisodeStats:
     mean_steps_success: float | None  # over successful episodes only
     max_steps: int
     unstable: int  # episodes ended by a physics blow-up
+    # Where the failed episodes ended: the goal-frame error x_hat (m, rad) of their last state,
+    # per dim its median and 10th / 90th percentiles (None: no failure, or no x_hat). Tells a
+    # policy that jams at the opening (one tight cluster) from one that never gets there.
+    failures_end: dict | None = None
     steps: list[int] = field(default_factory=list, repr=False)
     success: list[bool] = field(default_factory=list, repr=False)
 
     @classmethod
     def from_rounds(cls, steps: torch.Tensor, success: torch.Tensor, *, deterministic: bool, max_steps: int,
-                    unstable: int) -> "EpisodeStats":
-        """From (rounds, envs) tables of steps and success; -1 steps: a round an env did not run."""
+                    unstable: int, final_x_hat: torch.Tensor | None = None) -> "EpisodeStats":
+        """From (rounds, envs) tables of steps and success; -1 steps: a round an env did not run.
+        ``final_x_hat``: (rounds, envs, dim), each episode's last goal-frame error."""
         valid = steps >= 0
         steps_all, success_all = steps[valid].tolist(), success[valid].tolist()  # row-major: episode order
         ok = [s for s, k in zip(steps_all, success_all) if k]
+        failures_end = None
+        x = None if final_x_hat is None else final_x_hat[valid & ~success].double()
+        if x is not None:
+            x = x[torch.isfinite(x).all(-1)]  # a physics blow-up's last state says nothing
+        if x is not None and len(x):
+            q = torch.quantile(x, torch.tensor([0.1, 0.5, 0.9], dtype=x.dtype), dim=0)
+            failures_end = {"episodes": int(x.shape[0]), "x_hat_median": [round(v, 5) for v in q[1].tolist()],
+                            "x_hat_p10": [round(v, 5) for v in q[0].tolist()],
+                            "x_hat_p90": [round(v, 5) for v in q[2].tolist()]}
         return cls(
             episodes=len(steps_all),
             deterministic=deterministic,
@@ -51,6 +65,7 @@ class EpisodeStats:
             mean_steps_success=(sum(ok) / len(ok)) if ok else None,
             max_steps=max_steps,
             unstable=unstable,
+            failures_end=failures_end,
             steps=steps_all,
             success=success_all,
         )
@@ -87,6 +102,7 @@ def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int
     t_episode = torch.zeros(n, dtype=torch.long)
     steps = torch.full((int(quota.max()), n), -1, dtype=torch.long)
     success = torch.zeros((int(quota.max()), n), dtype=torch.bool)
+    final_x_hat = None  # (rounds, envs, dim), where the env observes x_hat
     unstable = 0
     explore = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     bar = None
@@ -108,6 +124,11 @@ def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int
                 succ = _flat(td, ("next", "success")).cpu()
                 idx = counted.nonzero().squeeze(-1)
                 success[done_count[idx], idx] = succ[idx]
+                if ("next", "x_hat") in td.keys(True):
+                    x_end = td.get(("next", "x_hat")).reshape(n, -1).cpu()
+                    if final_x_hat is None:
+                        final_x_hat = torch.full((int(quota.max()), n, x_end.shape[-1]), float("nan"))
+                    final_x_hat[done_count[idx], idx] = x_end[idx].float()
                 steps[done_count[idx], idx] = torch.where(succ[idx], t_episode[idx], torch.full_like(idx, max_steps))
                 if ("next", "unstable") in td.keys(True):
                     unstable += int((_flat(td, ("next", "unstable")).cpu() & counted).sum())
@@ -121,7 +142,7 @@ def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int
         else:
             raise RuntimeError(f"evaluation did not finish {episodes} episodes within the step limit {max_steps}")
     return EpisodeStats.from_rounds(steps, success, deterministic=deterministic, max_steps=max_steps,
-                                    unstable=unstable)
+                                    unstable=unstable, final_x_hat=final_x_hat)
 
 
 # ----------------------------------------------------------------------------- evaluating a run's snapshots
@@ -254,6 +275,10 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
                   f"{f', action std x {noise:g}' if noise != 1.0 else ''}"
                   f"{f', noise only on dims {dims}' if dims is not None else ''}"
                   f"{', residual command off' if not residual_on else ''})")
+            if res["failures_end"] is not None:
+                fe = res["failures_end"]
+                print(f"{EVALUATE_PROG}: epoch {epoch}: the {fe['episodes']} failures end at goal-frame error "
+                      f"x_hat median {fe['x_hat_median']} (10-90 %: {fe['x_hat_p10']} to {fe['x_hat_p90']}; m, rad)")
             results.append(res)
     finally:
         env.close()
