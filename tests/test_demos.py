@@ -20,11 +20,12 @@ REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
-def _record(task: str, episodes: int, seed: int = 0, **env_options):
+def _record(task: str, episodes: int, seed: int = 0, noise: float = 0.0, **env_options):
     env = make_env(task, num_envs=min(episodes, 10), seed=seed, **env_options)
     try:
         base = env.base_env
-        return record_demos(env, ScriptedInsertion(base.manifold, demonstrator_for(task), base.gain_dim), episodes)
+        return record_demos(env, ScriptedInsertion(base.manifold, demonstrator_for(task), base.gain_dim), episodes,
+                            noise=noise, generator=torch.Generator().manual_seed(seed))
     finally:
         env.close()
 
@@ -226,6 +227,29 @@ def test_behaviour_cloning_lowers_the_mean_error_and_a_rewritten_prior_is_reread
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
+def test_noisy_demonstrations_record_the_demonstrators_correction_off_its_path():
+    """noise: the executed action is the demonstrator's command plus noise of that std, the
+    recorded command is the demonstrator's command of the state visited (the label to fit),
+    and the states spread off the clean path; noise 0 records the action as the command."""
+    g = demonstrator_for("box3d")
+    demo = ScriptedInsertion("R3xSO3", g)
+    clean, _ = _record("box3d", 4)
+    assert torch.equal(clean["action"], clean["command"])
+    noisy, summary = _record("box3d", 4, noise=0.05)
+    assert summary["noise"] == 0.05  # success is not asked: box3d's 2 mm tolerance rarely holds at 0.05
+    command, _ = demo(noisy["x_hat"])
+    assert torch.allclose(noisy["command"], command, atol=1e-6)
+    eps = noisy["action"] - noisy["command"]
+    assert eps.std().item() == pytest.approx(0.05, rel=0.1) and abs(eps.mean().item()) < 0.01
+    # the same starts (the seed's), then off the clean path
+    start = lambda td, ep: td["x_hat"][(td["episode"] == ep) & (td["step"] == 0)]  # noqa: E731
+    at = lambda td, ep, k: td["x_hat"][(td["episode"] == ep) & (td["step"] == k)]  # noqa: E731
+    assert torch.equal(start(noisy, 0), start(clean, 0))
+    assert (at(noisy, 0, 20) - at(clean, 0, 20)).abs().max() > 1e-3
+    with pytest.raises(DemoError, match="noise=-1"):
+        _record("box3d", 1, noise=-1.0)
+
+
 def test_demos_cli_writes_nothing_on_bad_input(tmp_path):
     def run(*args):
         return subprocess.run([sys.executable, "-m", "msvf_rl.demos", *args], cwd=tmp_path, env=ENV,
@@ -237,6 +261,8 @@ def test_demos_cli_writes_nothing_on_bad_input(tmp_path):
     assert typo.returncode == 2 and "unknown option 'episods'" in typo.stderr
     strict = run("env=box2d", "episodes=2", "min_success=1.01", f"out={tmp_path / 'a'}")
     assert strict.returncode == 2 and "below min_success" in strict.stderr
+    noisy = run("env=box2d", "noise=-0.1", f"out={tmp_path / 'a'}")
+    assert noisy.returncode == 2 and "noise=-0.1 is not valid" in noisy.stderr
     assert not (tmp_path / "a").exists() and sorted(p.name for p in tmp_path.iterdir()) == []
     ok = run("env=box2d", "episodes=2", f"out={tmp_path / 'a'}")
     assert ok.returncode == 0, ok.stderr[-2000:]

@@ -1,9 +1,11 @@
-"""``python -m msvf_rl.demos env=<task> episodes=K out=<dir> [start_region.x=[a,b]] [seed=S]``
+"""``python -m msvf_rl.demos env=<task> episodes=K out=<dir> [start_region.x=[a,b]] [seed=S] [noise=STD]``
 
 Records K episodes of the task's scripted demonstrator (``msvf_rl.demos.demonstrator``) through
 the same env and controller the policies use and writes them to ``out`` (the format of
 ``msvf_rl.demos.data``). Prints the demonstrator's success rate and steps; ``min_success``
 (default 0) makes the command fail, writing nothing, when the demonstrator does worse.
+``noise`` (default 0) adds Gaussian noise of that std to the executed command while the recorded
+``command`` stays the demonstrator's (``msvf_rl.demos.data.record_demos``).
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ class DemosConfig:
     clearance: Optional[float] = None
     start_region: Dict[str, List[float]] = field(default_factory=dict)
     min_success: float = 0.0
+    # Std of Gaussian noise on the executed command (command units); the recorded command stays
+    # the demonstrator's (data.record_demos: states off its path, labelled with its correction).
+    noise: float = 0.0
     threads: int = 1
 
 
@@ -42,6 +47,8 @@ def main(argv: list[str]) -> None:
         fail(PROG, "out=<dir> is required (a new directory for the demonstrations)")
     if cfg.episodes < 1 or cfg.num_envs < 1:
         fail(PROG, f"episodes={cfg.episodes} and num_envs={cfg.num_envs} must be >= 1")
+    if not (cfg.noise >= 0.0 and cfg.noise < float("inf")):
+        fail(PROG, f"noise={cfg.noise} is not valid; give the std of the command noise, >= 0 (0: none)")
     from pathlib import Path
 
     out = Path(cfg.out)
@@ -68,7 +75,8 @@ def main(argv: list[str]) -> None:
     t0 = time.perf_counter()
     try:
         demo = ScriptedInsertion(base.manifold, geometry, base.gain_dim)
-        td, summary = record_demos(env, demo, cfg.episodes)
+        td, summary = record_demos(env, demo, cfg.episodes, noise=cfg.noise,
+                                   generator=torch.Generator().manual_seed(cfg.seed))
     finally:
         env.close()
     seconds = time.perf_counter() - t0

@@ -10,9 +10,11 @@ with TorchRL's transition layout, so ``ReplayBuffer(storage=LazyTensorStorage(N)
 
 ============================  ==================================================================
 ``pose``, ``x_hat``           observation (raw pose; goal-frame tangent vector, as the env writes)
-``action``                    action sent to the env (command + zero gains with ``vic``)
-``command``                   the command part of the action (world frame, before the env clips it
-                              to the task limits ``meta["command_limits"]``)
+``action``                    action sent to the env (command + zero gains with ``vic``; plus the
+                              recording's noise, ``meta["noise"]``, where it has one)
+``command``                   the demonstrator's command (world frame, before the env clips it to
+                              the task limits ``meta["command_limits"]``): the action's command
+                              part without the noise, the label a prior is fitted to
 ``field``                     the demonstrator's goal-frame velocity (before the adjoint; NaN for
                               imported recordings, which do not hold it)
 ``velocity``                  goal-frame velocity actually executed, ``(x_hat' - x_hat) / dt``
@@ -54,15 +56,24 @@ def executed_velocity(x_hat: torch.Tensor, x_next: torch.Tensor, manifold: str, 
 
 
 @torch.no_grad()
-def record_demos(env, demonstrator, episodes: int) -> tuple[TensorDict, dict]:
+def record_demos(env, demonstrator, episodes: int, noise: float = 0.0,
+                 generator: torch.Generator | None = None) -> tuple[TensorDict, dict]:
     """Run ``episodes`` demonstrations on the batched ``env`` (a ``make_env`` env) and return
     their transitions (module docstring) and a summary (success rate, steps).
+
+    ``noise``: the std of Gaussian noise added to every command dim of the executed action
+    (command units), drawn from ``generator``; ``command`` keeps the demonstrator's clean
+    command. The demonstrations then visit the states just off the demonstrator's path, where a
+    learner's own small errors take it, labelled with the demonstrator's correction (DART,
+    Laskey et al. 2017): a prior fitted to clean demonstrations only extrapolates there.
 
     Episodes are taken back to back per env, as ``msvf_rl.training.evaluation.run_episodes``
     does; each env's quota is filled in env order, and transitions are stored episode by episode.
     """
     if episodes < 1:
         raise DemoError(f"episodes={episodes}: need at least 1")
+    if not (math.isfinite(noise) and noise >= 0.0):
+        raise DemoError(f"noise={noise}: must be a finite std >= 0")
     base = env.base_env
     n = math.prod(env.batch_size)
     dt = float(base._envs[0].task.control_timestep)
@@ -73,11 +84,16 @@ def record_demos(env, demonstrator, episodes: int) -> tuple[TensorDict, dict]:
     td = env.reset()
     for _ in range(max(quota) * (base.max_steps + 1)):
         action, field = demonstrator(td["x_hat"])
-        td["action"] = action
+        executed = action
+        if noise > 0.0:
+            executed = action.clone()
+            cmd = executed[..., : base.command_dim]
+            cmd += noise * torch.randn(cmd.shape, generator=generator, dtype=cmd.dtype)
+        td["action"] = executed
         td, td_next = env.step_and_maybe_reset(td)
         nxt = td["next"]
         step = TensorDict({
-            "pose": td["pose"], "x_hat": td["x_hat"], "action": action,
+            "pose": td["pose"], "x_hat": td["x_hat"], "action": executed,
             "command": action[..., : base.command_dim], "field": field,
             "velocity": executed_velocity(td["x_hat"], nxt["x_hat"], base.manifold, dt),
             "next": TensorDict({k: nxt[k] for k in ("pose", "x_hat", "reward", "done", "terminated",
@@ -109,7 +125,7 @@ def record_demos(env, demonstrator, episodes: int) -> tuple[TensorDict, dict]:
         successes.append(ok)
         steps_to_insert.append(len(steps) if ok else base.max_steps)
     summary = dict(episodes=len(finished), success_rate=sum(successes) / len(successes),
-                   mean_steps=sum(steps_to_insert) / len(steps_to_insert), dt=dt,
+                   mean_steps=sum(steps_to_insert) / len(steps_to_insert), dt=dt, noise=float(noise),
                    command_limits=list(base.command_limits), max_steps=base.max_steps)
     return torch.cat(parts), summary
 
