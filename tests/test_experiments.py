@@ -144,7 +144,8 @@ def test_ablation_runs_seed_by_seed_with_their_arms(tmp_path):
 def test_priors_runs_start_each_arm_from_its_own_seeds_prior(tmp_path):
     runs = priors.priors_runs(tmp_path)
     assert len(runs) == len(priors.TASKS) * len(priors.ARMS) * len(priors.SEEDS)
-    assert [(r.seed, r.entry.env, priors.arm_of(r)) for r in runs[:3]] == [(0, "box3d", a) for a in priors.ARMS]
+    n = len(priors.ARMS)
+    assert [(r.seed, r.entry.env, priors.arm_of(r)) for r in runs[:n]] == [(0, "box3d", a) for a in priors.ARMS]
     by_id = {r.id: r for r in runs}
     fit = tmp_path / "fits" / "franka_box" / "seed_2"
     prior = by_id["franka_box_prior/msvf_residual/seed_2"].overrides
@@ -152,6 +153,12 @@ def test_priors_runs_start_each_arm_from_its_own_seeds_prior(tmp_path):
     assert f"policy.log_std_init={priors.LOG_STD}" in prior and "policy.noise=nominal_relative" in prior
     bc = by_id["franka_box_bc_mlp/mlp/seed_2"].overrides
     assert f"policy.bc_init={fit / 'demos'}" in bc and "policy=mlp" in bc and not any("log_std" in o for o in bc)
+    dart = by_id["franka_box_prior_dart/msvf_residual/seed_2"].overrides
+    assert f"policy.nominal_init={fit.parent / 'seed_2_dart' / 'nominal.pt'}" in dart
+    assert [o for o in dart if "nominal_init" not in o] == [o for o in prior if "nominal_init" not in o]
+    cmds = priors.prior_commands(tmp_path, "franka_box", 2, "dart")
+    assert f"noise={priors.DART_NOISE['franka_box']}" in cmds[0] and not any(
+        "noise" in a for a in priors.prior_commands(tmp_path, "franka_box", 2)[0])
     scratch = by_id["franka_box_scratch/msvf_residual/seed_2"].overrides
     assert not any("init" in o or "log_std" in o or "noise" in o for o in scratch)
 
@@ -296,7 +303,7 @@ def test_priors_study_records_demos_fits_the_prior_archives_and_reports_it(tmp_p
     monkeypatch.setattr(priors, "TASKS", ("box2d",))
     text = priors.markdown([], fresh)
     alone = report["nominal_alone"]
-    assert "| box2d | 1 | " in text and f"{alone['success_rate']:.3f} (n=1)" in text
+    assert "| box2d | clean | 1 | " in text and f"{alone['success_rate']:.3f} (n=1)" in text
 
 
 def test_priors_evaluates_report_snapshots_and_the_mean_action_where_the_target_is(tmp_path, monkeypatch):

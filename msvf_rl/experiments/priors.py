@@ -9,6 +9,8 @@ for 1,000 episodes with its mean action), in ``<root>/fits/<task>/seed_<s>/``. T
 - ``prior``: msvf_residual from the fitted nominal (``policy.nominal_init``, the nominal scaled
   into the velocity limits as it was fitted), exploration noise in proportion to the nominal's
   command (``policy.noise=nominal_relative``, floor 0.05) at starting log-std ``LOG_STD``;
+- ``prior_dart``: the same from the prior fitted to noisy demonstrations (``DART_NOISE``, in
+  ``<root>/fits/<task>/seed_<s>_dart/``; see there);
 - ``scratch``: msvf_residual as in the reproduction grid (log-std -0.5);
 - ``bc_mlp``: the MLP behaviour-cloned on the same 10 demonstrations (``policy.bc_init``),
   starting noise as the grid's (log-std -0.5).
@@ -62,16 +64,37 @@ FIT_EVAL_EPISODES = EPISODES  # the fitted nominal alone
 LOG_STD = -2.0  # benchmarks/prior_noise.py with NOISE: the largest log-std keeping >= 0.9 on every task (see above)
 NOISE = ("policy.noise=nominal_relative",)
 # arm -> (method, overrides); "{prior}" / "{demos}" are the seed's nominal checkpoint / demonstrations.
+# The prior from noisy demonstrations (``python -m msvf_rl.demos noise=<std>``: the executed
+# command gets Gaussian noise, the recorded label stays the demonstrator's, DART): the clean
+# demonstrations never leave the demonstrator's path, so a fitted prior that arrives at the
+# opening a few mm or a few degrees off has only the fit's extrapolation there, and on franka_box
+# it pushes on and jams at the entry (session 25: every failure of the seed-0 prior alone ends
+# 4.9 cm above the goal, pitched 0.05 rad; fitted to demonstrations with noise 0.01 the nominal
+# alone inserts seed 0 200 of 200 (clean: 0.897 of 1,000), seed 1 0.998 of 1,000 (clean 0.833)).
+# Per task the largest std of (0.005, 0.01, 0.02) at which the demonstrator still inserts 10 of
+# its 10 seed-0 episodes (box3d 1.0 / 0.0 / 0.0; franka_box 1.0 / 1.0 / 0.4; franka_ubongo 1.0 /
+# 1.0 / 0.2): box3d's 2 mm tolerance is tighter.
+DART_NOISE = {"box3d": 0.005, "franka_box": 0.01, "franka_ubongo": 0.01}
+PRIOR_KINDS = ("", "dart")  # prior_dir's suffix: the demonstrations' kind
 ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "prior": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior}",
                                 f"policy.log_std_init={LOG_STD}", *NOISE)),
+    "prior_dart": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior_dart}",
+                                     f"policy.log_std_init={LOG_STD}", *NOISE)),
     "scratch": ("msvf_residual", ()),
     "bc_mlp": ("mlp", ("policy.bc_init={demos}",)),
 }
 
 
-def prior_dir(root: Path, task: str, seed: int) -> Path:
-    return root / "fits" / task / f"seed_{seed}"
+def prior_dir(root: Path, task: str, seed: int, kind: str = "") -> Path:
+    """The seed's demonstrations and fitted prior; ``kind`` "dart": from noisy demonstrations."""
+    if kind not in PRIOR_KINDS:
+        raise ValueError(f"prior kind {kind!r}; valid: {PRIOR_KINDS}")
+    return root / "fits" / task / (f"seed_{seed}_{kind}" if kind else f"seed_{seed}")
+
+
+def prior_kind(arm: str) -> str:
+    return "dart" if arm == "prior_dart" else ""
 
 
 def priors_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:
@@ -82,8 +105,9 @@ def priors_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:
                for task in TASKS for arm, (method, ov) in ARMS.items()]
     specs = expand(entries, root)
     for r in specs:
-        d = prior_dir(root, r.entry.env, r.seed)
-        r.overrides = [o.format(prior=d / "nominal.pt", demos=d / "demos") for o in r.overrides]
+        d, dart = prior_dir(root, r.entry.env, r.seed), prior_dir(root, r.entry.env, r.seed, "dart")
+        r.overrides = [o.format(prior=d / "nominal.pt", prior_dart=dart / "nominal.pt", demos=d / "demos")
+                       for o in r.overrides]
     return sorted(specs, key=lambda r: (r.seed, TASKS.index(r.entry.env), list(ARMS).index(arm_of(r))))
 
 
@@ -92,19 +116,20 @@ def arm_of(r: RunSpec) -> str:
 
 
 # ----------------------------------------------------------------------------- the priors
-def prior_commands(root: Path, task: str, seed: int) -> list[list[str]]:
-    d = prior_dir(root, task, seed)
-    return [[sys.executable, "-m", "msvf_rl.demos", f"env={task}", f"episodes={DEMOS}", f"seed={seed}",
+def prior_commands(root: Path, task: str, seed: int, kind: str = "") -> list[list[str]]:
+    d = prior_dir(root, task, seed, kind)
+    noise = [f"noise={DART_NOISE[task]}"] if kind == "dart" else []
+    return [[sys.executable, "-m", "msvf_rl.demos", f"env={task}", f"episodes={DEMOS}", f"seed={seed}", *noise,
              f"out={d / 'demos'}"],
             [sys.executable, "-m", "msvf_rl.pretrain", f"demos={d / 'demos'}", f"seed={seed}", *FIT,
              f"eval_episodes={FIT_EVAL_EPISODES}", f"out={d / 'nominal.pt'}", "progress=false"]]
 
 
-def ensure_prior(root: Path, task: str, seed: int) -> dict:
+def ensure_prior(root: Path, task: str, seed: int, kind: str = "") -> dict:
     """Record the demonstrations and fit the prior unless done; returns the fit report
     (``nominal.json``) with the recording's figures under ``demos``."""
-    d = prior_dir(root, task, seed)
-    demos_cmd, fit_cmd = prior_commands(root, task, seed)
+    d = prior_dir(root, task, seed, kind)
+    demos_cmd, fit_cmd = prior_commands(root, task, seed, kind)
     log = d.parent / f"{d.name}.log"
     d.mkdir(parents=True, exist_ok=True)
     if not (d / "demos" / "meta.json").is_file():
@@ -142,7 +167,9 @@ def restore_priors(root: Path, src: Path) -> None:
 def prepare(root: Path, archive: Path):
     """The sitting's hook before a run trains: its seed's prior exists and is archived."""
     def _prepare(r: RunSpec) -> None:
-        ensure_prior(root, r.entry.env, r.seed)
+        ensure_prior(root, r.entry.env, r.seed)  # the bc_mlp arm's demonstrations too
+        if prior_kind(arm_of(r)):
+            ensure_prior(root, r.entry.env, r.seed, prior_kind(arm_of(r)))
         archive_priors(root, archive)
     return _prepare
 
@@ -188,22 +215,31 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
            f"`python benchmarks/priors_from_demos.py` (msvf_rl/experiments/priors.py): per task and seed, "
            f"{DEMOS} demonstrations, the MSVF fitted to them (`python -m msvf_rl.pretrain {' '.join(FIT)}`), then "
            f"PPO (thesis settings, {EPOCHS} epochs x 10,000 env steps) from that prior (`prior`: "
-           f"`policy.nominal_init`, `policy.nominal_limit=true`, `policy.noise=nominal_relative`, starting log-std {LOG_STD}), from scratch "
+           f"`policy.nominal_init`, `policy.nominal_limit=true`, `policy.noise=nominal_relative`, starting log-std {LOG_STD}; "
+           f"`prior_dart`: the same from the prior fitted to {DEMOS} noisy demonstrations, `python -m msvf_rl.demos "
+           f"noise=<std>` with std {', '.join(f'{t} {v}' for t, v in DART_NOISE.items())}), from scratch "
            f"(`scratch`: msvf_residual as in the grid, log-std -0.5) and from the MLP behaviour-cloned on the same "
            f"demonstrations (`bc_mlp`: `policy=mlp policy.bc_init`, log-std -0.5: it inserts 0.000 alone, so the rule "
            f"that chose {LOG_STD} for the prior keeps the grid's noise). 1,000 episodes per "
            f"snapshot, sampled and with the mean action (`det`), eval seed 12345. Cells: {CELL_CAPTION}.", ""]
     for task in TASKS:
         out += [f"#### {task}", ""]
-        fits = [prior_report(d) for s in SEEDS if (d := prior_dir(root, task, s)).joinpath("nominal.json").is_file()]
-        alone = [f["nominal_alone"] for f in fits if "nominal_alone" in f]
-        out += ["| the prior | seeds | demonstrations recorded in | fit time | fit error | nominal alone: success "
-                "| steps |", "|---|---|---|---|---|---|---|",
-                f"| {task} | {len(fits)} | {mean_ci_cell([f['demos']['record_seconds'] for f in fits], '.1f', 0.0)} s "
+        out += ["| the prior | demonstrations | seeds | demonstrations recorded in | fit time | fit error "
+                "| nominal alone: success | steps |", "|---|---|---|---|---|---|---|---|"]
+        for kind in PRIOR_KINDS:
+            fits = [prior_report(d) for s in SEEDS
+                    if (d := prior_dir(root, task, s, kind)).joinpath("nominal.json").is_file()]
+            if kind and not fits:
+                continue
+            alone = [f["nominal_alone"] for f in fits if "nominal_alone" in f]
+            out.append(
+                f"| {task} | {f'noise {DART_NOISE[task]} (DART)' if kind else 'clean'} | {len(fits)} "
+                f"| {mean_ci_cell([f['demos']['record_seconds'] for f in fits], '.1f', 0.0)} s "
                 f"| {mean_ci_cell([f['fit_seconds'] for f in fits], '.0f', 0.0)} s "
                 f"| {mean_ci_cell([f['final_error'] for f in fits], '.4f', 0.0)} "
                 f"| {mean_ci_cell([a['success_rate'] for a in alone], '.3f', 0.0, 1.0)} "
-                f"| {mean_ci_cell([a['mean_steps'] for a in alone], '.1f', 0.0, step_limit(alone))} |", ""]
+                f"| {mean_ci_cell([a['mean_steps'] for a in alone], '.1f', 0.0, step_limit(alone))} |")
+        out.append("")
         head = " | ".join(f"@{e}" for e in REPORT_EPOCHS)
         dets = ", ".join(f"@{e}" for e in DET_EPOCHS)
         out += [f"| arm | success {head} | steps {head} | det success {dets} | det, residual off: success {dets} "
