@@ -70,7 +70,7 @@ NOISE = ("policy.noise=nominal_relative",)
 # opening a few mm or a few degrees off has only the fit's extrapolation there, and on franka_box
 # it pushes on and jams at the entry (session 25: every failure of the seed-0 prior alone ends
 # 4.9 cm above the goal, pitched 0.05 rad; fitted to demonstrations with noise 0.01 the nominal
-# alone inserts seed 0 200 of 200 (clean: 0.897 of 1,000), seed 1 0.998 of 1,000 (clean 0.833)).
+# alone inserts seed 0 1,000 of 1,000 (clean: 0.897 of 1,000), seed 1 0.998 of 1,000 (clean 0.833)).
 # Per task the largest std of (0.005, 0.01, 0.02) at which the demonstrator still inserts 10 of
 # its 10 seed-0 episodes (box3d 1.0 / 0.0 / 0.0; franka_box 1.0 / 1.0 / 0.4; franka_ubongo 1.0 /
 # 1.0 / 0.2): box3d's 2 mm tolerance is tighter.
