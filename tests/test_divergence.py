@@ -138,3 +138,31 @@ def test_target_kl_stops_the_epochs_update_at_the_first_minibatch_past_it(target
         # the minibatch that passed the target was evaluated, not stepped on
         assert int(rows[0]["updates"]) == expected
         assert len(calls) == expected + (expected < 20)
+
+
+def test_critic_warmup_epochs_leave_the_actor_as_it_started(tmp_path, monkeypatch):
+    """ppo.critic_warmup_epochs=1: in epoch 1 the critic learns and the actor (its residual, its
+    nominal, its std) stays bit-identical; from epoch 2 both learn."""
+    from hydra import compose, initialize_config_dir
+
+    from msvf_rl.training import ppo
+    from msvf_rl.training.cli import CONF_DIR
+    from msvf_rl.training.config import register_configs
+
+    changed = []
+    real_update = ppo.update
+
+    def watched(u, data, **kw):
+        before = [{k: v.clone() for k, v in m.state_dict().items()} for m in (u.actor, u.critic)]
+        out = real_update(u, data, **kw)
+        changed.append(tuple(any(not torch.equal(b[k], v) for k, v in m.state_dict().items())
+                             for b, m in zip(before, (u.actor, u.critic))))
+        return out
+
+    monkeypatch.setattr(ppo, "update", watched)
+    register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=[*TINY, "policy=msvf_residual", "epochs=3", "threads=1",
+                                           "ppo.critic_warmup_epochs=1"])
+    ppo.train(cfg, tmp_path)
+    assert changed == [(False, True), (True, True), (True, True)]

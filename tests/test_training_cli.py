@@ -71,6 +71,7 @@ def error_line(proc) -> str:
         ("sac.batch_size=x", ["sac.batch_size=x", "Integer"]),
         ("ppo.max_importance_ratio=0.5", ["ppo.max_importance_ratio=0.5", "must be > 1", "null for none"]),
         ("ppo.target_kl=-0.1", ["ppo.target_kl=-0.1", "must be > 0", "null for none"]),
+        ("ppo.critic_warmup_epochs=-1", ["ppo.critic_warmup_epochs=-1", ">= 0"]),
     ],
 )
 def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):

@@ -19,3 +19,5 @@ max_grad_norm: 1.0
 max_importance_ratio: null
 # not in the thesis: stop an epoch's update once the approximate KL passes this (e.g. 0.05)
 target_kl: null
+# not in the thesis: epochs at the start in which only the critic learns (residual RL's burn-in)
+critic_warmup_epochs: 0

@@ -91,6 +91,11 @@ class PPOConfig:
     # (ClipPPOLoss's kl_approx) passes this, before its step (CleanRL/SB3's target_kl; null: all
     # mini_epochs, as in the thesis). A prior arm's KL per epoch grew to 0.2-2.1 after epoch ~25.
     target_kl: Optional[float] = None
+    # Epochs at the start in which only the critic learns (the actor's losses are not stepped):
+    # a fresh critic's advantages are noise, and PPO steps on them bend a prior that already
+    # inserts (a franka_box prior at 1.00 fell to 0.62 training success by epoch 4). The
+    # residual-RL burn-in of Silver et al. 2018. 0: none, as in the thesis.
+    critic_warmup_epochs: int = 0
 
 
 ALGOS = ("ppo", "sac")
@@ -257,6 +262,7 @@ def validate_config(cfg) -> None:
     if cap is not None and not cap > 1.0:
         raise ConfigError(f"ppo.max_importance_ratio={cap!r} is not valid; it must be > 1 (a cap on the "
                           "importance ratio pi / pi_behav, which is 1 on fresh data), or null for none")
+    _positive("ppo.critic_warmup_epochs", cfg.ppo.get("critic_warmup_epochs", 0), allow_zero=True)
     target_kl = cfg.ppo.get("target_kl")
     if target_kl is not None and not target_kl > 0.0:
         raise ConfigError(f"ppo.target_kl={target_kl!r} is not valid; it must be > 0 (the approximate KL "

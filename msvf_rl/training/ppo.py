@@ -188,11 +188,12 @@ def make_collector(cfg, env, actor, device: torch.device, resume_state: dict | N
 
 
 # ----------------------------------------------------------------------------- one epoch
-def update(u: Update, data):
+def update(u: Update, data, actor_learns: bool = True):
     """One PPO update on the batch: duplication, GAE, value statistics, then ``mini_epochs``
     passes of shuffled minibatches (fewer with ``ppo.target_kl``). Returns the batch as trained
     on (duplicated where asked) and ClipPPOLoss's outputs averaged over the minibatches stepped
-    on, with their number (``updates``) where ``ppo.target_kl`` is set."""
+    on, with their number (``updates``) where ``ppo.target_kl`` is set. ``actor_learns`` False
+    (``ppo.critic_warmup_epochs``): only the critic's loss is stepped."""
     if u.duplicate is not None:
         data = u.duplicate(data)
         recompute_log_prob(u.actor, data, u.loss.tensor_keys.sample_log_prob)
@@ -212,7 +213,7 @@ def update(u: Update, data):
             if target_kl is not None and n_updates and float(losses["kl_approx"]) > target_kl:
                 stop = True
                 break
-            total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+            total = sum(v for k, v in losses.items() if k.startswith("loss_") and (actor_learns or k == "loss_critic"))
             u.optim.zero_grad()
             total.backward()
             norms = {"grad_norm_actor": nn.utils.clip_grad_norm_(list(u.actor.parameters()), u.cfg.ppo.max_grad_norm),
@@ -279,7 +280,7 @@ def train_epoch(u: Update, batches, progress: Progress, info: dict) -> tuple[dic
     progress.frames += data.numel()
     ep = episode_metrics(data, info["max_steps"])
     x_hat = data.get("x_hat") if registry.method(u.cfg.policy.method).nominal is not None else None
-    data, losses = update(u, data)
+    data, losses = update(u, data, actor_learns=progress.epoch >= u.cfg.ppo.get("critic_warmup_epochs", 0))
     progress.elapsed += time.perf_counter() - t0
     row = dict(
         epoch=progress.epoch + 1, frames=progress.frames, success=ep["success"], steps=ep["steps"],
