@@ -92,9 +92,8 @@ class PPOConfig:
     # mini_epochs, as in the thesis). A prior arm's KL per epoch grew to 0.2-2.1 after epoch ~25.
     target_kl: Optional[float] = None
     # Epochs at the start in which only the critic learns (the actor's losses are not stepped):
-    # a fresh critic's advantages are noise, and PPO steps on them bend a prior that already
-    # inserts (a franka_box prior at 1.00 fell to 0.62 training success by epoch 4). The
-    # residual-RL burn-in of Silver et al. 2018. 0: none, as in the thesis.
+    # a fresh critic's advantages are noise, and PPO steps on them can bend a prior that already
+    # inserts. The residual-RL burn-in of Silver et al. 2018. 0: none, as in the thesis.
     critic_warmup_epochs: int = 0
 
 
