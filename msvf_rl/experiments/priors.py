@@ -73,7 +73,8 @@ NOISE = ("policy.noise=nominal_relative",)
 # alone inserts seed 0 1,000 of 1,000 (clean: 0.897 of 1,000), seed 1 0.998 of 1,000 (clean 0.833)).
 # Per task the largest std of (0.005, 0.01, 0.02) at which the demonstrator still inserts 10 of
 # its 10 seed-0 episodes (box3d 1.0 / 0.0 / 0.0; franka_box 1.0 / 1.0 / 0.4; franka_ubongo 1.0 /
-# 1.0 / 0.2): box3d's 2 mm tolerance is tighter.
+# 1.0 / 0.2): box3d's 2 mm tolerance is tighter. Measured then (seed 0, nominal alone): franka_ubongo
+# 1.000 (clean 1.000), but box3d 0.002 (clean 0.993): its noisy demonstrations fit badly.
 DART_NOISE = {"box3d": 0.005, "franka_box": 0.01, "franka_ubongo": 0.01}
 PRIOR_KINDS = ("", "dart")  # prior_dir's suffix: the demonstrations' kind
 ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
