@@ -97,6 +97,18 @@ def test_max_importance_ratio_keeps_an_overflowing_ratio_finite():
     assert torch.equal(l0, l1) and torch.equal(g0, g1)
 
 
+def _tiny_cfg(*overrides: str):
+    """The composed training config of TINY (one thread) with ``overrides``, for ppo.train in-process."""
+    from hydra import compose, initialize_config_dir
+
+    from msvf_rl.training.cli import CONF_DIR
+    from msvf_rl.training.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("config", overrides=[*TINY, "threads=1", *overrides])
+
+
 @pytest.mark.parametrize("target_kl, kl_after, expected", [(None, 3, 20), (0.5, 3, 3), (0.5, 0, 1), (2.0, 3, 20)])
 def test_target_kl_stops_the_epochs_update_at_the_first_minibatch_past_it(target_kl, kl_after, expected,
                                                                           tmp_path, monkeypatch):
@@ -107,11 +119,7 @@ def test_target_kl_stops_the_epochs_update_at_the_first_minibatch_past_it(target
     existing runs stays as it was)."""
     import csv
 
-    from hydra import compose, initialize_config_dir
-
     from msvf_rl.training import ppo
-    from msvf_rl.training.cli import CONF_DIR
-    from msvf_rl.training.config import register_configs
 
     calls = []
     real_forward = ppo.InsertionPPOLoss.forward
@@ -123,13 +131,10 @@ def test_target_kl_stops_the_epochs_update_at_the_first_minibatch_past_it(target
         return out
 
     monkeypatch.setattr(ppo.InsertionPPOLoss, "forward", scripted_kl)
-    register_configs()
-    overrides = [*TINY, "ppo.mini_epochs=2", "ppo.minibatch_size=10", "epochs=1", "threads=1"]
+    overrides = ["ppo.mini_epochs=2", "ppo.minibatch_size=10", "epochs=1"]
     if target_kl is not None:
         overrides.append(f"ppo.target_kl={target_kl}")
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
-    ppo.train(cfg, tmp_path)
+    ppo.train(_tiny_cfg(*overrides), tmp_path)
     with open(tmp_path / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     if target_kl is None:
@@ -143,11 +148,7 @@ def test_target_kl_stops_the_epochs_update_at_the_first_minibatch_past_it(target
 def test_critic_warmup_epochs_leave_the_actor_as_it_started(tmp_path, monkeypatch):
     """ppo.critic_warmup_epochs=1: in epoch 1 the critic learns and the actor (its residual, its
     nominal, its std) stays bit-identical; from epoch 2 both learn."""
-    from hydra import compose, initialize_config_dir
-
     from msvf_rl.training import ppo
-    from msvf_rl.training.cli import CONF_DIR
-    from msvf_rl.training.config import register_configs
 
     changed = []
     real_update = ppo.update
@@ -160,9 +161,5 @@ def test_critic_warmup_epochs_leave_the_actor_as_it_started(tmp_path, monkeypatc
         return out
 
     monkeypatch.setattr(ppo, "update", watched)
-    register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=[*TINY, "policy=msvf_residual", "epochs=3", "threads=1",
-                                           "ppo.critic_warmup_epochs=1"])
-    ppo.train(cfg, tmp_path)
+    ppo.train(_tiny_cfg("policy=msvf_residual", "epochs=3", "ppo.critic_warmup_epochs=1"), tmp_path)
     assert changed == [(False, True), (True, True), (True, True)]

@@ -47,8 +47,12 @@ def main(argv: list[str]) -> None:
         fail(PROG, "out=<dir> is required (a new directory for the demonstrations)")
     if cfg.episodes < 1 or cfg.num_envs < 1:
         fail(PROG, f"episodes={cfg.episodes} and num_envs={cfg.num_envs} must be >= 1")
-    if not (cfg.noise >= 0.0 and cfg.noise < float("inf")):
-        fail(PROG, f"noise={cfg.noise} is not valid; give the std of the command noise, >= 0 (0: none)")
+    from msvf_rl.demos import DemoError, ScriptedInsertion, check_noise, demonstrator_for, record_demos, save_demos
+
+    try:
+        check_noise(cfg.noise)  # before the env is built
+    except DemoError as exc:
+        fail(PROG, str(exc))
     from pathlib import Path
 
     out = Path(cfg.out)
@@ -57,7 +61,6 @@ def main(argv: list[str]) -> None:
     import torch
     from omegaconf import OmegaConf
 
-    from msvf_rl.demos import DemoError, ScriptedInsertion, demonstrator_for, record_demos, save_demos
     from msvf_rl.envs import make_env
 
     torch.set_num_threads(cfg.threads)

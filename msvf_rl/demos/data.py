@@ -37,7 +37,7 @@ from tensordict import TensorDict
 
 from msvf_rl.geometry import POSE_DIM, TANGENT_DIM, wrap_angle
 
-__all__ = ["DEMO_FORMAT", "DemoError", "load_demos", "record_demos", "save_demos", "demos_from_mcap"]
+__all__ = ["DEMO_FORMAT", "DemoError", "check_noise", "load_demos", "record_demos", "save_demos", "demos_from_mcap"]
 
 DEMO_FORMAT = "msvf_rl.demos/1"
 
@@ -53,6 +53,13 @@ def executed_velocity(x_hat: torch.Tensor, x_next: torch.Tensor, manifold: str, 
     if manifold == "R2xSO2":
         d = torch.cat([d[..., :2], wrap_angle(d[..., 2:], validate=False)], dim=-1)
     return d / dt
+
+
+def check_noise(noise: float) -> None:
+    """The recording's command noise: a finite std >= 0 (0: none)."""
+    if not (math.isfinite(noise) and noise >= 0.0):
+        raise DemoError(f"noise={noise} is not valid; give the std of the command noise, a finite number >= 0 "
+                        "(0: none)")
 
 
 @torch.no_grad()
@@ -72,8 +79,7 @@ def record_demos(env, demonstrator, episodes: int, noise: float = 0.0,
     """
     if episodes < 1:
         raise DemoError(f"episodes={episodes}: need at least 1")
-    if not (math.isfinite(noise) and noise >= 0.0):
-        raise DemoError(f"noise={noise}: must be a finite std >= 0")
+    check_noise(noise)
     base = env.base_env
     n = math.prod(env.batch_size)
     dt = float(base._envs[0].task.control_timestep)

@@ -49,14 +49,13 @@ class EpisodeStats:
         steps_all, success_all = steps[valid].tolist(), success[valid].tolist()  # row-major: episode order
         ok = [s for s, k in zip(steps_all, success_all) if k]
         failures_end = None
-        x = None if final_x_hat is None else final_x_hat[valid & ~success].double()
-        if x is not None:
+        if final_x_hat is not None:
+            x = final_x_hat[valid & ~success].double()
             x = x[torch.isfinite(x).all(-1)]  # a physics blow-up's last state says nothing
-        if x is not None and len(x):
-            q = torch.quantile(x, torch.tensor([0.1, 0.5, 0.9], dtype=x.dtype), dim=0)
-            failures_end = {"episodes": int(x.shape[0]), "x_hat_median": [round(v, 5) for v in q[1].tolist()],
-                            "x_hat_p10": [round(v, 5) for v in q[0].tolist()],
-                            "x_hat_p90": [round(v, 5) for v in q[2].tolist()]}
+            if len(x):
+                q = torch.quantile(x, torch.tensor([0.1, 0.5, 0.9], dtype=x.dtype), dim=0)
+                failures_end = {"episodes": len(x), **{name: [round(v, 5) for v in row.tolist()] for name, row
+                                                       in zip(("x_hat_p10", "x_hat_median", "x_hat_p90"), q)}}
         return cls(
             episodes=len(steps_all),
             deterministic=deterministic,
