@@ -90,6 +90,8 @@ class PPOConfig:
     # Stop an epoch's update at the first minibatch whose approximate KL to the behaviour policy
     # (ClipPPOLoss's kl_approx) passes this, before its step (CleanRL/SB3's target_kl; null: all
     # mini_epochs, as in the thesis). A prior arm's KL per epoch grew to 0.2-2.1 after epoch ~25.
+    # The stop ends the critic's update too: at a small starting std one actor step can pass 0.02,
+    # and a franka_box prior arm at log-std -3 with 0.02 then collapsed (docs/results.md, "Seeds 2").
     target_kl: Optional[float] = None
     # Epochs at the start in which only the critic learns (the actor's losses are not stepped):
     # a fresh critic's advantages are noise, and PPO steps on them can bend a prior that already
