@@ -7,11 +7,13 @@
 Builds the epoch-0 actor exactly as ``python -m msvf_rl.train <overrides>`` would (the fitted
 nominal or the behaviour-cloned MLP, a zero residual) and runs it in the task with its mean
 action and then with every starting ``policy.log_std_init`` of ``--log-stds`` (sampled actions,
-as PPO collects them), ``--episodes`` each from the training start region (eval seed 12345).
-A prior that inserts with its mean action is worth little to PPO if the starting noise drowns
-it: log-std -0.5 is sigma 0.61, three times Box2D's 0.2 velocity limit. Prints one row per
-log-std and the largest log-std whose sampled success is within ``--keep`` (default 0.9) of the
-mean action's: the starting noise the priors study (msvf_rl.experiments.priors) uses.
+as PPO collects them), ``--episodes`` each from the training start region (eval seed 12345;
+msvf_rl.training.pretrain.starting_noise_scan). A prior that inserts with its mean action is
+worth little to PPO if the starting noise drowns it: log-std -0.5 is sigma 0.61, three times
+Box2D's 0.2 velocity limit. Prints one row per log-std and the largest log-std whose sampled
+success is within ``--keep`` (default 0.9) of the mean action's (the priors study,
+msvf_rl.experiments.priors, chooses its starting noises so; its ``prior_dart_matched`` arm runs
+this scan per prior with ``--keep 0.95``).
 
 Env overrides go with the others (``'+env.start_region.x=[-0.99,-0.8]'``: the prior from behind
 the Box2D slot), and ``--log-stds ''`` runs the mean action only.
@@ -39,36 +41,23 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--log-stds {args.log_stds!r} is not a comma-separated list of numbers")
     import torch
 
-    from msvf_rl.api import compose_config
-    from msvf_rl.build import build_env, build_models, env_info
-    from msvf_rl.training.evaluation import run_episodes
-    from msvf_rl.training.pretrain import init_from_prior, prior_config
+    from msvf_rl.training.pretrain import starting_noise_scan
 
     torch.set_num_threads(1)
-    rows = []
-    for ls in [None, *log_stds]:  # None: the mean action
-        cfg = compose_config([*args.overrides, f"policy.log_std_init={ls if ls is not None else -0.5}"])
-        prior_config(cfg)
-        env = build_env(cfg, num_envs=args.num_envs, seed=12345)
-        try:
-            info = env_info(env)
-            torch.manual_seed(cfg.seed)
-            actor, _, _ = build_models(cfg, info)
-            init_from_prior(cfg, actor, info)
-            t0 = time.time()
-            stats = run_episodes(env, actor, args.episodes, ls is None, info["max_steps"])
-        finally:
-            env.close()
-        rows.append((ls, stats))
+    t0 = [time.time()]
+
+    def report(row):
+        ls, stats = row
         label = "mean action" if ls is None else f"log-std {ls:g} (sigma {torch.tensor(ls).exp():.3f})"
         print(f"{label}: success {stats.success_rate:.3f}, steps {stats.mean_steps:.1f} "
-              f"({stats.episodes} episodes, {time.time() - t0:.0f} s)", flush=True)
-    if not log_stds:
-        return 0
-    base = rows[0][1].success_rate
-    kept = [ls for ls, s in rows[1:] if s.success_rate >= args.keep * base]
-    print(f"\nmean action {base:.3f}; largest log-std keeping >= {args.keep:g} of it: "
-          + (f"{max(kept):g}" if kept else "none of those tried"))
+              f"({stats.episodes} episodes, {time.time() - t0[0]:.0f} s)", flush=True)
+        t0[0] = time.time()
+
+    rows, chosen = starting_noise_scan(args.overrides, log_stds, episodes=args.episodes, num_envs=args.num_envs,
+                                       keep=args.keep, report=report)
+    if log_stds:
+        print(f"\nmean action {rows[0][1].success_rate:.3f}; largest log-std keeping >= {args.keep:g} of it: "
+              + (f"{chosen:g}" if chosen is not None else "none of those tried"))
     return 0
 
 

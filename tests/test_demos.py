@@ -292,3 +292,33 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "msvf_rl.pretrain: error: the regression diverged" in proc.stderr and "nothing written" in proc.stderr
     assert not out.exists() and not out.with_suffix(".json").exists()
+
+
+def test_the_starting_noise_scan_runs_each_log_std_and_stops_at_the_largest_kept(monkeypatch):
+    """The scan builds the epoch-0 actor at each candidate log-std (read back from the actor the
+    evaluation is handed) and, stopping at the first kept, never runs the smaller ones."""
+    from msvf_rl.training import evaluation
+    from msvf_rl.training.pretrain import starting_noise_scan
+
+    ran = []
+
+    def fake_run_episodes(env, actor, episodes, deterministic, max_steps, progress=None):
+        log_std = next(p for n, p in actor.named_parameters() if n.endswith("log_std"))
+        ls = None if deterministic else round(float(log_std[0].detach()), 3)
+        ran.append(ls)
+        rate = 0.9 if ls is None else (0.88 if ls <= -3.0 else 0.5)
+        return evaluation.EpisodeStats(episodes, deterministic, rate, 100.0, 100.0, max_steps, 0)
+
+    monkeypatch.setattr(evaluation, "run_episodes", fake_run_episodes)
+    rows, chosen = starting_noise_scan(["env=box2d", "policy=linear_residual"], [-4, -2, -3, -1], episodes=4,
+                                       num_envs=2, keep=0.95, stop_at_kept=True)
+    assert ran == [None, -1.0, -2.0, -3.0] and chosen == -3.0  # 0.88 >= 0.95 * 0.9; -4 never ran
+    assert [ls for ls, _ in rows] == ran
+    ran.clear()
+    rows, chosen = starting_noise_scan(["env=box2d", "policy=linear_residual"], [-1, -4], episodes=4, num_envs=2,
+                                       keep=0.99)
+    assert ran == [None, -1.0, -4.0] and chosen is None  # 0.88 < 0.99 * 0.9: none kept
+    with pytest.raises(ValueError, match=r"log-stds \[nan\]"):
+        starting_noise_scan(["env=box2d"], [float("nan")], keep=0.9)
+    with pytest.raises(ValueError, match="stop_at_kept needs keep"):
+        starting_noise_scan(["env=box2d"], [-1], stop_at_kept=True)

@@ -141,11 +141,52 @@ def test_ablation_runs_seed_by_seed_with_their_arms(tmp_path):
     assert r.entry.block == "ablation" and r.epochs == 150
 
 
+def test_the_matched_noise_arm_starts_at_the_log_std_its_priors_scan_chose(tmp_path, monkeypatch):
+    from msvf_rl.training import pretrain
+    from msvf_rl.training.evaluation import EpisodeStats
+
+    def by_id():
+        return {r.id: r for r in priors.priors_runs(tmp_path)}
+
+    rid = "franka_box_prior_dart_matched/msvf_residual/seed_1"
+    assert not any("prior_dart_matched" in i and not i.startswith("franka_box_") for i in by_id())
+    r = by_id()[rid]
+    assert r.epochs == priors.MATCHED_EPOCHS and f"ppo.lr_actor={priors.MATCHED_LR}" in r.overrides
+    assert f"policy.log_std_init={priors.LOG_STD_SLOT}" in r.overrides  # not scanned yet
+    d = priors.prior_dir(tmp_path, "franka_box", 1, "dart")
+    assert f"policy.nominal_init={d / 'nominal.pt'}" in r.overrides
+    seen = []
+
+    def scan(overrides, log_stds, *, success, **kw):
+        seen.append((overrides, kw))
+        rows = [(None, EpisodeStats(200, True, 0.99, 50.0, 50.0, 500, 0))]
+        rows += [(ls, EpisodeStats(200, False, success(ls), 60.0, 60.0, 500, 0)) for ls in sorted(log_stds)[::-1]]
+        kept = [ls for ls, st in rows[1:] if st.success_rate >= kw["keep"] * 0.99]
+        return rows, (max(kept) if kept else None)
+
+    monkeypatch.setattr(pretrain, "starting_noise_scan", lambda o, ls, **kw: scan(o, ls, success=lambda x: 0.5, **kw))
+    with pytest.raises(RuntimeError, match="no starting log-std .* keeps >= 0.95 of the mean action's success 0.990"):
+        priors.ensure_matched_noise(tmp_path, "franka_box", 1)
+    assert not (d / priors.MATCHED_FILE).exists() and priors.matched_log_std(tmp_path, "franka_box", 1) is None
+
+    monkeypatch.setattr(pretrain, "starting_noise_scan",
+                        lambda o, ls, **kw: scan(o, ls, success=lambda x: 0.98 if x <= -3.5 else 0.9, **kw))
+    assert priors.ensure_matched_noise(tmp_path, "franka_box", 1) == -3.5
+    overrides, kw = seen[-1]
+    assert kw["keep"] == priors.MATCHED_KEEP and kw["stop_at_kept"] and f"policy.nominal_init={d / 'nominal.pt'}" in overrides
+    assert priors.ensure_matched_noise(tmp_path, "franka_box", 1) == -3.5 and len(seen) == 2  # read back, not rescanned
+    r = by_id()[rid]
+    assert "policy.log_std_init=-3.5" in r.overrides and not any(priors.LOG_STD_SLOT in o for o in r.overrides)
+    assert "s1: mean action 0.990, -2 0.900, -2.5 0.900, -3 0.900, -3.5 0.980, -4 0.980 -> **-3.5**" in priors.markdown(
+        priors.priors_runs(tmp_path), tmp_path)
+
+
 def test_priors_runs_start_each_arm_from_its_own_seeds_prior(tmp_path):
     runs = priors.priors_runs(tmp_path)
-    assert len(runs) == len(priors.TASKS) * len(priors.ARMS) * len(priors.SEEDS)
-    n = len(priors.ARMS)
-    assert [(r.seed, r.entry.env, priors.arm_of(r)) for r in runs[:n]] == [(0, "box3d", a) for a in priors.ARMS]
+    box3d_arms = [a for a in priors.ARMS if "box3d" in priors.ARM_TASKS.get(a, priors.TASKS)]
+    assert len(runs) == sum(len(priors.ARM_TASKS.get(a, priors.TASKS)) for a in priors.ARMS) * len(priors.SEEDS)
+    assert [(r.seed, r.entry.env, priors.arm_of(r)) for r in runs[:len(box3d_arms)]] == [
+        (0, "box3d", a) for a in box3d_arms]
     by_id = {r.id: r for r in runs}
     fit = tmp_path / "fits" / "franka_box" / "seed_2"
     prior = by_id["franka_box_prior/msvf_residual/seed_2"].overrides

@@ -11,6 +11,16 @@ for 1,000 episodes with its mean action), in ``<root>/fits/<task>/seed_<s>/``. T
   command (``policy.noise=nominal_relative``, floor 0.05) at starting log-std ``LOG_STD``;
 - ``prior_dart``: the same from the prior fitted to noisy demonstrations (``DART_NOISE``, in
   ``<root>/fits/<task>/seed_<s>_dart/``; see there);
+- ``prior_dart_matched`` (franka_box only, ``ARM_TASKS``; ``MATCHED_EPOCHS`` epochs, the
+  target's horizon): ``prior_dart`` with its starting noise chosen per prior and a step size
+  matched to it. Before the run trains, ``starting_noise_scan`` runs the epoch-0 policy
+  (``MATCHED_EPISODES`` episodes each) and picks the largest log-std of ``MATCHED_LOG_STDS``
+  whose sampled success keeps >= ``MATCHED_KEEP`` of the mean action's (written to
+  ``<prior>/noise_matched.json``); ``ppo.lr_actor`` is ``MATCHED_LR``. Why: at ``LOG_STD`` the
+  franka_box seed-1 and seed-2 priors' sampled success @10 stayed at 0.855 / 0.890 with the mean
+  action at 0.999 / 1.000, because in 10 epochs PPO moves the log-std by only 0.002-0.04; and at
+  log-std -3 the thesis' lr 3e-4 moves the mean by more than the small noise explores (seed-1
+  checks, session 26: -3 / 3e-4 @10 0.847, -3 / 3e-5 0.907, -3.5 / 3e-5 0.970);
 - ``scratch``: msvf_residual as in the reproduction grid (log-std -0.5);
 - ``bc_mlp``: the MLP behaviour-cloned on the same 10 demonstrations (``policy.bc_init``),
   starting noise as the grid's (log-std -0.5).
@@ -40,6 +50,7 @@ from __future__ import annotations
 import json
 import shutil
 import sys
+import time
 from pathlib import Path
 
 from msvf_rl import registry
@@ -47,6 +58,7 @@ from msvf_rl.experiments.grid import Entry, RunSpec, expand
 from msvf_rl.experiments.state import eval_results
 from msvf_rl.experiments.sweep import ensure_evaluated, run_logged
 from msvf_rl.training.report import CELL_CAPTION, mean_ci_cell, step_limit
+from msvf_rl.training.run_files import atomic_write_text
 
 TASKS = ("box3d", "franka_box", "franka_ubongo")
 SEEDS = (0, 1, 2)
@@ -77,14 +89,28 @@ NOISE = ("policy.noise=nominal_relative",)
 # 1.000 (clean 1.000), but box3d 0.002 (clean 0.993): its noisy demonstrations fit badly.
 DART_NOISE = {"box3d": 0.005, "franka_box": 0.01, "franka_ubongo": 0.01}
 PRIOR_KINDS = ("", "dart")  # prior_dir's suffix: the demonstrations' kind
+# prior_dart_matched (see the docstring): the scan's candidates, the fraction of the mean action's
+# success a candidate must keep, the episodes per candidate, the actor's step size, the epochs.
+MATCHED_LOG_STDS = (-2.0, -2.5, -3.0, -3.5, -4.0)
+MATCHED_KEEP = 0.95
+MATCHED_EPISODES = 200
+MATCHED_LR = 3e-5
+MATCHED_EPOCHS = 10
+MATCHED_FILE = "noise_matched.json"
+LOG_STD_SLOT = "{log_std}"  # in an arm's overrides: the starting log-std its prior's scan chose
 ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "prior": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior}",
                                 f"policy.log_std_init={LOG_STD}", *NOISE)),
     "prior_dart": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior_dart}",
                                      f"policy.log_std_init={LOG_STD}", *NOISE)),
+    "prior_dart_matched": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior_dart}",
+                                             f"policy.log_std_init={LOG_STD_SLOT}", f"ppo.lr_actor={MATCHED_LR}",
+                                             *NOISE)),
     "scratch": ("msvf_residual", ()),
     "bc_mlp": ("mlp", ("policy.bc_init={demos}",)),
 }
+ARM_TASKS = {"prior_dart_matched": ("franka_box",)}  # the other arms run on every task of TASKS
+ARM_EPOCHS = {"prior_dart_matched": MATCHED_EPOCHS}
 
 
 def prior_dir(root: Path, task: str, seed: int, kind: str = "") -> Path:
@@ -95,20 +121,58 @@ def prior_dir(root: Path, task: str, seed: int, kind: str = "") -> Path:
 
 
 def prior_kind(arm: str) -> str:
-    return "dart" if arm == "prior_dart" else ""
+    return "dart" if arm.startswith("prior_dart") else ""
+
+
+def matched_log_std(root: Path, task: str, seed: int, kind: str = "dart") -> float | None:
+    """The starting log-std the prior's noise scan chose (None: not scanned yet)."""
+    f = prior_dir(root, task, seed, kind) / MATCHED_FILE
+    return json.loads(f.read_text())["chosen"] if f.is_file() else None
+
+
+def ensure_matched_noise(root: Path, task: str, seed: int, kind: str = "dart") -> float:
+    """Scan the starting noises of the prior's epoch-0 policy unless done (``MATCHED_FILE``);
+    returns the chosen log-std. Raises if none of ``MATCHED_LOG_STDS`` keeps enough."""
+    from msvf_rl.training.pretrain import starting_noise_scan
+
+    d = prior_dir(root, task, seed, kind)
+    if (chosen := matched_log_std(root, task, seed, kind)) is not None:
+        return chosen
+    overrides = [f"env={task}", "policy=msvf_residual", f"seed={seed}", "policy.nominal_limit=true",
+                 f"policy.nominal_init={d / 'nominal.pt'}", *NOISE]
+
+    def report(row):
+        ls, st = row
+        print(f"[{task}/seed_{seed}{'_' + kind if kind else ''} noise scan] "
+              f"{'mean action' if ls is None else f'log-std {ls:g}'}: success {st.success_rate:.3f}, "
+              f"steps {st.mean_steps:.1f}", flush=True)
+
+    t0 = time.time()
+    rows, chosen = starting_noise_scan(overrides, MATCHED_LOG_STDS, episodes=MATCHED_EPISODES, keep=MATCHED_KEEP,
+                                       stop_at_kept=True, report=report)
+    if chosen is None:
+        raise RuntimeError(f"{d}: no starting log-std of {MATCHED_LOG_STDS} keeps >= {MATCHED_KEEP} of the mean "
+                           f"action's success {rows[0][1].success_rate:.3f} ({MATCHED_EPISODES} episodes each)")
+    atomic_write_text(d / MATCHED_FILE, json.dumps({
+        "keep": MATCHED_KEEP, "episodes": MATCHED_EPISODES, "seconds": round(time.time() - t0, 1),
+        "overrides": overrides, "chosen": chosen,
+        "rows": [{"log_std": ls, "success_rate": st.success_rate, "mean_steps": st.mean_steps} for ls, st in rows]},
+        indent=1))
+    return chosen
 
 
 def priors_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:
     """Seed by seed, then task, then arm (a partial study has every arm of seed 0 first); each
     run's overrides name its seed's prior."""
-    entries = [Entry(f"{task}_{arm}", task, (method,), SEEDS, epochs, "priors", ("eval_every=5", *ov),
-                     evaluated_epochs=REPORT_EPOCHS)
-               for task in TASKS for arm, (method, ov) in ARMS.items()]
+    entries = [Entry(f"{task}_{arm}", task, (method,), SEEDS, min(epochs, ARM_EPOCHS.get(arm, epochs)), "priors",
+                     ("eval_every=5", *ov), evaluated_epochs=REPORT_EPOCHS)
+               for task in TASKS for arm, (method, ov) in ARMS.items() if task in ARM_TASKS.get(arm, TASKS)]
     specs = expand(entries, root)
     for r in specs:
         d, dart = prior_dir(root, r.entry.env, r.seed), prior_dir(root, r.entry.env, r.seed, "dart")
-        r.overrides = [o.format(prior=d / "nominal.pt", prior_dart=dart / "nominal.pt", demos=d / "demos")
-                       for o in r.overrides]
+        ls = matched_log_std(root, r.entry.env, r.seed)  # until scanned, the slot stays (prepare fills it)
+        r.overrides = [o.format(prior=d / "nominal.pt", prior_dart=dart / "nominal.pt", demos=d / "demos",
+                                log_std=LOG_STD_SLOT if ls is None else ls) for o in r.overrides]
     return sorted(specs, key=lambda r: (r.seed, TASKS.index(r.entry.env), list(ARMS).index(arm_of(r))))
 
 
@@ -171,6 +235,9 @@ def prepare(root: Path, archive: Path):
         ensure_prior(root, r.entry.env, r.seed)  # the bc_mlp arm's demonstrations too
         if prior_kind(arm_of(r)):
             ensure_prior(root, r.entry.env, r.seed, prior_kind(arm_of(r)))
+        if any(LOG_STD_SLOT in o for o in r.overrides):
+            ls = ensure_matched_noise(root, r.entry.env, r.seed, prior_kind(arm_of(r)))
+            r.overrides = [o.replace(LOG_STD_SLOT, str(ls)) for o in r.overrides]
         archive_priors(root, archive)
     return _prepare
 
@@ -218,7 +285,11 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
            f"PPO (thesis settings, {EPOCHS} epochs x 10,000 env steps) from that prior (`prior`: "
            f"`policy.nominal_init`, `policy.nominal_limit=true`, `policy.noise=nominal_relative`, starting log-std {LOG_STD}; "
            f"`prior_dart`: the same from the prior fitted to {DEMOS} noisy demonstrations, `python -m msvf_rl.demos "
-           f"noise=<std>` with std {', '.join(f'{t} {v}' for t, v in DART_NOISE.items())}), from scratch "
+           f"noise=<std>` with std {', '.join(f'{t} {v}' for t, v in DART_NOISE.items())}; `prior_dart_matched`, "
+           f"{', '.join(ARM_TASKS['prior_dart_matched'])} only, {MATCHED_EPOCHS} epochs: `prior_dart` starting at the "
+           f"largest log-std of {', '.join(f'{v:g}' for v in MATCHED_LOG_STDS)} whose sampled epoch-0 success keeps "
+           f">= {MATCHED_KEEP} of the mean action's ({MATCHED_EPISODES} episodes each, scanned per prior), "
+           f"`ppo.lr_actor={MATCHED_LR}`), from scratch "
            f"(`scratch`: msvf_residual as in the grid, log-std -0.5) and from the MLP behaviour-cloned on the same "
            f"demonstrations (`bc_mlp`: `policy=mlp policy.bc_init`, log-std -0.5: it inserts 0.000 alone, so the rule "
            f"that chose {LOG_STD} for the prior keeps the grid's noise). 1,000 episodes per "
@@ -247,6 +318,8 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
                 "| first >= 0.95 (per seed) | det first >= 0.95 |", "|---|" + "---|" * (2 * len(REPORT_EPOCHS) + 4)]
         for arm in ARMS:
             rs = [r for r in specs if r.entry.env == task and arm_of(r) == arm]
+            if not rs:
+                continue
             res = [eval_results(r) for r in rs]
             at = [[x[f"epoch_{e}"] for x in res if f"epoch_{e}" in x] for e in REPORT_EPOCHS]
             det = [[x[f"epoch_{e}_det"] for x in res if f"epoch_{e}_det" in x] for e in DET_EPOCHS]
@@ -260,5 +333,13 @@ def markdown(specs: list[RunSpec], root: Path) -> str:
                 cells.append(", ".join(f"s{r.seed}: {_first_over(r, d)}" for r, x in zip(rs, res) if x) or "-")
             out.append(f"| {arm} | " + " | ".join(cells) + " |")
         out.append("")
+        scans = [(s, json.loads(f.read_text())) for s in SEEDS
+                 if (f := prior_dir(root, task, s, "dart") / MATCHED_FILE).is_file()]
+        if scans:
+            out += [f"`prior_dart_matched`'s starting noise, per prior (epoch-0 policy, {MATCHED_EPISODES} episodes "
+                    "per row, largest log-std first, stopping at the first kept): "
+                    + "; ".join(f"s{s}: mean action {x['rows'][0]['success_rate']:.3f}, "
+                                + ", ".join(f"{row['log_std']:g} {row['success_rate']:.3f}" for row in x["rows"][1:])
+                                + f" -> **{x['chosen']:g}**" for s, x in scans), ""]
     return "\n".join(out) + "\n"
 

@@ -27,7 +27,8 @@ from msvf_rl.registry import FIT_LOSSES
 from msvf_rl.training.config import ConfigError
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, load_checkpoint
 
-__all__ = ["NOMINAL_FORMAT", "behaviour_clone", "fit_msvf", "init_from_prior", "load_nominal", "prior_config", "regress"]
+__all__ = ["NOMINAL_FORMAT", "behaviour_clone", "fit_msvf", "init_from_prior", "load_nominal", "prior_config", "regress",
+           "starting_noise_scan"]
 
 NOMINAL_FORMAT = "msvf_rl.nominal/1"
 
@@ -233,3 +234,50 @@ def behaviour_clone(actor, demos, info: dict, *, iterations: int = 2000, lr: flo
     if not math.isfinite(final):
         raise ConfigError("behaviour cloning diverged (non-finite error); check the demonstrations")
     return {"bc_init": "demos", "bc_error": final}
+
+
+def starting_noise_scan(overrides, log_stds, *, episodes: int = 200, num_envs: int = 50, keep: float | None = None,
+                        stop_at_kept: bool = False, eval_seed: int = 12345, report=None) -> tuple[list, float | None]:
+    """How much starting exploration noise a policy that already inserts tolerates.
+
+    Builds the epoch-0 actor exactly as ``python -m msvf_rl.train <overrides>`` would (the
+    fitted nominal or the behaviour-cloned MLP, a zero residual) and runs ``episodes`` from the
+    training start region (eval seed ``eval_seed``) with its mean action, then sampled at each
+    starting ``policy.log_std_init`` of ``log_stds``. Returns the rows ``(log_std or None for
+    the mean action, EpisodeStats)`` and the largest log-std whose sampled success is at least
+    ``keep`` times the mean action's (None if none is, or ``keep`` is None). ``stop_at_kept``:
+    the log-stds are tried largest first and the scan stops at the first one kept (success falls
+    as the noise grows, so the rest could only be smaller; a Franka task's scan is minutes per
+    row). ``report(row)``, if given, sees each row as it is measured."""
+    from msvf_rl.api import compose_config
+    from msvf_rl.build import build_env, build_models, env_info
+    from msvf_rl.training.evaluation import run_episodes
+
+    log_stds = [float(s) for s in log_stds]
+    bad = [s for s in log_stds if not math.isfinite(s)]
+    if bad:
+        raise ValueError(f"log-stds {bad}: each must be a finite number")
+    if stop_at_kept:
+        if keep is None:
+            raise ValueError("stop_at_kept needs keep=<fraction of the mean action's success>")
+        log_stds.sort(reverse=True)
+    rows = []
+    for ls in [None, *log_stds]:  # None: the mean action
+        cfg = compose_config([*overrides, f"policy.log_std_init={ls if ls is not None else -0.5}"])
+        prior_config(cfg)
+        env = build_env(cfg, num_envs=num_envs, seed=eval_seed)
+        try:
+            info = env_info(env)
+            torch.manual_seed(cfg.seed)
+            actor, _, _ = build_models(cfg, info)
+            init_from_prior(cfg, actor, info)
+            stats = run_episodes(env, actor, episodes, ls is None, info["max_steps"])
+        finally:
+            env.close()
+        rows.append((ls, stats))
+        if report is not None:
+            report((ls, stats))
+        if stop_at_kept and ls is not None and stats.success_rate >= keep * rows[0][1].success_rate:
+            break
+    kept = [ls for ls, st in rows[1:] if keep is not None and st.success_rate >= keep * rows[0][1].success_rate]
+    return rows, (max(kept) if kept else None)
