@@ -31,11 +31,15 @@ __all__ = ["CONFIG_DIR", "compose_config", "build_env", "build_actor", "load_pol
 from msvf_rl.training.cli import CONF_DIR as CONFIG_DIR  # noqa: E402
 
 
-def compose_config(overrides: list[str] | tuple[str, ...] = (), config_name: str = "config"):
+def compose_config(overrides: list[str] | tuple[str, ...] = (), config_name: str = "config", *,
+                   return_hydra_config: bool = False, validate: bool = True):
     """The training config (``conf/config.yaml`` with ``overrides``, as on the command line,
     e.g. ``["env=box3d", "vic=true", "policy.lam=0.5"]``), typed and validated. Registers the
     schemas and runs Hydra's compose API itself, so it works in any process (it does not touch
-    an already initialised Hydra)."""
+    an already initialised Hydra). ``return_hydra_config``: with the ``hydra`` node too (the
+    sweeper's and launcher's settings, as ``python -m msvf_rl.train -m`` sees them).
+    ``validate=False``: composed and typed only, for a caller that edits the config first and
+    then runs ``msvf_rl.training.config.validate_config`` itself."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
@@ -50,11 +54,11 @@ def compose_config(overrides: list[str] | tuple[str, ...] = (), config_name: str
         saved = None
     try:
         with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-            cfg = compose(config_name=config_name, overrides=list(overrides))
+            cfg = compose(config_name=config_name, overrides=list(overrides), return_hydra_config=return_hydra_config)
     finally:
         if saved is not None:
             GlobalHydra.instance().initialize(saved)
-    if config_name == "config":
+    if validate and config_name == "config":
         validate_config(cfg)
     return cfg
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from msvf_rl.api import compose_config
 from msvf_rl.training.divergence import TrainingDiverged, check_finite, diverged_in_epoch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -99,14 +100,7 @@ def test_max_importance_ratio_keeps_an_overflowing_ratio_finite():
 
 def _tiny_cfg(*overrides: str):
     """The composed training config of TINY (one thread) with ``overrides``, for ppo.train in-process."""
-    from hydra import compose, initialize_config_dir
-
-    from msvf_rl.training.cli import CONF_DIR
-    from msvf_rl.training.config import register_configs
-
-    register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("config", overrides=[*TINY, "threads=1", *overrides])
+    return compose_config([*TINY, "threads=1", *overrides])
 
 
 @pytest.mark.parametrize("target_kl, kl_after, expected", [(None, 3, 20), (0.5, 3, 3), (0.5, 0, 1), (2.0, 3, 20)])

@@ -6,15 +6,12 @@ from __future__ import annotations
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
 from msvf_rl import build
+from msvf_rl.api import compose_config
 from msvf_rl.training import ppo
-from msvf_rl.training.cli import CONF_DIR
-from msvf_rl.training.config import register_configs
 from msvf_rl.training.evaluation import run_episodes
 
-register_configs()
 EPOCHS, ENVS, EVAL_EPISODES, EVAL_SEED = 10, 20, 100, 777
 # Measured with this budget (seed 0, 1 thread, 2026-12-17): sampled-action success 0.00 -> 0.14.
 # Half of that is asked. The mean action is too fragile a measure after 20k frames: it still
@@ -30,8 +27,7 @@ def test_ppo_raises_box2d_success_over_the_untrained_policy(tmp_path):
         "ppo.minibatch_size=500", f"epochs={EPOCHS}", f"eval_every={EPOCHS}", "eval_episodes=0",
         "progress=false", "tensorboard=false", "threads=1", "seed=0",
     ]
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
+    cfg = compose_config(overrides)
     torch.manual_seed(cfg.seed)
     env = build.build_env(cfg, num_envs=EVAL_EPISODES, seed=EVAL_SEED)
     info = build.env_info(env)

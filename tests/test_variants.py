@@ -20,21 +20,20 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from msvf_rl import registry
+from msvf_rl.api import compose_config
 from msvf_rl.build import build_env, build_models, env_info, policy_keys
 from msvf_rl.geometry import POSITION_MANIFOLD
 from msvf_rl.modules.policy import ResidualPolicyMean
 from msvf_rl.training.cli import CONF_DIR
-from msvf_rl.training.config import ConfigError, EvaluateConfig, register_configs, validate_config
+from msvf_rl.training.config import ConfigError, EvaluateConfig, validate_config
 from msvf_rl.training.logs import metrics_columns
 from msvf_rl.training.ppo import train
 
-register_configs()
 
 TASKS = registry.BUILTIN_TASKS
 METHODS = registry.METHODS
@@ -69,8 +68,8 @@ EXPERIMENTS = ("baseline", "fixed_rotation", "vic", "force_obs", "gains_only", "
 
 
 def make_cfg(*overrides: str, hydra_cfg: bool = False):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3", job_name="test_variants"):
-        return compose(config_name="config", overrides=list(overrides), return_hydra_config=hydra_cfg)
+    """Composed, not validated: the tests validate themselves (some expect the error)."""
+    return compose_config(overrides, return_hydra_config=hydra_cfg, validate=False)
 
 
 def policy_mean(actor) -> ResidualPolicyMean:
