@@ -139,9 +139,10 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
         cells = [mean_ci_cell([x[k] for x in d if k in x], ".2f", *BOUNDS[k]) for k in DIAGNOSTICS]
         out.append(f"| {arm} | " + " | ".join(cells) + " |")
     out.append("")
-    for e in (50, 100):
+    for e in (25, 50, 100):  # the issue decides at @50 and @100; @25 shows how early a gap opens
         sep = separation(arms, e)
-        out.append(f"- @{e}: " + ("; ".join(sep) if sep else
+        note = " (before the decision epochs; the grid's runs have no @25 snapshot)" if e == 25 else ""
+        out.append(f"- @{e}{note}: " + ("; ".join(sep) if sep else
                                   "no MSVF arm's steps interval is apart from the best linear arm's "
                                   "(or fewer than 2 seeds per arm so far)"))
     out.append("")
