@@ -41,17 +41,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--log-stds {args.log_stds!r} is not a comma-separated list of numbers")
     import torch
 
-    from msvf_rl.training.pretrain import starting_noise_scan
+    from msvf_rl.training.pretrain import noise_row_text, starting_noise_scan
 
     torch.set_num_threads(1)
-    t0 = [time.time()]
+    t0 = time.time()
 
     def report(row):
-        ls, stats = row
-        label = "mean action" if ls is None else f"log-std {ls:g} (sigma {torch.tensor(ls).exp():.3f})"
-        print(f"{label}: success {stats.success_rate:.3f}, steps {stats.mean_steps:.1f} "
-              f"({stats.episodes} episodes, {time.time() - t0[0]:.0f} s)", flush=True)
-        t0[0] = time.time()
+        nonlocal t0
+        print(f"{noise_row_text(row)} ({row[1].episodes} episodes, {time.time() - t0:.0f} s)", flush=True)
+        t0 = time.time()
 
     rows, chosen = starting_noise_scan(args.overrides, log_stds, episodes=args.episodes, num_envs=args.num_envs,
                                        keep=args.keep, report=report)

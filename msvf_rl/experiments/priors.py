@@ -121,7 +121,8 @@ def prior_dir(root: Path, task: str, seed: int, kind: str = "") -> Path:
 
 
 def prior_kind(arm: str) -> str:
-    return "dart" if arm.startswith("prior_dart") else ""
+    """The kind of prior an arm starts from: "dart" where its overrides name ``{prior_dart}``."""
+    return "dart" if any("{prior_dart}" in o for o in ARMS[arm][1]) else ""
 
 
 def matched_log_std(root: Path, task: str, seed: int, kind: str = "dart") -> float | None:
@@ -133,7 +134,7 @@ def matched_log_std(root: Path, task: str, seed: int, kind: str = "dart") -> flo
 def ensure_matched_noise(root: Path, task: str, seed: int, kind: str = "dart") -> float:
     """Scan the starting noises of the prior's epoch-0 policy unless done (``MATCHED_FILE``);
     returns the chosen log-std. Raises if none of ``MATCHED_LOG_STDS`` keeps enough."""
-    from msvf_rl.training.pretrain import starting_noise_scan
+    from msvf_rl.training.pretrain import noise_row_text, starting_noise_scan
 
     d = prior_dir(root, task, seed, kind)
     if (chosen := matched_log_std(root, task, seed, kind)) is not None:
@@ -142,10 +143,7 @@ def ensure_matched_noise(root: Path, task: str, seed: int, kind: str = "dart") -
                  f"policy.nominal_init={d / 'nominal.pt'}", *NOISE]
 
     def report(row):
-        ls, st = row
-        print(f"[{task}/seed_{seed}{'_' + kind if kind else ''} noise scan] "
-              f"{'mean action' if ls is None else f'log-std {ls:g}'}: success {st.success_rate:.3f}, "
-              f"steps {st.mean_steps:.1f}", flush=True)
+        print(f"[{task}/{d.name} noise scan] {noise_row_text(row)}", flush=True)
 
     t0 = time.time()
     rows, chosen = starting_noise_scan(overrides, MATCHED_LOG_STDS, episodes=MATCHED_EPISODES, keep=MATCHED_KEEP,

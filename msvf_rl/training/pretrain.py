@@ -27,8 +27,8 @@ from msvf_rl.registry import FIT_LOSSES
 from msvf_rl.training.config import ConfigError
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, load_checkpoint
 
-__all__ = ["NOMINAL_FORMAT", "behaviour_clone", "fit_msvf", "init_from_prior", "load_nominal", "prior_config", "regress",
-           "starting_noise_scan"]
+__all__ = ["NOMINAL_FORMAT", "behaviour_clone", "fit_msvf", "init_from_prior", "load_nominal", "noise_row_text",
+           "prior_config", "regress", "starting_noise_scan"]
 
 NOMINAL_FORMAT = "msvf_rl.nominal/1"
 
@@ -279,5 +279,13 @@ def starting_noise_scan(overrides, log_stds, *, episodes: int = 200, num_envs: i
             report((ls, stats))
         if stop_at_kept and ls is not None and stats.success_rate >= keep * rows[0][1].success_rate:
             break
-    kept = [ls for ls, st in rows[1:] if keep is not None and st.success_rate >= keep * rows[0][1].success_rate]
+    kept = [] if keep is None else [ls for ls, st in rows[1:] if st.success_rate >= keep * rows[0][1].success_rate]
     return rows, (max(kept) if kept else None)
+
+
+def noise_row_text(row) -> str:
+    """One row of ``starting_noise_scan`` as a line: ``mean action: success 1.000, steps 65.3``
+    or ``log-std -3.5 (sigma 0.030): ...``."""
+    ls, stats = row
+    label = "mean action" if ls is None else f"log-std {ls:g} (sigma {math.exp(ls):.3f})"
+    return f"{label}: success {stats.success_rate:.3f}, steps {stats.mean_steps:.1f}"
