@@ -11,7 +11,7 @@ from torchrl.modules import ValueOperator
 from torchrl.objectives import SACLoss, TD3Loss
 
 import msvf_rl
-from msvf_rl.envs import make_env
+from msvf_rl.envs import make_env, task_options
 from msvf_rl.modules import make_actor
 
 
@@ -89,6 +89,9 @@ def test_unknown_make_env_option_names_it_and_the_valid_ones():
         make_env("box2d", num_envs=1, seed=0, colour="red")
     with pytest.raises(ValueError, match="unknown option 'full_osc'"):  # a Franka-only option
         make_env("box2d", num_envs=1, seed=0, full_osc=True)
+    # the list the error names is the one the package exports (docs/ARCHITECTURE.md, envs)
+    assert "full_osc" in task_options("franka_box") and "full_osc" not in task_options("box2d")
+    assert {"clearance", "vic", "learn_rotation"} <= set(task_options("box2d"))
 
 
 def test_force_obs_sets_the_policy_keys():

@@ -4,12 +4,12 @@
 """
 
 from msvf_rl.envs.registry import (available_tasks, make_composer_env, make_env, make_task,
-                                   register_task)
+                                   register_task, task_options)
 from msvf_rl.envs.torchrl_env import InsertionEnv
 from msvf_rl.envs.transforms import (ForceNormalisation, GoalFrameLogMap,
                                      QuaternionSignDuplication)
 
 __all__ = [
     "ForceNormalisation", "GoalFrameLogMap", "InsertionEnv", "QuaternionSignDuplication",
-    "available_tasks", "make_composer_env", "make_env", "make_task", "register_task",
+    "available_tasks", "make_composer_env", "make_env", "make_task", "register_task", "task_options",
 ]

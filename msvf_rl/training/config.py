@@ -66,7 +66,7 @@ class PolicyConfig:
 
 @dataclass
 class PPOConfig:
-    horizon: int = 20
+    horizon: int = 100  # conf/ppo/thesis.yaml (thesis appendix A: 100 envs x 100 steps)
     gamma: float = 0.995
     gae_lambda: float = 0.95
     clip_epsilon: float = 0.2

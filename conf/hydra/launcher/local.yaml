@@ -1,7 +1,7 @@
 # Parallel seed sweeps on one machine: python -m msvf_rl.train -m hydra/launcher=local seed='range(3)'
-# Each job uses one process (env.workers=1) and one torch thread, so n_jobs = number of cores.
+# Each job uses one process (env.workers=1) and one torch thread, so one job per core (joblib's n_jobs=-1: as many as there are cores).
 defaults:
   - joblib
-n_jobs: 2
+n_jobs: -1
 backend: loky
 prefer: processes
