@@ -43,7 +43,14 @@ def resumed_config(cfg, overridden: set[str], load_checkpoint_too: bool = False)
         raise CheckpointError(f"{str(run_dir)!r} holds no checkpoint.pt to resume from "
                               "(the run ended before its first epoch finished)")
     if load_checkpoint_too:
-        load_checkpoint(run_dir / "checkpoint.pt", required=("format", "epoch", "actor"))
+        try:
+            load_checkpoint(run_dir / "checkpoint.pt", required=("format", "epoch", "actor"))
+        except CheckpointError as exc:
+            snapshots = sorted((run_dir / "policy").glob("epoch_*.pt"))
+            if not snapshots:
+                raise
+            raise CheckpointError(f"{exc}; nothing was changed, and the run's {len(snapshots)} policy snapshots "
+                                  f"(policy/epoch_N.pt) still evaluate: python -m msvf_rl.evaluate run={run_dir}") from None
     try:
         out = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
     except OmegaConfBaseException as exc:
@@ -68,6 +75,18 @@ def refuse_to_overwrite(run_dir: Path) -> None:
         held = "a run (its checkpoint.pt does not load)" if epoch is None else f"a run trained to epoch {epoch}"
         raise ConfigError(f"hydra.run.dir={run_dir} already holds {held}; a new run would overwrite it: continue "
                           f"it with python -m {PROG} resume={run_dir}, or give another hydra.run.dir (nothing was written)")
+
+
+def check_demo_sets(cfg) -> None:
+    """The demonstration sets a new run reads (``policy.bc_init``, SAC's ``sac.demos``) exist,
+    load and are of the run's task; their manifold and action size are checked again once the
+    env is built. Raises ``ConfigError`` naming the option."""
+    from msvf_rl.demos import load_demo_option  # tensordict: only where a run names a set
+
+    if cfg.policy.get("bc_init"):
+        load_demo_option("policy.bc_init", cfg.policy.bc_init, cfg.env.name)
+    if cfg.algo.name == "sac" and cfg.sac.demos:
+        load_demo_option("sac.demos", cfg.sac.demos, cfg.env.name)
 
 
 def precheck(argv: list[str]) -> list[str]:
@@ -95,8 +114,10 @@ def precheck(argv: list[str]) -> list[str]:
             for o in OverridesParser.create().parse_overrides([a for a in argv if a.startswith("hydra.run.dir=")]):
                 refuse_to_overwrite(Path(str(o.value())))
         validate_config(cfg)
+        if not cfg.resume:
+            check_demo_sets(cfg)
         if not cfg.resume and any(cfg.policy.get(k) for k in ("nominal_init", "freeze_nominal", "bc_init")):
-            from msvf_rl.training.pretrain import prior_config
+            from msvf_rl.training.pretrain import prior_config  # imports the training stack
 
             prior_config(cfg)  # a wrong or mismatched prior checkpoint ends here too
     except (ConfigError, CheckpointError) as exc:
@@ -138,6 +159,7 @@ def main(cfg) -> float | None:
             from msvf_rl.training.pretrain import prior_config
 
             prior_config(cfg)  # the MSVF options of policy.nominal_init's checkpoint
+            check_demo_sets(cfg)  # a sweep's job, which the precheck does not see
     except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
     tb = f"; tensorboard --logdir {run_dir / 'tensorboard'}" if cfg.tensorboard else ""

@@ -72,6 +72,7 @@ def error_line(proc) -> str:
         ("ppo.max_importance_ratio=0.5", ["ppo.max_importance_ratio=0.5", "must be > 1", "null for none"]),
         ("ppo.target_kl=-0.1", ["ppo.target_kl=-0.1", "must be > 0", "null for none"]),
         ("ppo.critic_warmup_epochs=-1", ["ppo.critic_warmup_epochs=-1", ">= 0"]),
+        ("policy.nominal_init=no_nominal.pt", ["policy.nominal_init=no_nominal.pt", "does not exist"]),
     ],
 )
 def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
@@ -92,6 +93,9 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
         ("device=cuda", "device=cuda but torch.cuda.is_available() is False"),
         ("resume=missing_run", "resume=missing_run does not exist"),
         ("sac.batch_size=64", "sac.batch_size: sac settings, but algo=ppo trains with the ppo.* settings"),
+        # demonstration sets are opened before the run directory exists (they once failed after it)
+        ("policy=mlp policy.bc_init=no_demos", "policy.bc_init=no_demos: 'no_demos' is not a demonstration set"),
+        ("algo=sac sac.demos=no_demos", "sac.demos=no_demos: 'no_demos' is not a demonstration set"),
     ],
 )
 def test_bad_value_fails_fast_and_creates_no_directory(override, must_contain, tmp_path):
@@ -102,7 +106,7 @@ def test_bad_value_fails_fast_and_creates_no_directory(override, must_contain, t
     child = f"""
 import atexit, json, runpy, sys
 atexit.register(lambda: print("LOADED " + json.dumps(sorted(m for m in {HEAVY_MODULES!r} if m in sys.modules))))
-sys.argv = ["msvf_rl.train", {override!r}]
+sys.argv = ["msvf_rl.train", *{override.split()!r}]
 runpy.run_module("msvf_rl.train", run_name="__main__", alter_sys=True)
 """
     proc = subprocess.run([sys.executable, "-c", child], cwd=tmp_path, capture_output=True, text=True,
@@ -144,10 +148,13 @@ def test_resume_from_missing_or_corrupt_checkpoint_fails_and_keeps_files(tmp_pat
     (run / "config.yaml").write_text((REPO / "conf" / "env" / "box2d.yaml").read_text())
     (run / "checkpoint.pt").write_bytes(b"\x00garbage, not a torch file")
     (run / "metrics.csv").write_text("epoch,success\n1,0.5\n")
+    (run / "policy").mkdir()
+    (run / "policy" / "epoch_1.pt").write_bytes(b"a snapshot")
     before = _digest(run)
     proc = run_cli("msvf_rl.train", f"resume={run}", f"hydra.run.dir={tmp_path / 'other'}", timeout=120)
     line = error_line(proc)
     assert "checkpoint.pt" in line and "corrupt" in line
+    assert "1 policy snapshots" in line and f"msvf_rl.evaluate run={run}" in line
     assert _digest(run) == before
 
 

@@ -209,6 +209,17 @@ def load_demos(path, task: str | None = None, manifold: str | None = None) -> tu
     return td, meta
 
 
+def load_demo_option(key: str, path, task: str, manifold: str | None = None) -> tuple[TensorDict, dict]:
+    """:func:`load_demos` for a run option that names a demonstration set (``policy.bc_init``,
+    ``sac.demos``): a bad set is a bad value of that option, a ``ConfigError`` naming it."""
+    from msvf_rl.training.config import ConfigError
+
+    try:
+        return load_demos(path, task=task, manifold=manifold)
+    except DemoError as exc:
+        raise ConfigError(f"{key}={path}: {exc}") from None
+
+
 def _check_match(meta: dict, task: str | None, manifold: str | None, where: str) -> None:
     if task is not None and meta.get("task") != task:
         raise DemoError(f"demonstrations in {where!r} are of task {meta.get('task')!r}, not {task!r}")

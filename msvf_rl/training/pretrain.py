@@ -160,7 +160,10 @@ def prior_config(cfg) -> None:
         if pol.method not in ("msvf", "msvf_residual"):
             raise ConfigError(f"policy.nominal_init is an MSVF checkpoint; policy={pol.method!r} has no MSVF: "
                               "use msvf or msvf_residual (policy.bc_init=<demos> initialises the mlp)")
-        state = load_nominal(Path(pol.nominal_init))
+        try:
+            state = load_nominal(Path(pol.nominal_init))
+        except CheckpointError as exc:
+            raise CheckpointError(f"policy.nominal_init={pol.nominal_init}: {exc}") from None
         if state.get("task") not in (None, cfg.env.name):
             raise ConfigError(f"nominal checkpoint {pol.nominal_init!r} was fitted on task {state['task']!r}, "
                               f"not env={cfg.env.name!r}")
@@ -199,9 +202,9 @@ def init_from_prior(cfg, actor, info: dict) -> dict:
             msvf.requires_grad_(False)
         return {"nominal_init": str(pol.nominal_init), "frozen": bool(pol.get("freeze_nominal"))}
     if pol.get("bc_init"):
-        from msvf_rl.demos import load_demos
+        from msvf_rl.demos import load_demo_option
 
-        td, meta = load_demos(Path(pol.bc_init), task=cfg.env.name, manifold=info["manifold"])
+        td, meta = load_demo_option("policy.bc_init", Path(pol.bc_init), cfg.env.name, info["manifold"])
         return behaviour_clone(actor, td, info, seed=cfg.seed)
     return {}
 

@@ -121,8 +121,9 @@ def load_checkpoint(path: Path, required=("format",)) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises several types for truncated/garbage files
+        reason = str(exc).split(". ")[0]  # torch's zip reader appends a paragraph of advice
         raise CheckpointError(
-            f"checkpoint {str(path)!r} is corrupt or not a torch file ({type(exc).__name__}: {exc})"
+            f"checkpoint {str(path)!r} is corrupt or not a torch file ({type(exc).__name__}: {reason})"
         ) from None
     if not isinstance(state, dict) or any(k not in state for k in required):
         raise CheckpointError(f"checkpoint {str(path)!r} is not a msvf_rl checkpoint (missing {required})")

@@ -161,12 +161,9 @@ def load_demo_transitions(cfg, info: dict) -> TensorDict | None:
     """``sac.demos`` as transitions with the online data's keys (one-step discount), or None."""
     if cfg.sac.demos is None:
         return None
-    from msvf_rl.demos import DemoError, load_demos
+    from msvf_rl.demos import load_demo_option
 
-    try:
-        td, _ = load_demos(Path(cfg.sac.demos), task=cfg.env.name, manifold=info["manifold"])
-    except DemoError as exc:
-        raise ConfigError(f"sac.demos={cfg.sac.demos}: {exc}") from None
+    td, _ = load_demo_option("sac.demos", Path(cfg.sac.demos), cfg.env.name, info["manifold"])
     action_dim = info["command_dim"] + info["gain_dim"]
     if td["action"].shape[-1] != action_dim:
         raise ConfigError(f"sac.demos={cfg.sac.demos}: actions have {td['action'].shape[-1]} dimensions, this run's "
