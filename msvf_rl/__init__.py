@@ -4,7 +4,6 @@ import ctypes.util
 import logging
 import os
 import sys
-import warnings
 
 __version__ = "0.1.0"
 
@@ -19,16 +18,30 @@ def configure_headless_gl() -> str | None:
     back to GLFW, which needs a display. Returns the backend, or None when mujoco was already
     imported without ``MUJOCO_GL`` (too late for this process).
     """
+    global _MISSED_GL_BACKEND
     backend = os.environ.get("MUJOCO_GL")
     if not backend:
         backend = "egl" if ctypes.util.find_library("EGL") else "osmesa"
         if "mujoco" in sys.modules:
-            warnings.warn(f"mujoco was imported before msvf_rl; offscreen rendering may fail: "
-                          f"set MUJOCO_GL={backend} in the environment", stacklevel=2)
+            # Only rendering needs the backend: FrameRenderer says so if it fails, instead of a
+            # warning in every pipeline that imported torchrl (which imports mujoco) first.
+            _MISSED_GL_BACKEND = backend
             return None
         os.environ["MUJOCO_GL"] = backend
     os.environ.setdefault("PYOPENGL_PLATFORM", backend)
     return backend
+
+
+_MISSED_GL_BACKEND: str | None = None
+
+
+def missed_gl_advice() -> str | None:
+    """Why offscreen rendering may fail in this process, or None: mujoco was imported before
+    ``msvf_rl`` without ``MUJOCO_GL``, so it chose a backend that needs a display (GLFW)."""
+    if _MISSED_GL_BACKEND is None:
+        return None
+    return (f"mujoco was imported before msvf_rl (torchrl imports it) without MUJOCO_GL, so its GL backend needs a "
+            f"display: set MUJOCO_GL={_MISSED_GL_BACKEND} in the environment, or import msvf_rl first")
 
 
 configure_headless_gl()

@@ -14,8 +14,10 @@ through here, so a run's snapshot is always loaded into the actor it was trained
 
 from __future__ import annotations
 
+import difflib
 import functools
-from dataclasses import dataclass
+import inspect
+from dataclasses import dataclass, field
 
 from omegaconf import OmegaConf
 from torch import nn
@@ -70,6 +72,9 @@ def build_env(cfg=None, *, num_envs: int | None = None, seed: int | None = None,
         seed = 0 if seed is None else seed
     if workers == 1:
         return make_env(task, num_envs=num_envs, seed=seed, **kw)
+    if workers < 1 or num_envs % workers:
+        raise ValueError(f"num_envs={num_envs} and workers={workers}: workers must be >= 1 and divide num_envs "
+                         "(each worker process steps num_envs // workers envs)")
     factory = functools.partial(make_env, task, num_envs=num_envs // workers, seed=seed, **kw)
     env = ParallelEnv(workers, factory, mp_start_method="spawn")
     env.set_seed(seed)
@@ -125,9 +130,10 @@ def _in_dim(info: dict, keys) -> int:
     return sum(info["pose_dim"] if k == "pose" else info["force_dim"] for k in keys)
 
 
-def build_models(cfg, info: dict):
+def build_models(cfg, info: dict, spec=None):
     """``(actor, critic, value_norm)`` of a training config for a task's ``info``
-    (:func:`env_info`): exactly the models ``msvf_rl.train`` trains."""
+    (:func:`env_info`): exactly the models ``msvf_rl.train`` trains. ``spec``: the env's action
+    spec for TorchRL losses that read it (:func:`msvf_rl.modules.make_actor`; training passes none)."""
     from torchrl.modules import ValueOperator
     from torchrl.modules.value_norm import RunningValueNorm
 
@@ -152,6 +158,7 @@ def build_models(cfg, info: dict):
         noise=cfg.policy.get("noise", "constant"),
         noise_limits=info["command_limits"] if cfg.policy.get("noise") == "nominal_relative" else None,
         noise_floor=cfg.policy.get("noise_floor", 0.05),
+        spec=spec,
     )
     critic_op = make_critic(in_keys=keys, in_dim=in_dim)
     value_norm = RunningValueNorm(shape=1) if cfg.ppo.normalize_value else None
@@ -171,17 +178,29 @@ def load_actor(cfg, info: dict, actor_state: dict) -> nn.Module:
 class Models:
     """``actor``: the stochastic ``ProbabilisticActor`` (TensorDict in, writes ``action``,
     ``loc``, ``scale``, ``nominal``, ``residual``, ``action_log_prob``); ``deterministic``: its
-    mean action as a plain module ``f(*inputs) -> action`` reading ``input_keys`` in order
-    (a copy: reload it after training the actor); ``critic``: the state-value ``ValueOperator``
+    mean action as a plain module ``f(*inputs) -> action`` reading ``input_keys`` in order,
+    always with the actor's current weights; ``critic``: the state-value ``ValueOperator``
     (``state_value``, in return units); ``value_norm``: the critic's running return
     normaliser (None without ``ppo.normalize_value``)."""
 
     actor: nn.Module
-    deterministic: nn.Module
     critic: nn.Module
     value_norm: nn.Module | None
     input_keys: list[str]
     info: dict
+    _deterministic: tuple = field(default=(None, None), init=False, repr=False)
+
+    @property
+    def deterministic(self) -> nn.Module:
+        # A copy (inference mode, gradients off, the MSVF's spectral-norm power iteration not
+        # advanced by calls), remade once the actor's weights change: every optimiser step and
+        # load_state_dict bumps a tensor's version counter in place.
+        from msvf_rl.export import deterministic_policy
+
+        key = tuple((id(t), t._version) for t in self.actor.state_dict(keep_vars=True).values())
+        if self._deterministic[0] != key:
+            self._deterministic = (key, deterministic_policy(self.actor))
+        return self._deterministic[1]
 
 
 def build_actor(cfg=None, env=None, *, info: dict | None = None, **policy_kwargs) -> Models:
@@ -195,7 +214,7 @@ def build_actor(cfg=None, env=None, *, info: dict | None = None, **policy_kwargs
     (``env.policy_keys``: ``pose``, plus ``force_normalised`` for an env made with
     ``force_obs=True``).
     """
-    from msvf_rl.export import deterministic_policy
+    from msvf_rl.export import input_keys
     from msvf_rl.modules import make_actor, make_critic
 
     if info is None:
@@ -203,10 +222,19 @@ def build_actor(cfg=None, env=None, *, info: dict | None = None, **policy_kwargs
             raise TypeError("build_actor needs env=... or info=...")
         info = env_info(env)
     if cfg is not None:
-        if policy_kwargs:
-            raise TypeError(f"give either cfg or make_actor keywords, not both (got {sorted(policy_kwargs)})")
-        actor, critic, value_norm = build_models(cfg, info)
+        extra = sorted(set(policy_kwargs) - {"spec"})
+        if extra:
+            raise TypeError(f"give either cfg or make_actor keywords, not both (got {extra}; with a cfg only "
+                            "spec=env.action_spec may be given)")
+        actor, critic, value_norm = build_models(cfg, info, spec=policy_kwargs.get("spec"))
     else:
+        valid = set(inspect.signature(make_actor).parameters) - {"manifold", "command_dim", "gain_dim", "residual_in_dim"}
+        unknown = sorted(set(policy_kwargs) - valid)
+        if unknown:
+            close = difflib.get_close_matches(unknown[0], sorted(valid), n=1)
+            raise TypeError(f"build_actor got unknown make_actor keyword(s) {unknown}"
+                            f"{f' (did you mean {close[0]!r}?)' if close else ''}; valid: {sorted(valid)} "
+                            "(manifold and the dims come from the env)")
         # the env's force_obs decides what the residual reads, as in training
         kw = dict(method="msvf_residual", residual_keys=tuple(getattr(env, "policy_keys", ("pose",))))
         kw.update(policy_kwargs)
@@ -217,5 +245,4 @@ def build_actor(cfg=None, env=None, *, info: dict | None = None, **policy_kwargs
         actor = make_actor(manifold=info["manifold"], command_dim=info["command_dim"], gain_dim=info["gain_dim"],
                            residual_in_dim=in_dim, **kw)
         critic, value_norm = make_critic(keys, in_dim), None
-    det = deterministic_policy(actor)
-    return Models(actor, det, critic, value_norm, list(det.input_keys), dict(info))
+    return Models(actor, critic, value_norm, list(input_keys(actor)), dict(info))

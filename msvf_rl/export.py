@@ -284,7 +284,7 @@ def load_run(run_dir: Path, epoch: int | None = None):
 def export_policy(run_dir, epoch: int | None = None, formats=FORMATS, out_dir=None, check: bool = True,
                   n_random: int = 10_000, n_recorded: int = 1_000) -> dict:
     """Write the artifacts and the sidecar (module docstring); returns the sidecar dict."""
-    formats = tuple(formats)
+    formats = (formats,) if isinstance(formats, str) else tuple(formats)  # "pt2" is one format, not 3 letters
     bad = [f for f in formats if f not in FORMATS]
     if bad or not formats:
         raise ValueError(f"format {bad[0] if bad else formats!r} is not valid; valid: {list(FORMATS)} (or both)")

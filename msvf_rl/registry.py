@@ -126,9 +126,11 @@ def method_names() -> tuple[str, ...]:
     return METHODS
 
 
-def method(name: str) -> Method:
+def method(name: str, key: str = "policy") -> Method:
+    """The method registered under ``name``; ``key`` is what the caller calls it in the error
+    (``policy`` on the command line, ``method`` in :func:`msvf_rl.modules.make_actor`)."""
     if name not in _METHODS:
-        raise ValueError(unknown_name_message("policy", name, METHODS))
+        raise ValueError(unknown_name_message(key, name, METHODS))
     return _METHODS[name]
 
 

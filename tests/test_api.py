@@ -69,6 +69,50 @@ def test_build_env_and_actor_from_config_and_keywords():
         env.close()
 
 
+def test_models_deterministic_follows_the_actor_after_training_steps():
+    env = msvf_rl.build_env(task="box2d", num_envs=2)
+    try:
+        models = msvf_rl.build_actor(env=env, method="msvf_residual", residual_zero_init=False)
+        td = env.reset()
+        inputs = [td[k] for k in models.input_keys]
+        before = models.deterministic(*inputs)
+        assert models.deterministic is models.deterministic  # no copy per call while the weights stay
+        opt = torch.optim.SGD(models.actor.parameters(), lr=0.1)
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        models.actor(td.clone())["loc"].sum().backward()
+        opt.step()
+        after = models.deterministic(*inputs)
+        assert not torch.allclose(before, after)
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            torch.testing.assert_close(after, models.actor(td.clone())["action"])
+    finally:
+        env.close()
+
+
+def test_api_misuse_names_the_keyword_and_what_is_allowed():
+    cfg = msvf_rl.compose_config(["num_envs=3"])
+    with pytest.raises(ValueError, match="num_envs=3 and workers=2: workers must be >= 1 and divide num_envs"):
+        msvf_rl.build_env(cfg, workers=2)
+    env = msvf_rl.build_env(task="box2d", num_envs=1)
+    try:
+        with pytest.raises(TypeError, match=r"unknown make_actor keyword\(s\) \['methd'\] \(did you mean 'method'\?\)"):
+            msvf_rl.build_actor(env=env, methd="msvf")
+        with pytest.raises(ValueError, match="method='linear' is not valid"):
+            msvf_rl.build_actor(env=env, method="linear")
+        with pytest.raises(TypeError, match=r"not both \(got \['lam'\]"):
+            msvf_rl.build_actor(cfg, env, lam=2.0)
+        # a config's actor with the env's action spec goes into TorchRL's SACLoss as it is
+        from torchrl.modules import MLP, ValueOperator
+        from torchrl.objectives import SACLoss
+
+        models = msvf_rl.build_actor(cfg, env, spec=env.action_spec)
+        q = ValueOperator(MLP(in_features=6, out_features=1, num_cells=[8]), in_keys=["pose", "action"])
+        assert SACLoss(models.actor, q, num_qvalue_nets=2).target_entropy == -3
+    finally:
+        env.close()
+
+
 def test_load_policy_matches_evaluate_build():
     loaded = msvf_rl.load_policy(BOX2D)
     assert loaded.epoch == 300 and loaded.cfg.env.name == "box2d"

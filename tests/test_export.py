@@ -214,6 +214,12 @@ def test_exported_run_runs_without_msvf_rl(tmp_path):
     assert np.abs(got["onnx"] - want).max() <= 1e-5
 
 
+def test_export_formats_may_be_one_string():
+    # "pt2" is one format (the CLI's format=pt2), not the letters p, t, 2
+    with pytest.raises(ValueError, match=r"format 'xyz' is not valid; valid: \['pt2', 'onnx'\]"):
+        export_policy("no_run", formats="xyz")
+
+
 def test_export_cli_rejects_bad_arguments(capsys):
     from msvf_rl.export import main
 

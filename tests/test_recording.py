@@ -210,6 +210,27 @@ def test_plot_commands_on_a_run_dir(tmp_path):
         plot_gains_run(novic, rcfg)
 
 
+def test_a_late_gl_backend_is_quiet_at_import_and_named_when_rendering_fails():
+    """A TorchRL pipeline that imports torchrl (and so mujoco) first gets no warning at
+    ``import msvf_rl``; if rendering then fails, the error names the backend to set."""
+    child = """
+import warnings
+warnings.simplefilter("error", UserWarning)
+import mujoco, msvf_rl
+from msvf_rl.recording.video import FrameRenderer
+try:
+    FrameRenderer(mujoco.MjModel.from_xml_string("<mujoco/>")).close()
+    print("RENDERED")  # a display (GLFW) was there after all
+except RuntimeError as exc:
+    print("ERROR", exc)
+"""
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    proc = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert "RENDERED" in proc.stdout or ("imported before msvf_rl" in proc.stdout and "MUJOCO_GL=" in proc.stdout), \
+        proc.stdout
+
+
 # ----------------------------------------------------------------------------- command line
 @pytest.mark.slow
 def test_record_command_writes_mcap_and_video(tmp_path):

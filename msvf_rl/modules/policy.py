@@ -325,7 +325,7 @@ def make_actor(
     actor is built with ``safe=False``, so the spec never clamps a sampled action (PPO samples
     the unbounded Normal; the env clips); ``msvf_rl.train`` passes no spec.
     """
-    parts = registry.method(method)
+    parts = registry.method(method, key="method")
     registry.check_policy_options(method, residual_output=residual_output, gains=gain_dim > 0,
                                   nominal_limit=nominal_limits is not None, noise=noise)
     if noise == "nominal_relative" and noise_limits is None:

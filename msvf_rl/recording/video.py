@@ -25,7 +25,15 @@ class FrameRenderer:
     def __init__(self, model, camera: str | int = -1, height: int = 240, width: int = 320):
         import mujoco
 
-        self._renderer = mujoco.Renderer(model, height=height, width=width)
+        from msvf_rl import missed_gl_advice
+
+        try:
+            self._renderer = mujoco.Renderer(model, height=height, width=width)
+        except Exception as exc:  # noqa: BLE001 -- mujoco.FatalError, glfw.GLFWError without a display, ...
+            advice = missed_gl_advice()
+            if advice is None:
+                raise
+            raise RuntimeError(f"offscreen rendering failed ({exc}): {advice}") from None
         self.camera = camera
 
     def render(self, data) -> np.ndarray:
