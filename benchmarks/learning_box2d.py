@@ -3,7 +3,8 @@
     python benchmarks/learning_box2d.py                    # 3 seeds x 300 epochs (thesis protocol)
     python benchmarks/learning_box2d.py --seeds 0 1 --epochs 100 --variant vic=true
 
-Runs live in outputs/benchmarks/learning_box2d/<variant>/seed_<s>; a second invocation skips
+Runs live in outputs/benchmarks/learning_box2d/<policy>[_<variant, '=' -> '-'>]/seed_<s> (e.g.
+msvf_residual_vic-true/seed_0); a second invocation skips
 finished runs and resumes interrupted ones. Prints success rate and mean steps (1,000
 stochastic episodes per snapshot, failures counted as the 300-step limit) at epochs 50, 100,
 200, 300 and the training wall time per run. Targets: success >= 0.95 at epoch 300 for every

@@ -1,7 +1,7 @@
 """How much starting exploration noise does a policy that already inserts tolerate? (issue #24)
 
     python benchmarks/prior_noise.py env=box3d policy=msvf_residual policy.nominal_limit=true \
-        policy.nominal_init=<nominal.pt> [--log-stds -0.5,-1,-1.5,-2,-3] [--episodes 200]
+        policy.nominal_init=<nominal.pt> [--log-stds -0.5,-1,-1.5,-2,-2.5,-3] [--episodes 200]
     python benchmarks/prior_noise.py env=box3d policy=mlp policy.bc_init=<demos dir>
 
 Builds the epoch-0 actor exactly as ``python -m msvf_rl.train <overrides>`` would (the fitted
