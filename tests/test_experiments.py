@@ -297,6 +297,16 @@ def test_offpolicy_figures_first_success_budgets_and_cost(tmp_path):
               {2: (0.97, 70.0)})
     g = offpolicy.run_figures(ppo, 10_000, (100_000, 300_000))
     assert g["first95_frames"] == 20_000 and 100_000 not in g
+    # stopped during its evaluations: a snapshot passes the quick screen but has no result yet
+    stopped = tmp_path / "stopped"
+    (stopped / "policy").mkdir(parents=True)
+    for e in (25, 50):
+        (stopped / "policy" / f"epoch_{e}.pt").write_bytes(b"")
+    _fake_run(stopped, rows[:50], {25: (0.2, 300.0)}, quick=[(25, 0.1), (50, 0.9)])
+    h = offpolicy.run_figures(stopped, 1000, (100_000,))
+    assert h["first95_frames"] is None and h["first95_pending"]
+    (stopped / "eval" / "epoch_50.json").write_text(json.dumps({"success_rate": 0.9, "mean_steps": 100.0}))
+    assert not offpolicy.run_figures(stopped, 1000, (100_000,))["first95_pending"]  # evaluated: not reached
 
 
 def test_offpolicy_evaluates_budgets_and_screened_snapshots_until_the_first_success(tmp_path, monkeypatch):

@@ -103,12 +103,16 @@ def run_figures(run_dir: Path, frames_per_epoch: int, budgets_frames: tuple[int,
     rows = _metrics(run_dir)
     by_epoch = {int(r["epoch"]): r for r in rows}
     ev = _evaluated(run_dir)
-    out: dict = {"first95_frames": None, "first95_wall_min": None, "evaluated": sorted(ev)}
+    out: dict = {"first95_frames": None, "first95_wall_min": None, "evaluated": sorted(ev), "first95_pending": False}
     for e in sorted(ev):
         if ev[e]["success_rate"] >= 0.95:
             out["first95_frames"] = e * frames_per_epoch
             out["first95_wall_min"] = _float(by_epoch.get(e, {}).get("wall_s")) / 60
             break
+    else:
+        # "not reached" only once every snapshot the screen passes has its 1,000-episode result
+        # (a run stopped during its evaluations is pending, not a failure)
+        out["first95_pending"] = any(e not in ev and _quick(run_dir, e) >= SCREEN for e in snapshots(run_dir))
     for f in budgets_frames:
         e = f // frames_per_epoch
         if f % frames_per_epoch == 0 and e in ev:
@@ -162,10 +166,13 @@ def markdown(specs: list[RunSpec]) -> str:
                     cells.append(mean_ci_cell([a["success_rate"] for a in at], ".3f", 0.0, 1.0))
                     cells.append(mean_ci_cell([a["mean_steps"] for a in at], ".1f", 0.0, step_limit(at)))
                 reached = [x for x in figs if x["first95_frames"] is not None]
-                never = [x for x in figs if x["first95_frames"] is None]
+                never = [x for x in figs if x["first95_frames"] is None and not x["first95_pending"]]
+                pending = [x for x in figs if x["first95_frames"] is None and x["first95_pending"]]
                 first = mean_ci_cell([x["first95_frames"] for x in reached], ".0f", 0.0)
                 if never:
                     first += f"; not reached by {len(never)} run(s) (to {max(x.get('frames', 0) for x in never):,} steps)"
+                if pending:
+                    first += f"; {len(pending)} run(s) not yet evaluated (snapshots passing the quick screen)"
                 wall = mean_ci_cell([x["first95_wall_min"] for x in reached], ".1f", 0.0)
                 cost = [mean_ci_cell([x.get(k) for x in figs], ".2f", 0.0) for k in ("collect_s_per_1k", "update_s_per_1k", "wall_s_per_1k")]
                 out.append(f"| {task} | {method} | {algo} | {len(figs)} | " + " | ".join(cells)
