@@ -197,7 +197,7 @@ class Models:
         # load_state_dict bumps a tensor's version counter in place.
         from msvf_rl.export import deterministic_policy
 
-        key = tuple((id(t), t._version) for t in self.actor.state_dict(keep_vars=True).values())
+        key = tuple((id(t), t._version) for t in (*self.actor.parameters(), *self.actor.buffers()))
         if self._deterministic[0] != key:
             self._deterministic = (key, deterministic_policy(self.actor))
         return self._deterministic[1]

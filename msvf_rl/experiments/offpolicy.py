@@ -51,13 +51,15 @@ def offpolicy_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:
     return sorted(specs, key=lambda r: (r.seed, TASKS.index(r.entry.env), METHODS.index(r.method)))
 
 
-def _quick(run_dir: Path, epoch: int) -> float:
+def _quick(run_dir: Path, epoch: int, rows: list[dict] | None = None) -> float:
     """The quick evaluation of a snapshot: eval/train_epoch_N.json, or metrics.csv's
-    ``eval_success`` of that epoch (a run restored from the archive keeps only the latter)."""
+    ``eval_success`` of that epoch (a run restored from the archive keeps only the latter);
+    ``rows``: metrics.csv when the caller has read it already."""
     path = run_dir / "eval" / f"train_epoch_{epoch}.json"
     if path.is_file():
         return json.loads(path.read_text())["success_rate"]
-    row = next((r for r in _metrics(run_dir) if _float(r.get("epoch")) == epoch), None)
+    rows = _metrics(run_dir) if rows is None else rows
+    row = next((r for r in rows if _float(r.get("epoch")) == epoch), None)
     return _float(row.get("eval_success")) if row else math.nan
 
 
@@ -112,7 +114,7 @@ def run_figures(run_dir: Path, frames_per_epoch: int, budgets_frames: tuple[int,
     else:
         # "not reached" only once every snapshot the screen passes has its 1,000-episode result
         # (a run stopped during its evaluations is pending, not a failure)
-        out["first95_pending"] = any(e not in ev and _quick(run_dir, e) >= SCREEN for e in snapshots(run_dir))
+        out["first95_pending"] = any(e not in ev and _quick(run_dir, e, rows) >= SCREEN for e in snapshots(run_dir))
     for f in budgets_frames:
         e = f // frames_per_epoch
         if f % frames_per_epoch == 0 and e in ev:
