@@ -14,13 +14,14 @@ through here, so a run's snapshot is always loaded into the actor it was trained
 
 from __future__ import annotations
 
-import difflib
 import functools
 import inspect
 from dataclasses import dataclass, field
 
 from omegaconf import OmegaConf
 from torch import nn
+
+from msvf_rl import registry
 
 __all__ = ["ENV_INFO_KEYS", "Models", "DenormalisedValue", "build_actor", "build_env", "build_models", "env_info",
            "env_kwargs", "load_actor", "policy_keys"]
@@ -231,9 +232,8 @@ def build_actor(cfg=None, env=None, *, info: dict | None = None, **policy_kwargs
         valid = set(inspect.signature(make_actor).parameters) - {"manifold", "command_dim", "gain_dim", "residual_in_dim"}
         unknown = sorted(set(policy_kwargs) - valid)
         if unknown:
-            close = difflib.get_close_matches(unknown[0], sorted(valid), n=1)
             raise TypeError(f"build_actor got unknown make_actor keyword(s) {unknown}"
-                            f"{f' (did you mean {close[0]!r}?)' if close else ''}; valid: {sorted(valid)} "
+                            f"{registry.did_you_mean(unknown[0], sorted(valid))}; valid: {sorted(valid)} "
                             "(manifold and the dims come from the env)")
         # the env's force_obs decides what the residual reads, as in training
         kw = dict(method="msvf_residual", residual_keys=tuple(getattr(env, "policy_keys", ("pose",))))

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 __all__ = ["BUILTIN_TASKS", "METHODS", "NOISE_KINDS", "RESIDUAL_OUTPUTS", "Method", "Task", "check_noise_floor", "check_policy_options", "method",
-           "method_names", "register_task", "task", "task_names", "unknown_name_message", "unregister_task"]
+           "did_you_mean", "method_names", "register_task", "task", "task_names", "unknown_name_message", "unregister_task"]
 
 
 @dataclass(frozen=True)
@@ -72,14 +72,19 @@ NOISE_KINDS: tuple[str, ...] = ("constant", "nominal_relative")
 FIT_LOSSES: tuple[str, ...] = ("scaled", "relative")
 
 
-def unknown_name_message(kind: str, value, allowed) -> str:
-    """``"<kind>=<value> is not valid (did you mean ...?); choose one of: ..."``, the one
-    wording of every unknown-name error (config keys, task and method names)."""
+def did_you_mean(value, allowed) -> str:
+    """``" (did you mean 'x'?)"`` for the closest spelling in ``allowed``, or ``""``: the one
+    hint every unknown-name error carries (config keys, task and method names, keywords)."""
     import difflib
 
     hint = difflib.get_close_matches(str(value), [str(a) for a in allowed], n=1)
-    maybe = f" (did you mean {hint[0]!r}?)" if hint else ""
-    return f"{kind}={value!r} is not valid{maybe}; choose one of: {', '.join(str(a) for a in allowed)}"
+    return f" (did you mean {hint[0]!r}?)" if hint else ""
+
+
+def unknown_name_message(kind: str, value, allowed) -> str:
+    """``"<kind>=<value> is not valid (did you mean ...?); choose one of: ..."``, the one
+    wording of every unknown-name error (config keys, task and method names)."""
+    return f"{kind}={value!r} is not valid{did_you_mean(value, allowed)}; choose one of: {', '.join(str(a) for a in allowed)}"
 
 
 def task_names() -> tuple[str, ...]:

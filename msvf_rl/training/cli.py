@@ -3,11 +3,12 @@ for bad overrides and bad configurations."""
 
 from __future__ import annotations
 
-import difflib
 import sys
 from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import get_type_hints
+
+from msvf_rl.registry import did_you_mean
 
 # A wheel ships conf/ as the package msvf_rl.conf (pyproject.toml); a source checkout (and an
 # editable install) has it at the repository root.
@@ -55,8 +56,8 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
             continue
         valid = sorted(set(groups) | {k for k in keys if "." not in k})
         # a truncated key (sac.utd) means the key it begins; otherwise the closest spelling
-        hint = [k for k in keys if k.startswith(key)][:1] or difflib.get_close_matches(key, list(keys) + list(groups), n=1)
-        maybe = f" (did you mean {hint[0]!r}?)" if hint else ""
+        prefix = [k for k in keys if k.startswith(key)][:1]
+        maybe = f" (did you mean {prefix[0]!r}?)" if prefix else did_you_mean(key, list(keys) + list(groups))
         fail(prog, f"unknown option {key!r}{maybe}; valid options: {', '.join(valid)} (and their sub-keys, e.g. ppo.lr_actor)")
 
 
