@@ -69,8 +69,9 @@ def evaluate_offpolicy(r: RunSpec, episodes: int) -> None:
     for e in BUDGETS:
         if e in snaps:
             ensure_evaluated(r.dir, e, episodes)
+    rows = _metrics(r.dir)
     for e in snaps:
-        if _quick(r.dir, e) >= SCREEN and ensure_evaluated(r.dir, e, episodes)["success_rate"] >= 0.95:
+        if _quick(r.dir, e, rows) >= SCREEN and ensure_evaluated(r.dir, e, episodes)["success_rate"] >= 0.95:
             break
 
 
