@@ -17,6 +17,19 @@ from msvf_rl.experiments.curves import plot_learning_curves
 from msvf_rl.training.report import cost_markdown, duplicates_markdown, find_runs, ordering_markdown, tables_markdown
 
 
+def _option_hint(missing: list[str]) -> str:
+    """evaluate and record take ``run=<dir>``; report takes the directories themselves and
+    ``--out``/``--epoch``: name the spelling meant when a ``key=value`` word was typed."""
+    for word in missing:
+        key, sep, value = word.partition("=")
+        if not sep:
+            continue
+        if key in ("out", "epoch"):
+            return f" (options are written --{key} {value})"
+        return f" (give the directories themselves: python -m msvf_rl.report {value})"
+    return ""
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="msvf_rl.report", description=__doc__.split("\n\n")[0])
     p.add_argument("dirs", nargs="+", type=Path, help="run or sweep directories to search for runs")
@@ -26,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     missing = [str(d) for d in args.dirs if not d.exists()]
     if missing:
-        p.error(f"directory not found: {', '.join(missing)}")
+        p.error(f"directory not found: {', '.join(missing)}{_option_hint(missing)}")
     runs = find_runs(args.dirs)
     if not runs:
         p.error(f"no runs (directories with config.yaml) under {', '.join(map(str, args.dirs))}")

@@ -327,6 +327,13 @@ def test_report_cli_writes_tables_and_curves(tiny_grid, tmp_path, capsys):
     with pytest.raises(SystemExit):
         report.main([str(tmp_path / "nowhere")])
     assert "directory not found" in capsys.readouterr().err
+    # evaluate's and record's spelling (run=<dir>, out=<dir>) is named, not just refused
+    with pytest.raises(SystemExit):
+        report.main([f"run={root / 'runs'}"])
+    assert f"(give the directories themselves: python -m msvf_rl.report {root / 'runs'})" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        report.main([str(root / "runs"), f"out={out}"])
+    assert f"(options are written --out {out})" in capsys.readouterr().err
 
 
 @pytest.mark.slow
