@@ -56,7 +56,8 @@ def train(loss_name: str, task: str, frames: int, num_envs: int = 4, seed: int =
     target = SoftUpdate(loss, eps=0.95)
     optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
     rb = ReplayBuffer(storage=LazyTensorStorage(frames))
-    collector = Collector(env, actor, frames_per_batch=num_envs * 25, total_frames=frames)
+    collector = Collector(env, actor, frames_per_batch=num_envs * 25, total_frames=frames,
+                          auto_register_policy_transforms=False)  # no recurrent state to track
     msvf = find_msvf(actor)
     out = {}
     for i, batch in enumerate(collector):

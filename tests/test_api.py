@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -67,6 +68,41 @@ def test_build_env_and_actor_from_config_and_keywords():
         assert env.policy_keys == ("pose", "force_normalised")
     finally:
         env.close()
+
+
+def test_the_readme_python_api_block_runs_as_written():
+    """The README's Python API block, run as a new user pastes it (the run directory it loads
+    replaced by an archived one): it must not drift from the API."""
+    readme = (REPO / "README.md").read_text()
+    start = readme.index("```python\nimport msvf_rl\n")
+    block = readme[start + len("```python\n"):readme.index("```", start + 3)]
+    run_dir = next(iter(re.findall(r'load_policy\("([^"]+)"\)', block)))
+    ns: dict = {}
+    exec(compile(block.replace(run_dir, str(BOX2D)), "README.md", "exec"), ns)
+    try:
+        td = ns["td"]
+        assert td.batch_size == torch.Size([4, 50])
+        torch.testing.assert_close(ns["mean"], td[:, 0]["loc"])
+        assert ns["policy"].cfg.env.name == "box2d"
+    finally:
+        ns["env"].close()
+
+
+@pytest.mark.timeout(900)  # ~25 s quiet
+@pytest.mark.filterwarnings("error::FutureWarning")  # a user running the example sees none
+def test_the_sac_td3_example_trains_both_losses():
+    """examples/torchrl_sac_td3.py: TorchRL's SACLoss and TD3Loss on our env and actor, with
+    gradients reaching the MSVF (the example raises otherwise) and finite losses."""
+    import importlib.util
+    import math
+
+    path = REPO / "examples" / "torchrl_sac_td3.py"
+    spec = importlib.util.spec_from_file_location("torchrl_sac_td3", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    for name, keys in (("sac", {"loss_actor", "loss_qvalue", "loss_alpha"}), ("td3", {"loss_actor", "loss_qvalue"})):
+        out = example.train(name, "box2d", frames=200, num_envs=2)
+        assert set(out) == keys and all(math.isfinite(v) for v in out.values())
 
 
 def test_models_deterministic_follows_the_actor_after_training_steps():
