@@ -78,14 +78,15 @@ def test_the_readme_python_api_block_runs_as_written():
     block = readme[start + len("```python\n"):readme.index("```", start + 3)]
     run_dir = next(iter(re.findall(r'load_policy\("([^"]+)"\)', block)))
     ns: dict = {}
-    exec(compile(block.replace(run_dir, str(BOX2D)), "README.md", "exec"), ns)
     try:
+        exec(compile(block.replace(run_dir, str(BOX2D)), "README.md", "exec"), ns)
         td = ns["td"]
         assert td.batch_size == torch.Size([4, 50])
         torch.testing.assert_close(ns["mean"], td[:, 0]["loc"])
         assert ns["policy"].cfg.env.name == "box2d"
     finally:
-        ns["env"].close()
+        if "env" in ns:
+            ns["env"].close()
 
 
 @pytest.mark.timeout(900)  # ~25 s quiet
