@@ -105,3 +105,52 @@ def test_failures_end_where_the_episodes_ended():
     stats = EpisodeStats.from_rounds(steps, success, deterministic=True, max_steps=30, unstable=1, final_x_hat=final)
     assert stats.failures_end == {"episodes": 3, "x_hat_median": [2.0], "x_hat_p10": [1.2], "x_hat_p90": [2.8]}
     assert EpisodeStats.from_rounds(steps, success, deterministic=True, max_steps=30, unstable=1).failures_end is None
+
+
+def _evaluate_with_a_spy(tmp_path, monkeypatch, **options):
+    """``evaluate_run`` on a copy of an archived Box2D run, with the policy that reaches
+    ``run_episodes`` wrapped so every step's action, mean and std are kept."""
+    import shutil
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    from msvf_rl.training import evaluation
+    from msvf_rl.training.config import EvaluateConfig
+
+    src = Path(__file__).resolve().parents[1] / "docs/results/runs/box2d_baseline/msvf_residual/seed_0"
+    run = tmp_path / "run"
+    shutil.copytree(src, run, ignore=shutil.ignore_patterns("eval", "recordings"))
+    seen = []
+
+    def spy(env, policy, *args, **kwargs):
+        def recorded(td):
+            td = policy(td)
+            seen.append({k: td[k].clone() for k in ("action", "loc", "scale")})
+            return td
+        return run_episodes(env, recorded, *args, **kwargs)
+
+    monkeypatch.setattr(evaluation, "run_episodes", spy)
+    ecfg = OmegaConf.structured(EvaluateConfig(run=str(run), episodes=2, num_envs=2, **options))
+    ecfg.env = {"max_steps": 8}
+    evaluation.evaluate_run(run, ecfg)
+    assert seen
+    return seen, torch.load(run / "policy" / "epoch_300.pt", weights_only=False)["actor"]
+
+
+def test_evaluate_deterministic_runs_the_mean_action_and_sampled_does_not(tmp_path, monkeypatch):
+    seen, _ = _evaluate_with_a_spy(tmp_path / "det", monkeypatch, deterministic=True)
+    assert all(torch.equal(s["action"], s["loc"]) for s in seen)
+    seen, _ = _evaluate_with_a_spy(tmp_path / "sampled", monkeypatch, deterministic=False)
+    assert all(not torch.isclose(s["action"], s["loc"]).any() for s in seen)
+
+
+def test_evaluate_noise_scale_and_dims_reach_the_sampled_std(tmp_path, monkeypatch):
+    seen, state = _evaluate_with_a_spy(tmp_path / "half", monkeypatch, noise_scale=0.5, tag="half")
+    (log_std,) = [v for k, v in state.items() if k.endswith("log_std")]
+    for s in seen:
+        torch.testing.assert_close(s["scale"], (0.5 * log_std.exp()).expand_as(s["scale"]))
+    seen, _ = _evaluate_with_a_spy(tmp_path / "dims", monkeypatch, noise_dims=[0, 1], tag="xy")
+    for s in seen:  # the std of the dimensions left out is (almost) zero, the others as trained
+        torch.testing.assert_close(s["scale"][:, :2], log_std.exp()[:2].expand(s["scale"].shape[0], 2))
+        assert (s["scale"][:, 2] < 1e-3 * log_std.exp()[2]).all()
