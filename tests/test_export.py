@@ -101,6 +101,12 @@ def test_vmap_over_8_parameter_sets_matches_each_model(manifold, gain_dim):
     torch.testing.assert_close(per_model, want, atol=1e-6, rtol=1e-6)
     # gradients through the ensemble reach every member's MSVF
     torch.vmap(loc, in_dims=(0, 0, None, None))(params, buffers, x_hat, pose).sum().backward()
+    msvf_keys = [k for k in params if ".h_layers." in k]
+    assert msvf_keys, sorted(params)
+    for k in msvf_keys:
+        grad = params[k].grad
+        assert grad is not None, k
+        assert (grad.reshape(8, -1).abs().sum(-1) > 0).all(), f"{k}: a member's MSVF got no gradient"
 
 
 def test_eager_bad_input_is_still_a_clear_error():
