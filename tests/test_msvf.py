@@ -418,12 +418,22 @@ def test_diagonal_latent_gain_starts_isotropic_and_isotropic_state_dicts_are_unc
     dict(hidden=(16,), steps=3),
     dict(latent_gain="diagonal", speed="min_softplus"),
 ])
-def test_options_build_and_run(kwargs):
+def test_options_build_run_and_change_the_field(kwargs):
+    """Each option changes the field of the same weights (an option silently ignored would
+    not), and the field is finite and trains its diffeomorphism. The samples stay inside the
+    rotation ball (``sample_tangent``'s first 10 rows sit at angle pi, where the flow is the
+    identity by construction, so they would hide the diffeomorphism)."""
+    torch.manual_seed(0)
+    reference = MSVFNominal("R3xSO3", **{k: v for k, v in kwargs.items() if k == "hidden"})
     m = MSVFNominal("R3xSO3", **kwargs)
-    x = sample_tangent("R3xSO3", 8)
+    missing, unexpected = m.load_state_dict(reference.state_dict(), strict=False)
+    assert set(missing) <= {"gain_raw"} and not unexpected
+    x = sample_tangent("R3xSO3", 42, max_angle=2.5)[10:]
     out = m(x)
-    assert out.shape == (8, 6) and torch.isfinite(out).all()
+    assert out.shape == (32, 6) and torch.isfinite(out).all()
+    assert (out - reference(x)).abs().max() > 1e-3, f"{kwargs} leaves the field unchanged"
     out.square().sum().backward()
+    assert all(layer.weight.grad.abs().sum() > 0 for layer in m.h_layers)
 
 
 def test_leading_batch_dims_and_dtype():
