@@ -261,21 +261,13 @@ def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
     """``python -m msvf_rl.train algo=sac`` killed with SIGKILL after its second checkpoint,
     then ``resume=``: the same networks, temperature, optimiser state and RNG as a run never
     interrupted."""
-    import signal
-    import subprocess
-    import sys
-
-    from test_training_cli import REPO, cli_env, run_cli, wait_for_checkpoint
+    from test_training_cli import run_cli, train_killed_after_checkpoint
 
     small = [*TINY, "epochs=4"]
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     run_cli("msvf_rl.train", *small, f"hydra.run.dir={ref}", check_rc=0)
-    proc = subprocess.Popen([sys.executable, "-m", "msvf_rl.train", *small, f"hydra.run.dir={cut}"], cwd=REPO,
-                            env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    wait_for_checkpoint(proc, cut, epoch=2)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert load_resume_state(cut)["epoch"] < 4, "the run finished before the kill"
+    train_killed_after_checkpoint(2, *small, f"hydra.run.dir={cut}")
+    assert load_resume_state(cut)["epoch"] == 2
     run_cli("msvf_rl.train", f"resume={cut}", f"hydra.run.dir={tmp_path / 'resume_log'}", check_rc=0)
     a, b = load_resume_state(ref), load_resume_state(cut)
     assert (a["epoch"], a["updates"]) == (b["epoch"], b["updates"]) == (4, 40)

@@ -172,6 +172,29 @@ def wait_for_checkpoint(proc, run_dir: Path, epoch: int, timeout: float = 600) -
     pytest.fail(f"no checkpoint of epoch {epoch} within {timeout} s")
 
 
+_KILLED_AFTER_CHECKPOINT = """
+import os, runpy, signal, sys
+import msvf_rl.training.checkpoint as checkpoint
+epoch, save = int(sys.argv.pop(1)), checkpoint.atomic_torch_save
+def save_then_die(obj, path):
+    save(obj, path)
+    if os.path.basename(str(path)) == "checkpoint.pt" and obj.get("epoch") == epoch:
+        os.kill(os.getpid(), signal.SIGKILL)
+checkpoint.atomic_torch_save = save_then_die
+sys.argv = ["msvf_rl.train", *sys.argv[1:]]
+runpy.run_module("msvf_rl.train", run_name="__main__", alter_sys=True)
+"""
+
+
+def train_killed_after_checkpoint(epoch: int, *args: str) -> None:
+    """``python -m msvf_rl.train <args>``, SIGKILLed by itself the moment its checkpoint of
+    ``epoch`` is on disk, in the middle of its run: an event, so a fast machine cannot finish
+    the run first and a slow one cannot be killed early."""
+    proc = subprocess.run([sys.executable, "-c", _KILLED_AFTER_CHECKPOINT, str(epoch), *args], cwd=REPO,
+                          env=cli_env(), capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == -signal.SIGKILL, f"rc {proc.returncode}: {proc.stderr[-2000:]}"
+
+
 def _final_state(run_dir: Path) -> dict:
     return torch.load(run_dir / "checkpoint.pt", weights_only=False)
 
@@ -193,16 +216,9 @@ def test_killed_run_resumes_to_the_uninterrupted_result(workers, tmp_path):
     small = [*SMALL, f"env.workers={workers}"]
     run_cli("msvf_rl.train", *small, f"epochs={epochs}", f"hydra.run.dir={ref}", check_rc=0)
 
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "msvf_rl.train", *small, f"epochs={epochs}", f"hydra.run.dir={cut}"],
-        cwd=REPO, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )
-    # Kill in the middle of the third epoch: after the checkpoint of epoch 2 is on disk.
-    wait_for_checkpoint(proc, cut, epoch=2)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    killed_at = _final_state(cut)["epoch"]
-    assert killed_at < epochs, "the run finished before the kill"
+    # Killed as the third epoch begins: right after the checkpoint of epoch 2 is on disk.
+    train_killed_after_checkpoint(2, *small, f"epochs={epochs}", f"hydra.run.dir={cut}")
+    assert _final_state(cut)["epoch"] == 2
 
     resumed = run_cli("msvf_rl.train", f"resume={cut}", f"hydra.run.dir={tmp_path / 'resume_log'}", check_rc=0)
     assert "restarts the episodes" not in resumed.stderr  # the episodes in flight were restored
