@@ -107,7 +107,7 @@ def test_failures_end_where_the_episodes_ended():
     assert EpisodeStats.from_rounds(steps, success, deterministic=True, max_steps=30, unstable=1).failures_end is None
 
 
-def _evaluate_with_a_spy(tmp_path, monkeypatch, **options):
+def _evaluate_with_a_spy(tmp_path, monkeypatch, env=None, **options):
     """``evaluate_run`` on a copy of an archived Box2D run, with the policy that reaches
     ``run_episodes`` wrapped so every step's action, mean and std are kept."""
     import shutil
@@ -126,13 +126,13 @@ def _evaluate_with_a_spy(tmp_path, monkeypatch, **options):
     def spy(env, policy, *args, **kwargs):
         def recorded(td):
             td = policy(td)
-            seen.append({k: td[k].clone() for k in ("action", "loc", "scale")})
+            seen.append({k: td[k].clone() for k in ("action", "loc", "scale", "pose", "step_count")})
             return td
         return run_episodes(env, recorded, *args, **kwargs)
 
     monkeypatch.setattr(evaluation, "run_episodes", spy)
     ecfg = OmegaConf.structured(EvaluateConfig(run=str(run), episodes=2, num_envs=2, **options))
-    ecfg.env = {"max_steps": 8}
+    ecfg.env = {"max_steps": 8, **(env or {})}
     evaluation.evaluate_run(run, ecfg)
     assert seen
     return seen, torch.load(run / "policy" / "epoch_300.pt", weights_only=False)["actor"]
@@ -154,3 +154,12 @@ def test_evaluate_noise_scale_and_dims_reach_the_sampled_std(tmp_path, monkeypat
     for s in seen:  # the std of the dimensions left out is (almost) zero, the others as trained
         torch.testing.assert_close(s["scale"][:, :2], log_std.exp()[:2].expand(s["scale"].shape[0], 2))
         assert (s["scale"][:, 2] < 1e-3 * log_std.exp()[2]).all()
+
+
+def test_evaluate_start_region_reaches_the_starts_the_policy_sees(tmp_path, monkeypatch):
+    """``+env.start_region.x=[-0.99,-0.9]`` (behind the Box2D slot): every episode the policy
+    is evaluated on starts there, not in the training region x in [0.8, 0.99]."""
+    seen, _ = _evaluate_with_a_spy(tmp_path, monkeypatch, env={"start_region": {"x": [-0.99, -0.9]}}, tag="behind")
+    starts = torch.cat([s["pose"][s["step_count"].squeeze(-1) == 0] for s in seen])
+    assert len(starts) >= 2
+    assert ((starts[:, 0] >= -0.99) & (starts[:, 0] <= -0.9)).all(), starts[:, 0]
