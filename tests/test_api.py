@@ -181,7 +181,9 @@ def test_nominal_and_residual_as_tensordict_modules():
     torch.testing.assert_close(out[0], torch.tensor([-0.5, 0.0, -0.1]))  # linear part limited to 0.5
     torch.testing.assert_close(out[1], LinearNominal("R2xSO2")(x_hat[1:])[0])
     msvf = nominal_module("msvf", "R2xSO2", in_key="x_hat", out_key="prior", steps=4)
-    assert find_msvf(msvf) is not None and msvf(td.clone())["prior"].shape == (2, 3)
+    field = find_msvf(msvf)
+    assert field.steps == 4  # the keyword reaches the MSVF
+    torch.testing.assert_close(msvf(td.clone())["prior"], field(x_hat))
     res = residual_module(["pose", "x_hat"], 6, 3)
     assert res.out_keys == ["residual"] and (res(td.clone())["residual"] == 0).all()  # zero init
     td["x_hat"][0, 0] = float("nan")

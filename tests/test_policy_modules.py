@@ -153,10 +153,15 @@ def test_impedance_head_and_residual_zero_init():
     assert MLPResidual(4, 5, zero_init=False)(torch.randn(3, 4)).abs().sum() > 0
 
 
-def test_critic():
+def test_critic_reads_every_in_key():
     critic = make_critic(["pose", "force_normalised"], 10)
     td = critic(make_td(6, 7, force_dim=3))
     assert td["state_value"].shape == (8, 1)
+    for key in ("pose", "force_normalised"):  # the value depends on each input, per sample
+        other = td.clone()
+        other[key] = other[key] + 1.0
+        changed = (critic(other)["state_value"] - td["state_value"]).abs().squeeze(-1)
+        assert (changed > 0).all(), key
 
 
 @pytest.mark.parametrize("kwargs,match", [
