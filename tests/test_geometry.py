@@ -109,6 +109,12 @@ def test_batch_shapes():
     assert quat_to_matrix(matrix_to_quat(R)).shape == (4, 5, 3, 3)
     assert so3_left_jacobian(w).shape == so3_left_jacobian_inv(w).shape == (4, 5, 3, 3)
     assert so3_log(torch.eye(3)).shape == (3,) and so3_exp(torch.zeros(3)).shape == (3, 3)
+    # each row of a batch is the flat batch's row: no reshape mixes samples
+    flat = w.reshape(20, 3)
+    for fn, got in ((so3_exp, R), (so3_left_jacobian, so3_left_jacobian(w)), (so3_left_jacobian_inv, so3_left_jacobian_inv(w))):
+        torch.testing.assert_close(got.reshape(20, 3, 3), fn(flat))
+    torch.testing.assert_close(so3_log(R).reshape(20, 3), so3_log(so3_exp(flat)))
+    torch.testing.assert_close(matrix_to_quat(R).reshape(20, 4), matrix_to_quat(so3_exp(flat)))
 
 
 def grad_points(angles, n=3, seed=0):
@@ -283,11 +289,16 @@ def test_linear_field_identity_goal():
         assert torch.equal(goal_tangent_to_world(x, -x, m), -x)
 
 
-def test_float32():
-    pose = random_poses("R3xSO3", (8,), np.random.default_rng(9)).float()
+def test_float32_matches_float64():
+    pose64 = random_poses("R3xSO3", (8,), np.random.default_rng(9))
+    pose = pose64.float()
     x = goal_frame_log(pose, "R3xSO3", pose.flip(0))
     assert x.dtype == torch.float32
-    assert goal_tangent_to_world(x, -x, "R3xSO3", pose.flip(0)).dtype == torch.float32
+    x64 = goal_frame_log(pose64, "R3xSO3", pose64.flip(0))
+    torch.testing.assert_close(x, x64.float(), atol=1e-4, rtol=1e-4)
+    v = goal_tangent_to_world(x, -x, "R3xSO3", pose.flip(0))
+    assert v.dtype == torch.float32
+    torch.testing.assert_close(v, goal_tangent_to_world(x64, -x64, "R3xSO3", pose64.flip(0)).float(), atol=1e-4, rtol=1e-4)
 
 
 def bad(match, fn, *args, **kw):

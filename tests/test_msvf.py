@@ -442,6 +442,11 @@ def test_leading_batch_dims_and_dtype():
     assert m(x).shape == (4, 5, 3) and m(x).dtype == torch.float64
     y, jac = m.diffeo(x, jacobian=True)
     assert y.shape == (4, 5, 3) and jac.shape == (4, 5, 3, 3)
+    # each row of the batch is the flat batch's row
+    y_flat, jac_flat = m.diffeo(x.reshape(20, 3), jacobian=True)
+    torch.testing.assert_close(y.reshape(20, 3), y_flat)
+    torch.testing.assert_close(jac.reshape(20, 3, 3), jac_flat)
+    torch.testing.assert_close(m(x).reshape(20, 3), m(x.reshape(20, 3)))
 
 
 def test_bad_input_raises():
