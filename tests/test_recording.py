@@ -192,8 +192,14 @@ def test_plots_from_callables_and_actor(tmp_path):
     fig = plot_vector_fields(fields, [traj], rects=[((0, 0.3), (0.25, 0.4), (0.3, 0.45, 0.75, 1))],
                              resolution=15, path=tmp_path / "f.png")
     assert len(fig.axes) == 3 and (tmp_path / "f.png").stat().st_size > 0
-    plot_gains(np.tanh(np.linspace(-2, 2, 30))[:, None].repeat(3, 1), 0.02, path=tmp_path / "g.png")
+    gains = np.tanh(np.linspace(-2, 2, 30))[:, None] * np.array([[1.0, 0.5, -0.25]])
+    fig = plot_gains(gains, 0.02, path=tmp_path / "g.png")
     assert (tmp_path / "g.png").stat().st_size > 0
+    lines = fig.axes[0].get_lines()[:3]  # one line per gain dimension, then the zero line
+    for i, line in enumerate(lines):
+        np.testing.assert_allclose(line.get_ydata(), gains[:, i])
+        np.testing.assert_allclose(line.get_xdata(), np.arange(30) * 0.02)
+    assert [ln.get_label() for ln in lines] == [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
 
 
 @pytest.mark.slow
