@@ -203,7 +203,10 @@ def test_a_sac_run_is_evaluated_like_a_ppo_run(tmp_path):
     results = evaluate_run(tmp_path, compose_config([f"run={tmp_path}", "episodes=4", "num_envs=2"], "evaluate"))
     assert [r["epoch"] for r in results] == [2]
     saved = json.loads((tmp_path / "eval" / "epoch_2.json").read_text())
-    assert saved["episodes"] == 4 and 0.0 <= saved["success_rate"] <= 1.0
+    assert saved == results[0] and saved["episodes"] == 4
+    # the evaluation ran the SAC snapshot: evaluating it again from the same seed repeats it
+    (again,) = evaluate_run(tmp_path, compose_config([f"run={tmp_path}", "episodes=4", "num_envs=2"], "evaluate"))
+    assert again == saved
 
 
 @pytest.mark.parametrize("overrides, must_contain", [
