@@ -49,7 +49,7 @@ def _schema(cli: str):
 
 def test_the_docs_give_commands_for_every_cli():
     assert {cli for _, cli, _ in COMMANDS} >= {"train", "evaluate", "record", "demos", "pretrain", "export"}
-    assert sum(cli == "train" for _, cli, _ in COMMANDS) >= 10
+    assert len(TRAIN_JOBS) >= 10
 
 
 @pytest.mark.parametrize("where,cli,words", COMMANDS, ids=[w for w, _, _ in COMMANDS])
@@ -89,16 +89,15 @@ def _first_job(words: list[str]) -> list[str] | None:
     return job
 
 
-@pytest.mark.parametrize("where,words", [(w, ws) for w, cli, ws in COMMANDS if cli == "train"],
-                         ids=[w for w, cli, _ in COMMANDS if cli == "train"])
-def test_every_documented_training_command_composes_and_validates(where, words):
+TRAIN_JOBS = [(w, _first_job(ws)) for w, cli, ws in COMMANDS if cli == "train" and _first_job(ws) is not None]
+
+
+@pytest.mark.parametrize("where,job", TRAIN_JOBS, ids=[w for w, _ in TRAIN_JOBS])
+def test_every_documented_training_command_composes_and_validates(where, job):
     """Composed as ``msvf_rl.train`` composes it, the ``hydra`` node (launcher) included."""
     import msvf_rl
     from msvf_rl.training.config import check_algo_overrides
 
-    job = _first_job(words)
-    if job is None:
-        pytest.skip("names a run or a file the docs only stand for")
     try:
         cfg = msvf_rl.compose_config(job, return_hydra_config=True)
         check_algo_overrides(cfg, {w.split("=", 1)[0] for w in job})
