@@ -28,6 +28,8 @@ register_configs()
 # What a resumed run may change on the command line: its epoch budget (it may grow) and how it
 # runs on this machine; everything else is the run's own configuration.
 RESUME_OVERRIDES = ("epochs", "threads", "progress")
+# The config groups of conf/ an override may name (env=box3d, +experiment=vic).
+CONFIG_GROUPS = ("env", "policy", "ppo", "algo", "experiment")
 
 
 def resumed_config(cfg, overridden: set[str], load_checkpoint_too: bool = False):
@@ -95,7 +97,7 @@ def precheck(argv: list[str]) -> list[str]:
     folder behind. Returns extra overrides: a resume writes into the run it resumes (its Hydra
     log appended to <run>/train.log, its .hydra/ left as the original run wrote it) instead
     of a new, empty outputs/<time>_... folder."""
-    check_overrides(PROG, argv, TrainConfig, groups=("env", "policy", "ppo", "algo", "experiment"))
+    check_overrides(PROG, argv, TrainConfig, groups=CONFIG_GROUPS)
     cfg = check_composition(PROG, argv, "config")
     if cfg is None:  # a sweep (-m): each job checks its own configuration
         return []

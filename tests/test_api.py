@@ -94,13 +94,11 @@ def test_the_readme_python_api_block_runs_as_written():
 def test_the_sac_td3_example_trains_both_losses():
     """examples/torchrl_sac_td3.py: TorchRL's SACLoss and TD3Loss on our env and actor, with
     gradients reaching the MSVF (the example raises otherwise) and finite losses."""
-    import importlib.util
     import math
 
-    path = REPO / "examples" / "torchrl_sac_td3.py"
-    spec = importlib.util.spec_from_file_location("torchrl_sac_td3", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    from test_policy_modules import load_example
+
+    example = load_example("torchrl_sac_td3")
     for name, keys in (("sac", {"loss_actor", "loss_qvalue", "loss_alpha"}), ("td3", {"loss_actor", "loss_qvalue"})):
         out = example.train(name, "box2d", frames=200, num_envs=2)
         assert set(out) == keys and all(math.isfinite(v) for v in out.values())

@@ -63,7 +63,9 @@ def test_every_documented_option_is_one_the_cli_takes(where, cli, words, capsys)
         unknown = [w for w in pairs if w.split("=", 1)[0] not in _OPTIONS]
         assert not unknown, f"{where}: {unknown} not among {list(_OPTIONS)}"
         return
-    groups = ("env", "policy", "ppo", "algo", "experiment") if cli == "train" else ()
+    from msvf_rl.train import CONFIG_GROUPS
+
+    groups = CONFIG_GROUPS if cli == "train" else ()
     try:
         check_overrides(f"msvf_rl.{cli}", pairs, _schema(cli), groups=groups)
     except SystemExit:
@@ -89,7 +91,7 @@ def _first_job(words: list[str]) -> list[str] | None:
     return job
 
 
-TRAIN_JOBS = [(w, _first_job(ws)) for w, cli, ws in COMMANDS if cli == "train" and _first_job(ws) is not None]
+TRAIN_JOBS = [(w, job) for w, cli, ws in COMMANDS if cli == "train" and (job := _first_job(ws)) is not None]
 
 
 @pytest.mark.parametrize("where,job", TRAIN_JOBS, ids=[w for w, _ in TRAIN_JOBS])

@@ -204,9 +204,10 @@ def test_find_msvf_on_plain_modules():
     assert find_msvf(torch.nn.Sequential(m)) is m
 
 
-def _load_example():
-    path = Path(__file__).resolve().parents[1] / "examples" / "torchrl_pendulum_ppo.py"
-    spec = importlib.util.spec_from_file_location("torchrl_pendulum_ppo", path)
+def load_example(name: str):
+    """examples/<name>.py as a module (the examples are scripts, not a package)."""
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -216,7 +217,7 @@ def _load_example():
 @pytest.mark.parametrize("method", ["msvf_residual", "mlp"])
 def test_reuse_in_plain_torchrl_ppo(method):
     """TorchRL's PendulumEnv + Collector + GAE + ClipPPOLoss with our actor and critic."""
-    example = _load_example()
+    example = load_example("torchrl_pendulum_ppo")
     out = example.main(iterations=2, frames_per_batch=100, method=method, verbose=False)
     assert len(out["history"]) == 2
     assert all(math.isfinite(h["loss"]) for h in out["history"])
