@@ -33,10 +33,13 @@ fails if any action differs by more than 1e-5.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
+import logging
 import math
 import sys
+import warnings
 from pathlib import Path
 
 import torch
@@ -189,9 +192,30 @@ def export_onnx(policy: DeterministicPolicy, example: list[torch.Tensor], path: 
         import onnxscript  # noqa: F401  (torch.onnx's exporter needs it)
     except ImportError as exc:
         raise RuntimeError("ONNX export needs onnx and onnxscript: pip install 'msvf_rl[export]'") from exc
-    torch.onnx.export(policy, tuple(example), str(path), dynamo=True, input_names=list(policy.input_keys),
-                      output_names=["action"], dynamic_shapes=_dynamic_shapes(policy.input_keys),
-                      optimize=True, verbose=False)
+    with _quiet_onnx_exporter():
+        torch.onnx.export(policy, tuple(example), str(path), dynamo=True, input_names=list(policy.input_keys),
+                          output_names=["action"], dynamic_shapes=_dynamic_shapes(policy.input_keys),
+                          optimize=True, verbose=False)
+
+
+@contextlib.contextmanager
+def _quiet_onnx_exporter():
+    """Silence three messages of torch's ONNX exporter that say nothing about the user's policy:
+    "torchvision is not installed. Skipping torchvision::nms" (x4, its op registry), a
+    FutureWarning about its own pytree ``LeafSpec`` use, and "The axis name: batch will not be
+    used" (every input shares the one ``batch`` Dim, which is the intent). Anything else it
+    says still reaches the user."""
+    registry_log = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = registry_log.level
+    registry_log.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+                                    category=FutureWarning)
+            warnings.filterwarnings("ignore", message=r"# The axis name: batch will not be used", category=UserWarning)
+            yield
+    finally:
+        registry_log.setLevel(level)
 
 
 def run_pt2(path: Path):

@@ -9,6 +9,7 @@ import os
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -181,7 +182,7 @@ print("standalone ok")
 
 
 @pytest.mark.slow
-def test_exported_run_runs_without_msvf_rl(tmp_path):
+def test_exported_run_runs_without_msvf_rl(tmp_path, capfd):
     """Export an archived R3xSO3 VIC run, then run both artifacts in a fresh interpreter whose
     sys.path cannot reach msvf_rl, and compare with the eager actor."""
     pytest.importorskip("onnxruntime")
@@ -189,7 +190,14 @@ def test_exported_run_runs_without_msvf_rl(tmp_path):
     run = tmp_path / "run"
     shutil.copytree(BOX3D_VIC, run, ignore=shutil.ignore_patterns("eval", "export"))
     out = tmp_path / "export"
-    meta = export_policy(run, out_dir=out, n_random=2000, n_recorded=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        meta = export_policy(run, out_dir=out, n_random=2000, n_recorded=0)
+    # torch's exporter talks about itself (torchvision ops, its pytree, the shared batch axis);
+    # export silences exactly those messages, so a user sees only what concerns the policy.
+    said = [str(w.message) for w in caught] + capfd.readouterr().err.splitlines()
+    noise = ("torchvision is not installed", "LeafSpec", "The axis name: batch")
+    assert not [m for m in said if any(n in m for n in noise)], said
     assert meta["checks"]["pt2_random"]["passed"] and meta["checks"]["onnx_random"]["passed"]
     assert [i["name"] for i in meta["inputs"]] == ["x_hat", "pose"]
     assert meta["output"]["shape"] == ["batch", 12]
