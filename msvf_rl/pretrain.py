@@ -10,7 +10,8 @@ policy.nominal_limit=true policy.nominal_init=<out> [policy.freeze_nominal=true]
 from behind the fixture; same task), ``out`` then required; the first set's env options (its
 start region) are those of the evaluation.
 
-Options: ``env=<task>`` (needed for an MCAP recording; else read from the demonstrations and
+Options: ``env=<task>`` (needed for an MCAP recording made elsewhere, whose metadata does not name
+its task; else read from the demonstrations and
 checked), ``learn_rotation`` (must match the demonstrations), ``iterations`` (2000), ``lr``,
 ``seed``, ``eval_episodes``, ``num_envs``, ``threads``, ``loss`` (``relative``, the default: each
 pair's squared error divided by its target's squared size, so the slow, precise commands in front

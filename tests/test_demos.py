@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -108,7 +109,7 @@ def test_bad_demo_sets_name_the_problem(tmp_path):
     (tmp_path / "x.mcap").write_bytes(b"garbage")
     with pytest.raises(DemoError, match="cannot be read"):
         load_demos(tmp_path / "x.mcap", task="box2d")
-    with pytest.raises(DemoError, match="give env=<task>"):
+    with pytest.raises(DemoError, match="cannot be read"):
         load_demos(tmp_path / "x.mcap")
 
 
@@ -122,15 +123,17 @@ def test_mcap_recording_imports_as_demonstrations(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     td, meta = load_demos(mcap, task="box2d")
     assert meta["manifold"] == "R2xSO2" and meta["episodes"] == 2
+    # record names the task in the file: no env=<task> needed, and another task is refused
+    td_named, meta_named = load_demos(mcap)
+    assert meta_named["task"] == "box2d" and meta_named["recorded"]["epoch"] == "300"
+    torch.testing.assert_close(td_named["velocity"], td["velocity"])
+    with pytest.raises(DemoError, match="is a recording of task 'box2d', not 'box3d'"):
+        load_demos(mcap, task="box3d")
     assert td["step"][0] == 0 and int((td["step"] == 0).sum()) == 2
     # x_hat of consecutive steps and the executed velocity agree
     same_ep = td["episode"][1:] == td["episode"][:-1]
     dx = (td["x_hat"][1:] - td["x_hat"][:-1])[same_ep]
     torch.testing.assert_close(dx / meta["dt"], td["velocity"][:-1][same_ep], rtol=1e-3, atol=1e-3)
-    with pytest.raises(DemoError, match="manifold 'R2xSO2'; task 'box3d' is on 'R3xSO3'"):
-        from msvf_rl.demos import demos_from_mcap
-
-        demos_from_mcap(mcap, "box3d")
 
 
 def test_fit_lowers_the_error_and_the_prior_initialises_training(tmp_path):
@@ -282,6 +285,12 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
     with pytest.raises(FloatingPointError, match="non-finite loss at iteration 3 of 10 \\(lr=0.1\\)"):
         regress([w], loss_of, 5, iterations=10, lr=0.1)
     assert len(calls) == 4 and torch.isfinite(w).all()  # stopped there, before a NaN step
+    # With its progress bar it says nothing but the bar (float() of the loss once warned).
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        w2 = torch.nn.Parameter(torch.ones(2))
+        regress([w2], lambda idx: (w2 ** 2).sum(), 5, iterations=60, lr=0.1, desc="fit")
+    assert float(w2.detach().abs().max()) < 1.0
     # The command line: one error line, no checkpoint (lr 1e9 drives the MSVF fit to inf/NaN).
     td, summary = _record("box2d", 2)
     demos = save_demos(tmp_path / "d", td, {"task": "box2d", "manifold": "R2xSO2", **summary})

@@ -172,6 +172,16 @@ def test_record_episodes_box2d(tmp_path):
     np.testing.assert_allclose(traces[0].pose[0], pose0, atol=1e-6)
     np.testing.assert_allclose(traces[0].action[0], act["action"], atol=1e-6)
 
+    # Without metadata (as a recording made elsewhere) a demonstration loader needs the task,
+    # and a task on another manifold is refused.
+    from msvf_rl.demos import DemoError, load_demos
+
+    with pytest.raises(DemoError, match="does not name its task: give env=<task>"):
+        load_demos(path)
+    with pytest.raises(DemoError, match="manifold 'R2xSO2'; task 'box3d' is on 'R3xSO3'"):
+        load_demos(path, task="box3d")
+    assert load_demos(path, task="box2d")[1]["episodes"] == 2
+
 
 # ----------------------------------------------------------------------------- plots
 @pytest.mark.slow

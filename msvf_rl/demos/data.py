@@ -186,8 +186,6 @@ def load_demos(path, task: str | None = None, manifold: str | None = None) -> tu
         return merged, {**metas[0], "sets": metas}
     path = Path(path)
     if path.is_file() and path.suffix == ".mcap":
-        if task is None:
-            raise DemoError(f"{str(path)!r} is an MCAP recording; it does not name its task: give env=<task>")
         return demos_from_mcap(path, task)
     meta_file = path / "meta.json"
     if not meta_file.is_file():
@@ -228,19 +226,29 @@ def _check_match(meta: dict, task: str | None, manifold: str | None, where: str)
                         f"not {manifold!r} (learn_rotation must match too)")
 
 
-def demos_from_mcap(path: Path, task: str) -> tuple[TensorDict, dict]:
+def demos_from_mcap(path: Path, task: str | None = None) -> tuple[TensorDict, dict]:
     """Demonstrations from an MCAP recording in ``python -m msvf_rl.record``'s schema
     (``/object/state`` pose and x_hat, ``/policy/action`` action and command, ``/episode``).
-    A recording made elsewhere in that schema works too. The manifold is read from the x_hat
-    size; ``field`` is NaN (a recording holds no demonstrator field)."""
+    A recording made elsewhere in that schema works too. The task is ``task`` or the one the
+    recording's ``msvf_rl.run`` metadata names (``record`` writes it; both given: they must
+    agree); a recording with neither is refused. The manifold is read from the x_hat size;
+    ``field`` is NaN (a recording holds no demonstrator field)."""
     from mcap.reader import make_reader
 
-    from msvf_rl.recording.mcap_writer import TOPIC_ACTION, TOPIC_EPISODE, TOPIC_STATE, JsonDecoderFactory
+    from msvf_rl.recording.mcap_writer import (RUN_METADATA, TOPIC_ACTION, TOPIC_EPISODE, TOPIC_STATE,
+                                               JsonDecoderFactory)
 
     states, actions, episodes = {}, {}, []
     try:
         with open(path, "rb") as f:
             reader = make_reader(f, decoder_factories=[JsonDecoderFactory()])
+            recorded = next((m.metadata for m in reader.iter_metadata() if m.name == RUN_METADATA), {})
+            recorded_task = recorded.get("task")
+            if task is None and recorded_task is None:
+                raise DemoError(f"{str(path)!r} is an MCAP recording that does not name its task: give env=<task>")
+            if task is not None and recorded_task is not None and task != recorded_task:
+                raise DemoError(f"{str(path)!r} is a recording of task {recorded_task!r}, not {task!r}")
+            task = task or recorded_task
             for _, channel, message, decoded in reader.iter_decoded_messages(
                     topics=[TOPIC_STATE, TOPIC_ACTION, TOPIC_EPISODE]):
                 t = message.log_time
@@ -250,6 +258,8 @@ def demos_from_mcap(path: Path, task: str) -> tuple[TensorDict, dict]:
                     actions[t] = decoded
                 else:
                     episodes.append((t, decoded))
+    except DemoError:
+        raise
     except Exception as exc:  # noqa: BLE001 -- a truncated or foreign file
         raise DemoError(f"MCAP recording {str(path)!r} cannot be read: {exc}") from exc
     if not actions:
@@ -307,6 +317,6 @@ def demos_from_mcap(path: Path, task: str) -> tuple[TensorDict, dict]:
     n_eps = len(set(ep.tolist()))
     meta = dict(task=task, manifold=manifold, source=str(path), episodes=n_eps,
                 success_rate=sum(succ_by_ep.get(k, False) for k in set(ep.tolist())) / n_eps,
-                dt=dt_ns * 1e-9)
+                dt=dt_ns * 1e-9, **({"recorded": dict(recorded)} if recorded else {}))
     _check_match(meta, task, None, str(path))
     return td, meta

@@ -35,7 +35,9 @@ def record_run(run_dir: Path, rcfg, prog: str = "msvf_rl.record") -> tuple[Path,
     print(f"{prog}: recording {rcfg.episodes} episode(s) of epoch {pol.epoch} to {mcap}", flush=True)
     try:
         traces = record_episodes(pol.env, pol.actor, rcfg.episodes, deterministic=rcfg.deterministic,
-                                 mcap_path=mcap, video_path=vid, camera=TASK_CAMERAS[pol.cfg.env.name])
+                                 mcap_path=mcap, video_path=vid, camera=TASK_CAMERAS[pol.cfg.env.name],
+                                 metadata=dict(task=pol.cfg.env.name, learn_rotation=pol.cfg.learn_rotation,
+                                               vic=pol.cfg.vic, run=Path(run_dir).resolve(), epoch=pol.epoch))
     except KeyboardInterrupt as exc:
         print(f"{prog}: interrupted ({exc}); {mcap} holds the episodes so far", file=sys.stderr)
         raise SystemExit(130) from None

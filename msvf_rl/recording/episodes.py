@@ -93,17 +93,18 @@ def _row(td, keys) -> dict[str, np.ndarray]:
 
 def record_episodes(env, actor, episodes: int, *, deterministic: bool = True,
                     mcap_path: str | Path | None = None, video_path: str | Path | None = None,
-                    camera: str | int = -1, frame_every: int = 2, size=(240, 320)) -> list[EpisodeTrace]:
+                    camera: str | int = -1, frame_every: int = 2, size=(240, 320),
+                    metadata: dict | None = None) -> list[EpisodeTrace]:
     """Run ``episodes`` episodes of ``actor`` in env 0 of ``env``, one after the other.
 
     MCAP log time is simulation time: episode k starts one control step after episode k - 1
-    ended. The video gets every ``frame_every``-th control step (real-time playback). On
+    ended. ``metadata`` goes into the MCAP as its ``msvf_rl.run`` record. The video gets every ``frame_every``-th control step (real-time playback). On
     SIGINT/SIGTERM the loop stops after the current step, the files are finalised, and then
     ``KeyboardInterrupt`` is raised.
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-    from msvf_rl.recording.mcap_writer import McapRecorder, SceneLogger
+    from msvf_rl.recording.mcap_writer import RUN_METADATA, McapRecorder, SceneLogger
     from msvf_rl.training.interrupts import deferred_interrupt
     from msvf_rl.recording.video import FrameRenderer, VideoWriter
 
@@ -117,7 +118,10 @@ def record_episodes(env, actor, episodes: int, *, deterministic: bool = True,
         stop = stack.enter_context(deferred_interrupt())
         log = None
         if mcap_path is not None:
-            log = SceneLogger(stack.enter_context(McapRecorder(mcap_path)), cenv)
+            recorder = stack.enter_context(McapRecorder(mcap_path))
+            if metadata:
+                recorder.write_metadata(RUN_METADATA, metadata)
+            log = SceneLogger(recorder, cenv)
         video = stack.enter_context(VideoWriter(video_path, fps=1.0 / (dt * frame_every))) if video_path else None
         renderer = None
         stack.enter_context(torch.no_grad())

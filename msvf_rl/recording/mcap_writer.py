@@ -33,6 +33,9 @@ topic                       schema                      content
                                                         ``success``, ``done``
 ==========================  ==========================  ============================================
 
+``python -m msvf_rl.record`` also writes one metadata record, ``msvf_rl.run`` (``task``,
+``learn_rotation``, ``vic``, ``run``, ``epoch``), which the demonstration loader reads.
+
 The file is always finalised (summary and footer written): ``McapRecorder.close`` runs from
 ``finally``, and ``deferred_interrupt`` turns SIGINT/SIGTERM into a flag that the recording
 loop polls between steps, so it stops at a message boundary instead of dying mid-chunk.
@@ -75,6 +78,9 @@ TOPIC_PARTS = "/policy/parts"
 TOPIC_GAINS = "/controller/gains"
 TOPIC_STATE = "/object/state"
 TOPIC_EPISODE = "/episode"
+# Metadata record naming what was recorded ("task", "learn_rotation", "vic", "run", "epoch"), so
+# that ``python -m msvf_rl.pretrain demos=<file>.mcap`` needs no env=<task> for our own files.
+RUN_METADATA = "msvf_rl.run"
 
 _ARRAY = {"type": "array", "items": {"type": "number"}}
 
@@ -155,6 +161,10 @@ class McapRecorder:
         cid = self._channel(topic, schema_name, register, "json")
         data = json.dumps({k: _jsonable(v) for k, v in payload.items()}).encode()
         self._add(cid, topic, data, t_ns)
+
+    def write_metadata(self, name: str, values: dict) -> None:
+        """An MCAP metadata record (string to string), e.g. ``RUN_METADATA``."""
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
 
     def close(self) -> None:
         if self._closed:

@@ -87,7 +87,7 @@ def regress(params, loss_of, n: int, *, iterations: int, lr: float, batch_size: 
         if bar is not None:
             bar.update(1)
             if it % 50 == 0:
-                bar.set_postfix(loss=f"{float(loss):.4f}")
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")  # (float() of a grad tensor warns)
     if bar is not None:
         bar.close()
 
