@@ -91,6 +91,21 @@ def check_demo_sets(cfg) -> None:
         load_demo_option("sac.demos", cfg.sac.demos, cfg.env.name)
 
 
+def check_env_options(cfg) -> None:
+    """Build the run's composer task once (its MJCF only: no physics step, no batched env), so a
+    bad env option (a ``start_region`` key the task has not, a start range it cannot place the
+    object in, a clearance) is a ``ConfigError`` naming it, before the run directory exists."""
+    from msvf_rl.build import env_kwargs
+    from msvf_rl.envs.registry import make_task
+
+    kw = env_kwargs(cfg)
+    kw.pop("force_obs")  # an option of the TorchRL env, not of the task
+    try:
+        make_task(cfg.env.name, **kw)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"env={cfg.env.name}: {exc}") from None
+
+
 def precheck(argv: list[str]) -> list[str]:
     """Everything that can be checked before Hydra creates the run directory, in seconds (no
     env is built, torchrl is not imported): a bad value ends here with one line and leaves no
@@ -118,6 +133,7 @@ def precheck(argv: list[str]) -> list[str]:
         validate_config(cfg)
         if not cfg.resume:
             check_demo_sets(cfg)
+            check_env_options(cfg)
         if not cfg.resume and any(cfg.policy.get(k) for k in ("nominal_init", "freeze_nominal", "bc_init")):
             from msvf_rl.training.pretrain import prior_config  # imports the training stack
 
@@ -162,6 +178,7 @@ def main(cfg) -> float | None:
 
             prior_config(cfg)  # the MSVF options of policy.nominal_init's checkpoint
             check_demo_sets(cfg)  # a sweep's job, which the precheck does not see
+            check_env_options(cfg)
     except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
     tb = f"; tensorboard --logdir {run_dir / 'tensorboard'}" if cfg.tensorboard else ""

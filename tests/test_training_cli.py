@@ -73,10 +73,19 @@ def error_line(proc) -> str:
         ("ppo.target_kl=-0.1", ["ppo.target_kl=-0.1", "must be > 0", "null for none"]),
         ("ppo.critic_warmup_epochs=-1", ["ppo.critic_warmup_epochs=-1", ">= 0"]),
         ("policy.nominal_init=no_nominal.pt", ["policy.nominal_init=no_nominal.pt", "does not exist"]),
+        # Hydra accepts any "+key"; one outside an open dict would be carried along and never read
+        ("+ppo.entropy_coeff=0", ["'ppo.entropy_coeff'", "did you mean 'ppo.entropy_coef'"]),
+        ("+env.push.step=3", ["'env.push.step'", "valid options"]),
+        # MSVF options and env options once failed with a traceback after the run dir existed
+        ("+policy.msvf.stepz=4", ["policy.msvf.stepz is not an MSVF option", "did you mean 'steps'", "kappa"]),
+        ("+policy.msvf.steps=0", ["policy.msvf (steps=0)", "steps must be >= 1"]),
+        ("+policy.msvf.speed=fast", ["unknown speed 'fast'", "min_softplus"]),
+        ("policy=mlp +policy.msvf.steps=4", ["policy.msvf.steps", "policy='mlp' has none", "msvf_residual"]),
+        ("+env.start_region.q=[0,1]", ["env=box2d: unknown start_region key 'q'", "['theta', 'x', 'y']"]),
     ],
 )
 def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
-    proc = run_cli("msvf_rl.train", override, f"hydra.run.dir={tmp_path / 'run'}", timeout=120)
+    proc = run_cli("msvf_rl.train", *override.split(), f"hydra.run.dir={tmp_path / 'run'}", timeout=300)
     line = error_line(proc)
     for s in must_contain:
         assert s in line, line

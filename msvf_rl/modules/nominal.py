@@ -8,6 +8,7 @@ coordinates, before the adjoint.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Sequence
 
@@ -18,7 +19,8 @@ from msvf_rl.geometry import POSE_DIM, ROTATION_SLICE, TANGENT_DIM, goal_tangent
 from msvf_rl.geometry.rotations import check_finite, check_quat, check_shape
 from msvf_rl.modules.residual import check_features, is_traced
 
-__all__ = ["LinearNominal", "MSVFNominal", "ROTATION_SLICE", "PULLBACK_SOLVERS", "solve_unrolled"]
+__all__ = ["LinearNominal", "MSVFNominal", "MSVF_OPTIONS", "ROTATION_SLICE", "PULLBACK_SOLVERS", "check_msvf_options",
+           "solve_unrolled"]
 
 
 # Explicit Runge-Kutta schemes in which stage i is evaluated at y + h * c_i * k_{i-1}
@@ -485,3 +487,27 @@ class MSVFNominal(nn.Module):
         y0 = self.flow(torch.zeros(1, self.dim, dtype=p.dtype, device=p.device))
         n2 = (y0 * y0).sum()
         return self.fix_center_w * n2 + self.fix_center_v * torch.log(n2 + self.fix_center_alpha)
+
+
+# The keyword options of MSVFNominal a config may set (policy.msvf.<option>): all but the
+# manifold and the goal pose, which the task decides.
+MSVF_OPTIONS: tuple[str, ...] = tuple(
+    p for p in inspect.signature(MSVFNominal.__init__).parameters if p not in ("self", "manifold", "goal_pose"))
+
+
+def check_msvf_options(options, key: str = "policy.msvf") -> None:
+    """Raise ``ValueError`` naming the first bad MSVF option of ``options`` (a mapping of
+    ``MSVF_OPTIONS``): an unknown name (with the closest spelling and the valid names) or a value
+    the constructor refuses (``steps=0``, ``speed=fast``, a kappa out of range), so a config
+    fails when it is checked, not when the actor is built. Builds one small MSVF to check."""
+    from msvf_rl.registry import did_you_mean
+
+    for name in options:
+        if name not in MSVF_OPTIONS:
+            raise ValueError(f"{key}.{name} is not an MSVF option{did_you_mean(name, MSVF_OPTIONS)}; "
+                             f"valid: {', '.join(MSVF_OPTIONS)}")
+    try:
+        MSVFNominal("R3xSO3", **dict(options))
+    except (TypeError, ValueError) as exc:
+        given = ", ".join(f"{k}={v!r}" for k, v in options.items())
+        raise ValueError(f"{key} ({given}): {exc}") from None

@@ -39,15 +39,19 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
     """Reject a misspelt override key before Hydra runs, listing the valid keys.
 
     Hydra itself rejects unknown keys of a structured config, but its message does not say
-    what the valid keys are. Group choices (``env=``, ``policy=``) and values are left to
+    what the valid keys are, and it accepts any ``+key`` silently (``+ppo.entropy_coeff=0``
+    would be ignored): a ``+`` key is checked like any other. Group choices (``env=``, ``policy=``) and values are left to
     Hydra and ``validate_config``, which list their valid options.
     """
     keys = _schema_keys(schema)
     for arg in argv:
         if arg.startswith("-") or "=" not in arg:
             continue
-        key = arg.split("=", 1)[0]
-        if key[:1] in "+~" or key.split("/")[0].split(".")[0] == "hydra":
+        # "+key" adds a key the config does not hold: only inside an open dict (policy.msvf.*,
+        # env.start_region.*) or a group (+experiment=vic) is that meaningful; anywhere else
+        # the value would be carried along and never read.
+        key = arg.split("=", 1)[0].lstrip("+~")
+        if key.split("/")[0].split(".")[0] == "hydra":
             continue
         if key in groups or key in keys:
             continue
@@ -58,7 +62,17 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
         # a truncated key (sac.utd) means the key it begins; otherwise the closest spelling
         prefix = [k for k in keys if k.startswith(key)][:1]
         maybe = f" (did you mean {prefix[0]!r}?)" if prefix else did_you_mean(key, list(keys) + list(groups))
-        fail(prog, f"unknown option {key!r}{maybe}; valid options: {', '.join(valid)} (and their sub-keys, e.g. ppo.lr_actor)")
+        fail(prog, f"unknown option {key!r}{maybe}; valid options: {', '.join(valid)}{_sub_keys_hint(keys)}")
+
+
+def _sub_keys_hint(keys: dict[str, object]) -> str:
+    """How the schema's nested keys are spelt, from the schema itself (train: ``ppo.lr_actor``;
+    evaluate has only the open ``env`` dict)."""
+    nested = [k for k in keys if k.startswith("ppo.")] or [k for k in keys if "." in k]
+    if nested:
+        return f" (and their sub-keys, e.g. {nested[0]})"
+    open_dicts = [k for k, tp in keys.items() if getattr(tp, "__origin__", None) is dict]
+    return f" (and keys under {', '.join(open_dicts)})" if open_dicts else ""
 
 
 def check_composition(prog: str, argv: list[str], config_name: str):

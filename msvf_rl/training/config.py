@@ -290,6 +290,30 @@ def validate_config(cfg) -> None:
                                       noise_floor=cfg.policy.get("noise_floor", 0.05))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    _validate_msvf_options(cfg)
+
+
+def _validate_msvf_options(cfg) -> None:
+    """``policy.msvf.<option>`` (an open dict, set with Hydra's ``+``): only for a method with an
+    MSVF nominal, and only MSVFNominal's options with values it takes."""
+    options = cfg.policy.get("msvf") or {}
+    if not options:
+        return
+    method = registry.method(cfg.policy.method)
+    first = next(iter(options))
+    if not method.has_msvf:
+        with_msvf = " or ".join(m for m in METHODS if registry.method(m).has_msvf)
+        raise ConfigError(f"policy.msvf.{first}: the policy.msvf options configure the MSVF nominal; "
+                          f"policy={method.name!r} has none: use policy={with_msvf}, or drop them")
+    from omegaconf import OmegaConf
+
+    from msvf_rl.modules.nominal import check_msvf_options  # torch: only when options are given
+
+    try:
+        check_msvf_options(OmegaConf.to_container(options, resolve=True) if OmegaConf.is_config(options)
+                           else dict(options))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def _validate_sac(cfg) -> None:
