@@ -76,6 +76,7 @@ def main(argv: list[str]) -> None:
     from msvf_rl.demos import DemoError, load_demos
     from msvf_rl.envs import make_env
     from msvf_rl.modules import MSVFNominal, find_msvf, make_actor
+    from msvf_rl.modules.nominal import check_msvf_options
     from msvf_rl.training.evaluation import run_episodes
     from msvf_rl.training.pretrain import fit_msvf, save_nominal
 
@@ -95,9 +96,10 @@ def main(argv: list[str]) -> None:
         fail(PROG, "learn_rotation=false: the demonstrations hold full-pose commands; fit a full-pose prior")
     msvf_kwargs = OmegaConf.to_container(cfg.policy.msvf, resolve=True)
     try:
-        msvf = MSVFNominal(manifold, **msvf_kwargs)
-    except (TypeError, ValueError) as exc:
-        fail(PROG, f"policy.msvf={msvf_kwargs}: {exc}")
+        check_msvf_options(msvf_kwargs)
+    except ValueError as exc:
+        fail(PROG, str(exc))
+    msvf = MSVFNominal(manifold, **msvf_kwargs)
     out = Path(cfg.out) if cfg.out else (demos_path / "nominal.pt" if demos_path.is_dir()
                                          else demos_path.with_suffix(".nominal.pt"))
     # The env gives the limits (and checks the task exists) before minutes of fitting.

@@ -301,6 +301,12 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "msvf_rl.pretrain: error: the regression diverged" in proc.stderr and "nothing written" in proc.stderr
     assert not out.exists() and not out.with_suffix(".json").exists()
+    # A misspelt MSVF option: the one check train's config uses, before any fitting.
+    proc = subprocess.run([sys.executable, "-m", "msvf_rl.pretrain", f"demos={demos}", f"out={out}",
+                           "+policy.msvf.stepz=4"], capture_output=True, text=True, env=ENV, cwd=REPO, timeout=900)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "policy.msvf.stepz is not an MSVF option (did you mean 'steps'?)" in proc.stderr.strip().splitlines()[-1]
+    assert not out.exists()
 
 
 def test_the_starting_noise_scan_runs_each_log_std_and_stops_at_the_largest_kept(monkeypatch):
