@@ -260,6 +260,36 @@ def test_every_policy_variant_trains_with_sac(overrides, tmp_path):
 
 
 @pytest.mark.slow
+def test_sac_collects_from_env_workers_and_closes_them_after_an_error(tmp_path, monkeypatch):
+    """env.workers=2: the ParallelEnv's [workers, envs, time] batch becomes n-step transitions
+    (it once failed to unpack); an error in the loop still closes the worker processes, which
+    had kept the process alive after the traceback."""
+    envs = []
+    real_make_env = sac.make_env
+
+    def make_env(cfg):
+        env, info = real_make_env(cfg)
+        envs.append(env)
+        return env, info
+
+    def fail_after_the_first_epoch(*args, **kwargs):
+        raise RuntimeError("planted after epoch 1")
+
+    monkeypatch.setattr(sac, "make_env", make_env)
+    monkeypatch.setattr(sac, "snapshot_and_evaluate", fail_after_the_first_epoch)
+    cfg = compose_config([*TINY, "epochs=2", "env.workers=2"])
+    with pytest.raises(RuntimeError, match="planted after epoch 1"):
+        sac.train(cfg, tmp_path)
+    chunk = torch.load(tmp_path / "replay" / "epoch_1.pt", weights_only=False)
+    assert chunk["batch_size"] == [20]  # 2 workers x 1 env x 10 steps
+    gammas = chunk["transitions"]["gamma"].flatten()
+    assert all(min(abs(g - 0.99), abs(g - 0.99 ** 2)) < 1e-6 for g in gammas.tolist())
+    # one env per worker, 10 steps, no episode ends: only each env's last step has one reward
+    assert torch.nonzero(gammas > 0.985).flatten().tolist() == [9, 19]
+    assert type(envs[0]).__name__ == "ParallelEnv" and envs[0].is_closed
+
+
+@pytest.mark.slow
 def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
     """``python -m msvf_rl.train algo=sac`` killed with SIGKILL after its second checkpoint,
     then ``resume=``: the same networks, temperature, optimiser state and RNG as a run never

@@ -130,6 +130,15 @@ def make_env(cfg):
     return env, info
 
 
+def close_collection(collector, env) -> None:
+    """Shut the collector and the env down, after an error too: the live worker processes of
+    a ``ParallelEnv`` (``env.workers > 1``) would otherwise keep the process from exiting."""
+    try:
+        collector.shutdown()
+    finally:
+        env.close(raise_if_closed=False)  # the collector may have closed it already
+
+
 def make_models(cfg, info: dict, run_dir: Path, fresh: bool, device: torch.device):
     """Actor, critic, value normaliser; a fresh run may start from a prior fitted to
     demonstrations (``policy.nominal_init``/``bc_init``; what was done goes to prior_init.json)."""
@@ -329,6 +338,5 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
                 logs.scalars(row, progress.epoch, ep)
     finally:
         logs.close()
-    collector.shutdown()
-    env.close(raise_if_closed=False)  # the collector may have closed it already
+        close_collection(collector, env)
     return row

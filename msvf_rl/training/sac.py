@@ -43,7 +43,7 @@ from msvf_rl.training.config import ConfigError
 from msvf_rl.training.divergence import TrainingDiverged, check_finite, diverged_in_epoch
 from msvf_rl.training.interrupts import deferred_interrupt
 from msvf_rl.training.logs import SAC_LOSS_COLUMNS, RunLogs
-from msvf_rl.training.ppo import (Progress, _mean_log_std, configure_torch, episode_metrics, make_env, make_models,
+from msvf_rl.training.ppo import (Progress, _mean_log_std, close_collection, configure_torch, episode_metrics, make_env, make_models,
                                   prior_metrics, snapshot_and_evaluate)
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, epoch_of
 
@@ -277,6 +277,7 @@ def train_epoch(u: Update, batches, buffer, demos, progress: Progress, info: dic
     cfg = u.cfg
     t0 = time.perf_counter()
     data = next(batches)
+    data = data.reshape(-1, data.shape[-1])  # [envs, time], also for ParallelEnv's [W, n, T]
     t_collect = time.perf_counter() - t0
     chunk = transitions(cfg, data)
     buffer.extend(chunk)
@@ -363,6 +364,5 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
                 logs.scalars(row, progress.epoch, ep)
     finally:
         logs.close()
-    collector.shutdown()
-    env.close(raise_if_closed=False)
+        close_collection(collector, env)
     return row
