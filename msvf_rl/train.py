@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing
 import sys
+import warnings
 from pathlib import Path
 
 import hydra
@@ -96,7 +97,12 @@ def check_env_options(cfg) -> None:
     bad env option (a ``start_region`` key the task has not, a start range it cannot place the
     object in, a clearance) is a ``ConfigError`` naming it, before the run directory exists."""
     from msvf_rl.build import env_kwargs
-    from msvf_rl.envs.registry import make_task
+
+    with warnings.catch_warnings():
+        # The first torchrl import, here in __main__ before Hydra's job: Python's default filter
+        # would show torchrl's import-time DeprecationWarnings about its own classes.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from msvf_rl.envs.registry import make_task
 
     kw = env_kwargs(cfg)
     kw.pop("force_obs")  # an option of the TorchRL env, not of the task
