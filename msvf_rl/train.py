@@ -113,9 +113,9 @@ def check_env_options(cfg) -> None:
 
 
 def precheck(argv: list[str]) -> list[str]:
-    """Everything that can be checked before Hydra creates the run directory, in seconds (no
-    env is built, torchrl is not imported): a bad value ends here with one line and leaves no
-    folder behind. Returns extra overrides: a resume writes into the run it resumes (its Hydra
+    """Everything that can be checked before Hydra creates the run directory, in seconds: a bad
+    value ends here with one line and leaves no folder behind. The config checks come first,
+    before torchrl is imported; the env options last, by building the composer task. Returns extra overrides: a resume writes into the run it resumes (its Hydra
     log appended to <run>/train.log, its .hydra/ left as the original run wrote it) instead
     of a new, empty outputs/<time>_... folder."""
     check_overrides(PROG, argv, TrainConfig, groups=CONFIG_GROUPS)
