@@ -10,9 +10,8 @@ policy.nominal_limit=true policy.nominal_init=<out> [policy.freeze_nominal=true]
 from behind the fixture; same task), ``out`` then required; the first set's env options (its
 start region) are those of the evaluation.
 
-Options: ``env=<task>`` (needed for an MCAP recording made elsewhere, whose metadata does not name
-its task; else read from the demonstrations and
-checked), ``learn_rotation`` (must match the demonstrations), ``iterations`` (2000), ``lr``,
+Options: ``env=<task>`` (needed for an MCAP recording made elsewhere, whose metadata does not
+name its task; else read from the demonstrations and checked), ``learn_rotation`` (must match the demonstrations), ``iterations`` (2000), ``lr``,
 ``seed``, ``eval_episodes``, ``num_envs``, ``threads``, ``loss`` (``relative``, the default: each
 pair's squared error divided by its target's squared size, so the slow, precise commands in front
 of the opening count as much as the fast approach; ``scaled``: the plain squared error of the
@@ -75,8 +74,8 @@ def main(argv: list[str]) -> None:
 
     from msvf_rl.demos import DemoError, load_demos
     from msvf_rl.envs import make_env
-    from msvf_rl.modules import MSVFNominal, find_msvf, make_actor
-    from msvf_rl.modules.nominal import check_msvf_options
+    from msvf_rl.modules import find_msvf, make_actor
+    from msvf_rl.modules.nominal import msvf_from_options
     from msvf_rl.training.evaluation import run_episodes
     from msvf_rl.training.pretrain import fit_msvf, save_nominal
 
@@ -96,10 +95,9 @@ def main(argv: list[str]) -> None:
         fail(PROG, "learn_rotation=false: the demonstrations hold full-pose commands; fit a full-pose prior")
     msvf_kwargs = OmegaConf.to_container(cfg.policy.msvf, resolve=True)
     try:
-        check_msvf_options(msvf_kwargs)
+        msvf = msvf_from_options(msvf_kwargs, manifold)
     except ValueError as exc:
         fail(PROG, str(exc))
-    msvf = MSVFNominal(manifold, **msvf_kwargs)
     out = Path(cfg.out) if cfg.out else (demos_path / "nominal.pt" if demos_path.is_dir()
                                          else demos_path.with_suffix(".nominal.pt"))
     # The env gives the limits (and checks the task exists) before minutes of fitting.

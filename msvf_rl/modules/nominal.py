@@ -19,7 +19,7 @@ from msvf_rl.geometry import POSE_DIM, ROTATION_SLICE, TANGENT_DIM, goal_tangent
 from msvf_rl.geometry.rotations import check_finite, check_quat, check_shape
 from msvf_rl.modules.residual import check_features, is_traced
 
-__all__ = ["LinearNominal", "MSVFNominal", "MSVF_OPTIONS", "ROTATION_SLICE", "PULLBACK_SOLVERS", "check_msvf_options",
+__all__ = ["LinearNominal", "MSVFNominal", "MSVF_OPTIONS", "ROTATION_SLICE", "PULLBACK_SOLVERS", "msvf_from_options",
            "solve_unrolled"]
 
 
@@ -495,11 +495,12 @@ MSVF_OPTIONS: tuple[str, ...] = tuple(
     p for p in inspect.signature(MSVFNominal.__init__).parameters if p not in ("self", "manifold", "goal_pose"))
 
 
-def check_msvf_options(options, key: str = "policy.msvf") -> None:
-    """Raise ``ValueError`` naming the first bad MSVF option of ``options`` (a mapping of
-    ``MSVF_OPTIONS``): an unknown name (with the closest spelling and the valid names) or a value
-    the constructor refuses (``steps=0``, ``speed=fast``, a kappa out of range), so a config
-    fails when it is checked, not when the actor is built. Builds one small MSVF to check."""
+def msvf_from_options(options, manifold: str = "R3xSO3", key: str = "policy.msvf") -> MSVFNominal:
+    """The ``MSVFNominal`` of ``options`` (a mapping of ``MSVF_OPTIONS``) on ``manifold``, or a
+    ``ValueError`` naming the first bad option: an unknown name (with the closest spelling and
+    the valid names) or a value the constructor refuses (``steps=0``, ``speed=fast``, a kappa out
+    of range). A config check builds one and drops it, so a config fails when it is checked, not
+    when the actor is built; ``pretrain`` fits the one it gets."""
     from msvf_rl.registry import did_you_mean
 
     for name in options:
@@ -507,7 +508,7 @@ def check_msvf_options(options, key: str = "policy.msvf") -> None:
             raise ValueError(f"{key}.{name} is not an MSVF option{did_you_mean(name, MSVF_OPTIONS)}; "
                              f"valid: {', '.join(MSVF_OPTIONS)}")
     try:
-        MSVFNominal("R3xSO3", **dict(options))
+        return MSVFNominal(manifold, **dict(options))
     except (TypeError, ValueError) as exc:
         given = ", ".join(f"{k}={v!r}" for k, v in options.items())
         raise ValueError(f"{key} ({given}): {exc}") from None

@@ -98,9 +98,9 @@ def record_episodes(env, actor, episodes: int, *, deterministic: bool = True,
     """Run ``episodes`` episodes of ``actor`` in env 0 of ``env``, one after the other.
 
     MCAP log time is simulation time: episode k starts one control step after episode k - 1
-    ended. ``metadata`` goes into the MCAP as its ``msvf_rl.run`` record. The video gets every ``frame_every``-th control step (real-time playback). On
-    SIGINT/SIGTERM the loop stops after the current step, the files are finalised, and then
-    ``KeyboardInterrupt`` is raised.
+    ended. ``metadata`` goes into the MCAP as its ``msvf_rl.run`` record. The video gets every
+    ``frame_every``-th control step (real-time playback). On SIGINT/SIGTERM the loop stops after
+    the current step, the files are finalised, and then ``KeyboardInterrupt`` is raised.
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 

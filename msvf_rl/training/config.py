@@ -307,10 +307,10 @@ def _validate_msvf_options(cfg) -> None:
                           f"policy={method.name!r} has none: use policy={with_msvf}, or drop them")
     from omegaconf import OmegaConf
 
-    from msvf_rl.modules.nominal import check_msvf_options  # torch: only when options are given
+    from msvf_rl.modules.nominal import msvf_from_options  # torch: only when options are given
 
     try:
-        check_msvf_options(OmegaConf.to_container(options, resolve=True) if OmegaConf.is_config(options)
+        msvf_from_options(OmegaConf.to_container(options, resolve=True) if OmegaConf.is_config(options)
                            else dict(options))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None

@@ -43,8 +43,8 @@ from msvf_rl.training.config import ConfigError
 from msvf_rl.training.divergence import TrainingDiverged, check_finite, diverged_in_epoch
 from msvf_rl.training.interrupts import deferred_interrupt
 from msvf_rl.training.logs import SAC_LOSS_COLUMNS, RunLogs
-from msvf_rl.training.ppo import (Progress, _mean_log_std, close_collection, configure_torch, episode_metrics, make_env, make_models,
-                                  prior_metrics, snapshot_and_evaluate)
+from msvf_rl.training.ppo import (Progress, _mean_log_std, close_collection, configure_torch, episode_metrics,
+                                  make_env, make_models, prior_metrics, snapshot_and_evaluate)
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, epoch_of
 
 __all__ = ["InsertionSACLoss", "make_qvalue", "replay_keys", "target_entropy", "train"]
