@@ -2,6 +2,7 @@
 defaults:
   - evaluate_schema
   - override hydra/job_logging: stdout  # no log file: these commands write only their results
+  - override hydra/help: run_reader    # --help lists this command's keys, not the training groups
   - _self_
 run: null
 episodes: 1000

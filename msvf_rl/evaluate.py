@@ -3,7 +3,7 @@
 ``python -m msvf_rl.evaluate run=<run_dir> episodes=1000 deterministic=false [epoch=N]``
 writes ``<run_dir>/eval/epoch_<N>[_det][_noise<S>][_<tag>].json`` (``epoch=last``: the latest snapshot). Env overrides for stress tests:
 ``clearance=0.002``, ``+env.start_region.x=[-0.99,-0.8]`` (with ``tag=behind``),
-``env.max_steps=N`` and a mid-episode push ``+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0]``
+``+env.max_steps=N`` and a mid-episode push ``+env.push.step=25 +env.push.impulse=[0.0,0.5,0.0]``
 (velocity change of the object in m/s and rad/s before control step 25 of every episode;
 task option ``push``, msvf_rl/envs/task_base.py; with ``tag=push``). ``noise_scale=0.3``
 multiplies the policy's learned action std (result ``epoch_<N>_noise0.3.json``): how much
@@ -22,7 +22,7 @@ import hydra
 import torch
 
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, fail
-from msvf_rl.training.config import ConfigError, EvaluateConfig, register_configs
+from msvf_rl.training.config import EVAL_ENV_OVERRIDES, ConfigError, EvaluateConfig, register_configs
 from msvf_rl.training.run_files import CheckpointError, DiskFullError
 
 PROG = "msvf_rl.evaluate"
@@ -45,6 +45,6 @@ def main(ecfg) -> None:
 
 
 if __name__ == "__main__":
-    check_overrides(PROG, sys.argv[1:], EvaluateConfig)
+    check_overrides(PROG, sys.argv[1:], EvaluateConfig, open_keys={"env": EVAL_ENV_OVERRIDES})
     check_run_target(PROG, check_composition(PROG, sys.argv[1:], "evaluate"))
     main()

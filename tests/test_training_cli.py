@@ -148,6 +148,32 @@ def test_command_on_a_missing_run_creates_nothing(module, tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["cwd"] and list(cwd.iterdir()) == []
 
 
+@pytest.mark.parametrize(
+    "module, override, must_contain",
+    [
+        # Hydra's own message suggested "+env=box3d", which fails too: evaluate takes the run's task
+        ("msvf_rl.evaluate", "env=box3d", ["env=box3d is not valid", "env.start_region, env.max_steps, env.push",
+                                           "+env.<key>=<value>"]),
+        ("msvf_rl.evaluate", "+env=box3d", ["env=box3d is not valid", "env.start_region"]),
+        ("msvf_rl.train", "policy.msvf=3", ["policy.msvf=3 is not valid", "+policy.msvf.<key>=<value>"]),
+    ],
+)
+def test_open_dict_given_a_value_is_one_clear_line(module, override, must_contain, tmp_path):
+    line = error_line(run_cli(module, override, cwd=tmp_path, timeout=120))
+    for s in must_contain:
+        assert s in line, line
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("module", ["msvf_rl.evaluate", "msvf_rl.record", "msvf_rl.plot_fields"])
+def test_help_of_a_run_reading_command_lists_its_keys_not_the_training_groups(module, tmp_path):
+    proc = run_cli(module, "--help", cwd=tmp_path, timeout=120, check_rc=0)
+    assert "run=<run_dir>" in proc.stdout and "episodes:" in proc.stdout and "threads:" in proc.stdout
+    # the training groups (env=, policy=, algo=) are not these commands' options
+    assert "Configuration groups" not in proc.stdout and "policy:" not in proc.stdout, proc.stdout
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_resume_from_missing_or_corrupt_checkpoint_fails_and_keeps_files(tmp_path):
     run = tmp_path / "run"
     run.mkdir()

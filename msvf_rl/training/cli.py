@@ -35,13 +35,20 @@ def _schema_keys(schema, prefix: str = "") -> dict[str, object]:
     return out
 
 
-def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] = ()) -> None:
+def _is_open_dict(tp) -> bool:
+    return getattr(tp, "__origin__", None) is dict
+
+
+def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] = (),
+                    open_keys: dict[str, tuple[str, ...]] | None = None) -> None:
     """Reject a misspelt override key before Hydra runs, listing the valid keys.
 
     Hydra itself rejects unknown keys of a structured config, but its message does not say
     what the valid keys are, and it accepts any ``+key`` silently (``+ppo.entropy_coeff=0``
     would be ignored): a ``+`` key is checked like any other. Group choices (``env=``, ``policy=``) and values are left to
-    Hydra and ``validate_config``, which list their valid options.
+    Hydra and ``validate_config``, which list their valid options. An open dict field given a
+    plain value (evaluate's ``env=box3d``) is refused, naming its keys (``open_keys``) where
+    the command knows them: Hydra's own message would suggest ``+env=box3d``, which is wrong too.
     """
     keys = _schema_keys(schema)
     for arg in argv:
@@ -50,13 +57,19 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
         # "+key" adds a key the config does not hold: only inside an open dict (policy.msvf.*,
         # env.start_region.*) or a group (+experiment=vic) is that meaningful; anywhere else
         # the value would be carried along and never read.
-        key = arg.split("=", 1)[0].lstrip("+~")
+        key, value = arg.split("=", 1)
+        key = key.lstrip("+~")
         if key.split("/")[0].split(".")[0] == "hydra":
             continue
+        if key in keys and _is_open_dict(keys[key]) and not value.strip().startswith("{"):
+            sub = (open_keys or {}).get(key)
+            valid = f" ({', '.join(f'{key}.{k}' for k in sub)})" if sub else ""
+            fail(prog, f"{key}={value} is not valid: {key} holds keys{valid}, given as +{key}.<key>=<value>, "
+                       "not a value")
         if key in groups or key in keys:
             continue
         # keys inside an open dict field (e.g. policy.msvf.steps, env.start_region.x)
-        if any(key.startswith(k + ".") for k, tp in keys.items() if getattr(tp, "__origin__", None) is dict):
+        if any(key.startswith(k + ".") for k, tp in keys.items() if _is_open_dict(tp)):
             continue
         valid = sorted(set(groups) | {k for k in keys if "." not in k})
         # a truncated key (sac.utd) means the key it begins; otherwise the closest spelling
@@ -71,7 +84,7 @@ def _sub_keys_hint(keys: dict[str, object]) -> str:
     nested = [k for k in keys if k.startswith("ppo.")] or [k for k in keys if "." in k]
     if nested:
         return f" (and their sub-keys, e.g. {nested[0]})"
-    open_dicts = [k for k, tp in keys.items() if getattr(tp, "__origin__", None) is dict]
+    open_dicts = [k for k, tp in keys.items() if _is_open_dict(tp)]
     return f" (and keys under {', '.join(open_dicts)})" if open_dicts else ""
 
 

@@ -181,6 +181,10 @@ class TrainConfig:
     progress: bool = True
 
 
+# The env options an evaluation may override (EvaluateConfig.env); the task itself is the run's.
+EVAL_ENV_OVERRIDES = ("start_region", "max_steps", "push")
+
+
 @dataclass
 class EvaluateConfig:
     run: Optional[str] = None

@@ -19,7 +19,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from msvf_rl.training.config import ConfigError, TrainConfig, validate_config
+from msvf_rl.training.config import EVAL_ENV_OVERRIDES, ConfigError, TrainConfig, validate_config
 from msvf_rl.training.run_files import (CheckpointError, atomic_write_text, load_checkpoint, load_run_config,
                                         result_path, snapshots)
 
@@ -149,7 +149,6 @@ EVALUATE_PROG = "msvf_rl.evaluate"
 # noise_dims: the dims without noise get their std times this (under 1e-6 m/s: the mean action
 # in effect; a zero std is not a valid Normal).
 MEAN_ACTION_STD_FACTOR = 1e-6
-EVAL_ENV_OVERRIDES = ("start_region", "max_steps", "push")
 
 
 def select_epoch(epoch, snaps: dict, run_dir) -> int:
