@@ -48,6 +48,7 @@ from torch import nn
 from msvf_rl.geometry import POSITION_DIM, TANGENT_DIM
 from msvf_rl.modules.nominal import MSVFNominal
 from msvf_rl.modules.policy import ResidualPolicyMean
+from msvf_rl.training.cli import print_help_if_asked
 
 PROG = "msvf_rl.export"
 FORMATS = ("pt2", "onnx")
@@ -352,6 +353,7 @@ def export_policy(run_dir, epoch: int | None = None, formats=FORMATS, out_dir=No
 
 
 def _parse(argv: list[str]) -> dict:
+    print_help_if_asked(PROG, argv, __doc__, _OPTIONS)
     opts = dict(_OPTIONS)
     for arg in argv:
         key, sep, value = arg.partition("=")

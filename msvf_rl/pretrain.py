@@ -61,7 +61,7 @@ class PretrainConfig:
 
 
 def main(argv: list[str]) -> None:
-    cfg = parse_dotlist(PROG, argv, PretrainConfig)
+    cfg = parse_dotlist(PROG, argv, PretrainConfig, doc=__doc__)
     if not cfg.demos:
         fail(PROG, "demos=<dir> is required (written by python -m msvf_rl.demos, or an .mcap recording)")
     if cfg.iterations < 1 or cfg.eval_episodes < 0 or cfg.num_envs < 1:

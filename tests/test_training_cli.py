@@ -174,6 +174,18 @@ def test_help_of_a_run_reading_command_lists_its_keys_not_the_training_groups(mo
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("module, flag, default", [("msvf_rl.demos", "--help", "episodes: 10"),
+                                                   ("msvf_rl.pretrain", "-h", "iterations: 2000"),
+                                                   ("msvf_rl.export", "--help", "format: both")])
+def test_key_value_commands_answer_help_with_their_keys(module, flag, default, tmp_path):
+    # they once answered --help with "argument '--help' is not key=value"
+    proc = run_cli(module, flag, cwd=tmp_path, timeout=120, check_rc=0)
+    assert proc.stdout.startswith(f"{module}: ") and f"python -m {module}" in proc.stdout  # its docstring
+    assert "Options (key=value; defaults)" in proc.stdout
+    assert default in proc.stdout, proc.stdout
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_resume_from_missing_or_corrupt_checkpoint_fails_and_keeps_files(tmp_path):
     run = tmp_path / "run"
     run.mkdir()

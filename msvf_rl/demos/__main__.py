@@ -38,7 +38,7 @@ class DemosConfig:
 
 
 def main(argv: list[str]) -> None:
-    cfg = parse_dotlist(PROG, argv, DemosConfig)
+    cfg = parse_dotlist(PROG, argv, DemosConfig, doc=__doc__)
     from msvf_rl.envs.registry import available_tasks
 
     if cfg.env not in available_tasks():

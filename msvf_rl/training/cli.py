@@ -134,13 +134,30 @@ def check_run_target(prog: str, cfg) -> None:
         fail(prog, f"threads={cfg.threads} is not valid; it must be >= 0 (0 = torch's default)")
 
 
-def parse_dotlist(prog: str, argv: list[str], schema):
+HELP_FLAGS = ("-h", "--help")
+
+
+def print_help_if_asked(prog: str, argv: list[str], doc: str | None, defaults: dict) -> None:
+    """``--help`` of the key=value commands (demos, pretrain, export): the module docstring,
+    then every key with its default; exits 0. Without it ``--help`` was "not key=value"."""
+    if not any(a in HELP_FLAGS for a in argv):
+        return
+    from omegaconf import OmegaConf
+
+    print(f"{prog}: {(doc or '').strip()}\n\nOptions (key=value; defaults):\n\n"
+          f"{OmegaConf.to_yaml(OmegaConf.create(defaults)).rstrip()}")
+    raise SystemExit(0)
+
+
+def parse_dotlist(prog: str, argv: list[str], schema, doc: str | None = None):
     """``key=value`` arguments typed by a dataclass ``schema``, for the commands that need no Hydra
     run directory (demos, pretrain): unknown keys and wrong types end with one error line. A
-    leading ``+`` is accepted (and ignored) as in Hydra overrides."""
+    leading ``+`` is accepted (and ignored) as in Hydra overrides; ``--help`` prints ``doc`` and
+    the schema's defaults."""
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
+    print_help_if_asked(prog, argv, doc, OmegaConf.to_container(OmegaConf.structured(schema)))
     for arg in argv:
         if "=" not in arg or arg.startswith("-"):
             fail(prog, f"argument {arg!r} is not key=value")
