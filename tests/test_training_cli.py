@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -343,6 +344,10 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
     assert [r["epoch"] for r in rows] == ["1", "2", "3", "4"]
     # Evaluated: the last epoch of each call (1, 4) and every eval_every=2; the others empty.
     assert [r["eval_success"] != "" for r in rows] == [True, True, False, True]
+    # progress=false still reports each snapshot epoch, on the console and in <run>/train.log
+    assert "epoch 1/1: " in first.stdout and "evaluation (4 episodes) success " in first.stdout
+    logged = re.findall(r"epoch (\d+/\d+): .*evaluation \(4 episodes\)", (run / "train.log").read_text())
+    assert logged == ["1/1", "2/4", "4/4"]
     assert [r["eval_steps"] != "" for r in rows] == [True, True, False, True]
     assert float(rows[1]["eval_success"]) == json.loads((run / "eval" / "train_epoch_2.json").read_text())["success_rate"]
 

@@ -1,5 +1,7 @@
 """Where a training epoch's row goes: ``metrics.csv`` (always), TensorBoard and Weights & Biases
-(through ``torchrl.record.loggers``), and the progress bar.
+(through ``torchrl.record.loggers``), the progress bar, and at snapshot epochs one log line
+(logger ``msvf_rl.train``: the console and Hydra's ``<run>/train.log``), so a run with
+``progress=false`` (a cluster job's log) still says how it is doing.
 
 ``metrics.csv`` stays msvf_rl's own ``CSVLog`` (one file, one row per epoch, a header fixed by
 the config, rows after the checkpoint dropped on resume): torchrl's ``CSVLogger`` writes one
@@ -8,6 +10,7 @@ file per scalar and cannot truncate a resumed run's rows.
 
 from __future__ import annotations
 
+import logging
 import math
 import warnings
 from pathlib import Path
@@ -22,6 +25,7 @@ PPO_LOSS_COLUMNS = ("loss_objective", "clip_fraction", "kl_approx", "entropy", "
 # SACLoss' outputs averaged over the epoch's updates (NaN in warm-up epochs).
 SAC_LOSS_COLUMNS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
 EVAL_COLUMNS = ("eval_success", "eval_steps")  # filled at snapshot epochs only
+log = logging.getLogger("msvf_rl.train")
 
 
 def metrics_columns(cfg) -> list[str]:
@@ -46,6 +50,16 @@ def metrics_columns(cfg) -> list[str]:
     if method.has_msvf:
         cols.append("center_error")
     return cols + list(EVAL_COLUMNS)
+
+
+def snapshot_line(cfg, epoch: int, row: dict, ep: dict) -> str:
+    """The log line of a snapshot epoch: the epoch's training episodes, the quick evaluation
+    (when ``eval_episodes`` > 0) and the training time so far."""
+    train = ("no training episode ended" if ep["episodes"] == 0 else
+             f"training episodes success {ep['success']:.2f}, steps {ep['steps']:.1f}")
+    evaluation = (f"; evaluation ({cfg.eval_episodes} episodes) success {row['eval_success']:.2f}, "
+                  f"steps {row['eval_steps']:.1f}" if "eval_success" in row else "")
+    return f"epoch {epoch}/{cfg.epochs}: {train}{evaluation}; {row['wall_s'] / 60:.1f} min"
 
 
 def progress_postfix(ep: dict, fps: float) -> str:
@@ -85,12 +99,17 @@ class RunLogs:
         if not resumed:
             write_run_metadata(run_dir, cfg)
         self.loggers = _scalar_loggers(cfg, run_dir)
-        self.bar = None
+        self.cfg = cfg
+        self.bar = self._redirect = None
         if cfg.progress:
             from tqdm.auto import tqdm
+            from tqdm.contrib.logging import logging_redirect_tqdm
 
             desc = f"{cfg.env.name}/{cfg.policy.method}/{cfg.algo.name}"
             self.bar = tqdm(total=cfg.epochs, initial=start_epoch, desc=desc, unit="epoch")
+            # the console's log lines go above the bar instead of through it
+            self._redirect = logging_redirect_tqdm()
+            self._redirect.__enter__()
 
     def scalars(self, row: dict, epoch: int, ep: dict) -> None:
         """The row's finite numbers to TensorBoard/W&B, and one step of the bar."""
@@ -100,8 +119,12 @@ class RunLogs:
         if self.bar is not None:
             self.bar.update(1)
             self.bar.set_postfix_str(progress_postfix(ep, row["fps"]))
+        if epoch % self.cfg.eval_every == 0 or epoch == self.cfg.epochs:
+            log.info(snapshot_line(self.cfg, epoch, row, ep))
 
     def close(self) -> None:
+        if self._redirect is not None:
+            self._redirect.__exit__(None, None, None)
         if self.bar is not None:
             self.bar.close()
         for logger in self.loggers:
