@@ -18,7 +18,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from msvf_rl import registry
-from msvf_rl.training.run_files import CSVLog, write_run_metadata
+from msvf_rl.training.run_files import CSVLog, is_snapshot_epoch, write_run_metadata
 
 # ClipPPOLoss's outputs averaged over the epoch's updates, in the order it returns them.
 PPO_LOSS_COLUMNS = ("loss_objective", "clip_fraction", "kl_approx", "entropy", "loss_entropy", "loss_critic")
@@ -119,7 +119,7 @@ class RunLogs:
         if self.bar is not None:
             self.bar.update(1)
             self.bar.set_postfix_str(progress_postfix(ep, row["fps"]))
-        if epoch % self.cfg.eval_every == 0 or epoch == self.cfg.epochs:
+        if is_snapshot_epoch(self.cfg, epoch):
             log.info(snapshot_line(self.cfg, epoch, row, ep))
 
     def close(self) -> None:

@@ -36,7 +36,7 @@ from msvf_rl.training.evaluation import run_episodes
 from msvf_rl.training.interrupts import deferred_interrupt
 from msvf_rl.training.logs import RunLogs
 from msvf_rl.training.pretrain import init_from_prior
-from msvf_rl.training.run_files import atomic_write_text
+from msvf_rl.training.run_files import atomic_write_text, is_snapshot_epoch
 
 __all__ = ["InsertionPPOLoss", "episode_metrics", "load_resume_state", "quick_evaluate", "train"]
 
@@ -260,7 +260,7 @@ def prior_metrics(actor, x_hat, info: dict) -> dict:
 def snapshot_and_evaluate(cfg, run_dir: Path, epoch: int, actor, info: dict) -> dict:
     """At snapshot epochs: ``policy/epoch_N.pt`` and, with ``eval_episodes``, the quick
     evaluation (``eval/train_epoch_N.json``); returns the row's eval columns."""
-    if epoch % cfg.eval_every and epoch != cfg.epochs:
+    if not is_snapshot_epoch(cfg, epoch):
         return {}
     save_snapshot(run_dir, epoch, actor, info)
     if cfg.eval_episodes == 0:

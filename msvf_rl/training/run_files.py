@@ -228,6 +228,12 @@ def epoch_of(path: str | Path, prefix: str = "epoch_") -> int | None:
     return int(m.group(1)) if m else None
 
 
+def is_snapshot_epoch(cfg, epoch: int) -> bool:
+    """Whether training writes ``policy/epoch_N.pt`` (and evaluates it) after ``epoch``: every
+    ``eval_every`` epochs and the last one."""
+    return epoch % cfg.eval_every == 0 or epoch == cfg.epochs
+
+
 def snapshots(run_dir: Path) -> dict[int, Path]:
     """``{epoch: path}`` of a run's policy snapshots (``policy/epoch_N.pt``), in epoch order."""
     found = {epoch_of(p): p for p in (Path(run_dir) / "policy").glob("epoch_*.pt")}
