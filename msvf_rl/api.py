@@ -38,13 +38,22 @@ def compose_config(overrides: list[str] | tuple[str, ...] = (), config_name: str
     schemas and runs Hydra's compose API itself, so it works in any process (it does not touch
     an already initialised Hydra). ``return_hydra_config``: with the ``hydra`` node too (the
     sweeper's and launcher's settings, as ``python -m msvf_rl.train -m`` sees them).
-    ``validate=False``: composed and typed only, for a caller that edits the config first and
-    then runs ``msvf_rl.training.config.validate_config`` itself."""
+    Override keys are checked as on the command line (a misspelt or ``+`` key the config does
+    not read is a ``ConfigError`` naming the valid keys). ``validate=False``: composed and typed
+    only, for a caller that edits the config first and then runs
+    ``msvf_rl.training.config.validate_config`` itself."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from msvf_rl.training.config import register_configs, validate_config
+    from msvf_rl.training.cli import override_problem
+    from msvf_rl.training.config import CONFIG_GROUPS, ConfigError, TrainConfig, register_configs, validate_config
 
+    if validate and config_name == "config":
+        # the CLI's check: Hydra would take "+ppo.entropy_coeff=0" silently and answer "vicc=true"
+        # with "use +vicc=true"
+        problem = override_problem(overrides, TrainConfig, CONFIG_GROUPS)
+        if problem:
+            raise ConfigError(problem)
     register_configs()
     if GlobalHydra.instance().is_initialized():
         # e.g. inside a @hydra.main app: compose with a fresh instance, then restore it

@@ -18,7 +18,8 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail, quote_override
-from msvf_rl.training.config import ConfigError, TrainConfig, check_algo_overrides, register_configs, validate_config
+from msvf_rl.training.config import (CONFIG_GROUPS, ConfigError, TrainConfig, check_algo_overrides, register_configs,
+                                     validate_config)
 from msvf_rl.training.divergence import TrainingDiverged
 from msvf_rl.training.run_files import CheckpointError, DiskFullError, checkpoint_epoch, load_checkpoint, load_run_config
 
@@ -30,7 +31,6 @@ register_configs()
 # runs on this machine; everything else is the run's own configuration.
 RESUME_OVERRIDES = ("epochs", "threads", "progress")
 # The config groups of conf/ an override may name (env=box3d, +experiment=vic).
-CONFIG_GROUPS = ("env", "policy", "ppo", "algo", "experiment")
 
 
 def resumed_config(cfg, overridden: set[str], load_checkpoint_too: bool = False):

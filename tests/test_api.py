@@ -38,6 +38,14 @@ def test_compose_config_from_python():
     assert msvf_rl.compose_config().env.name == "box2d"
     with pytest.raises(Exception, match="policy.lamda"):
         msvf_rl.compose_config(["policy.lamda=0.5"])
+    # the command line's key check: Hydra took a "+" key silently, and said "use +vicc=true"
+    from msvf_rl.training.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"'ppo.entropy_coeff' \(did you mean 'ppo.entropy_coef'\?\)"):
+        msvf_rl.compose_config(["+ppo.entropy_coeff=0"])
+    with pytest.raises(ConfigError, match=r"unknown option 'vicc' \(did you mean 'vic'\?\)"):
+        msvf_rl.compose_config(["vicc=true"])
+    assert msvf_rl.compose_config(["+policy.msvf.steps=4"]).policy.msvf.steps == 4  # an open dict takes new keys
 
 
 def test_build_env_and_actor_from_config_and_keywords():

@@ -63,7 +63,7 @@ def test_every_documented_option_is_one_the_cli_takes(where, cli, words, capsys)
         unknown = [w for w in pairs if w.split("=", 1)[0] not in _OPTIONS]
         assert not unknown, f"{where}: {unknown} not among {list(_OPTIONS)}"
         return
-    from msvf_rl.train import CONFIG_GROUPS
+    from msvf_rl.training.config import CONFIG_GROUPS
 
     groups = CONFIG_GROUPS if cli == "train" else ()
     try:

@@ -41,7 +41,16 @@ def _is_open_dict(tp) -> bool:
 
 def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] = (),
                     open_keys: dict[str, tuple[str, ...]] | None = None) -> None:
-    """Reject a misspelt override key before Hydra runs, listing the valid keys.
+    """The command-line end of :func:`override_problem`: its message as one error line."""
+    problem = override_problem(argv, schema, groups, open_keys)
+    if problem:
+        fail(prog, problem)
+
+
+def override_problem(argv, schema, groups: tuple[str, ...] = (),
+                     open_keys: dict[str, tuple[str, ...]] | None = None) -> str | None:
+    """What is wrong with the override keys (a misspelt key, with the valid keys), or None;
+    checked before Hydra runs (and by ``msvf_rl.compose_config``).
 
     Hydra itself rejects unknown keys of a structured config, but its message does not say
     what the valid keys are, and it accepts any ``+key`` silently (``+ppo.entropy_coeff=0``
@@ -64,8 +73,8 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
         if key in keys and _is_open_dict(keys[key]) and not value.strip().startswith("{"):
             sub = (open_keys or {}).get(key)
             valid = f" ({', '.join(f'{key}.{k}' for k in sub)})" if sub else ""
-            fail(prog, f"{key}={value} is not valid: {key} holds keys{valid}, given as +{key}.<key>=<value>, "
-                       "not a value")
+            return (f"{key}={value} is not valid: {key} holds keys{valid}, given as +{key}.<key>=<value>, "
+                    "not a value")
         if key in groups or key in keys:
             continue
         # keys inside an open dict field (e.g. policy.msvf.steps, env.start_region.x)
@@ -75,7 +84,8 @@ def check_overrides(prog: str, argv: list[str], schema, groups: tuple[str, ...] 
         # a truncated key (sac.utd) means the key it begins; otherwise the closest spelling
         prefix = [k for k in keys if k.startswith(key)][:1]
         maybe = f" (did you mean {prefix[0]!r}?)" if prefix else did_you_mean(key, list(keys) + list(groups))
-        fail(prog, f"unknown option {key!r}{maybe}; valid options: {', '.join(valid)}{_sub_keys_hint(keys)}")
+        return f"unknown option {key!r}{maybe}; valid options: {', '.join(valid)}{_sub_keys_hint(keys)}"
+    return None
 
 
 def _sub_keys_hint(keys: dict[str, object]) -> str:

@@ -181,6 +181,9 @@ class TrainConfig:
     progress: bool = True
 
 
+# The Hydra config groups of the training config (conf/<group>/).
+CONFIG_GROUPS = ("env", "policy", "ppo", "algo", "experiment")
+
 # The env options an evaluation may override (EvaluateConfig.env); the task itself is the run's.
 EVAL_ENV_OVERRIDES = ("start_region", "max_steps", "push")
 
