@@ -216,6 +216,11 @@ def test_cli_rejects_an_unknown_only_word(main, tmp_path, capsys):
 def test_experiments_module_names_its_commands(capsys):
     assert experiments_main(["train"]) == 2
     assert "python -m msvf_rl.experiments {grid,ablation,offpolicy,priors} [options]; got 'train'" in capsys.readouterr().err
+    for flag in ("--help", "-h"):  # it once answered --help as an unknown command, with status 2
+        assert experiments_main([flag]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith("usage: python -m msvf_rl.experiments {grid,ablation,offpolicy,priors}")
+        assert "benchmarks/prior_ablation.py" in out and "<command> --help" in out
 
 
 def test_ablation_dry_run_lists_every_run_with_its_command(tmp_path, capsys):

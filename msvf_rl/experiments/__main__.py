@@ -14,9 +14,13 @@ COMMANDS = {"grid": grid_main, "ablation": ablation_main, "offpolicy": offpolicy
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    usage = f"usage: python -m msvf_rl.experiments {{{','.join(COMMANDS)}}} [options]"
+    if argv[:1] in (["-h"], ["--help"]):
+        print(f"{usage}\n\n{__doc__.strip()}\n\n`python -m msvf_rl.experiments <command> --help` lists its options.")
+        return 0
     if not argv or argv[0] not in COMMANDS:
         got = repr(argv[0]) if argv else "nothing"
-        print(f"usage: python -m msvf_rl.experiments {{{','.join(COMMANDS)}}} [options]; got {got} "
+        print(f"{usage}; got {got} "
               f"(--help after a command lists its options)", file=sys.stderr)
         return 2
     return COMMANDS[argv[0]](argv[1:], prog=f"python -m msvf_rl.experiments {argv[0]}")
