@@ -32,8 +32,12 @@ def clip_by_norm(v: np.ndarray, max_norm: float) -> np.ndarray:
     return v
 
 
+# K_min / K_nominal and K_max / K_nominal: the thesis' linear map g of the gain actions, -1 -> K_min, +1 -> K_max.
+STIFFNESS_FACTORS = (0.5, 2.0)
+
+
 def stiffness_from_action(
-    a_gains: np.ndarray, kp_nominal: np.ndarray, low: float = 0.5, high: float = 2.0
+    a_gains: np.ndarray, kp_nominal: np.ndarray, low: float = STIFFNESS_FACTORS[0], high: float = STIFFNESS_FACTORS[1]
 ) -> np.ndarray:
     """Variable impedance: map gain actions in [-1, 1] linearly to [low*kp, high*kp].
 

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from msvf_rl import registry
+from msvf_rl.control.osc import STIFFNESS_FACTORS
 
 Field = Callable[[np.ndarray], np.ndarray]  # (N, 2) positions -> (N, 2) velocity commands
 
@@ -87,7 +88,10 @@ def plot_gains(gains: np.ndarray, dt: float, labels: Sequence[str] | None = None
         ax.plot(t, gains[:, i], label=label, linewidth=1.3)
     ax.set(xlabel="time [s]", ylabel="gain action (tanh)", ylim=(-1.05, 1.05), title=title)
     ax.axhline(0.0, color="grey", linewidth=0.6)
-    ax.secondary_yaxis("right", functions=(lambda a: 1.25 + 0.75 * a, lambda k: (k - 1.25) / 0.75)
+    # the env's map (stiffness_from_action), unclipped here so that the axis stays invertible
+    low, high = STIFFNESS_FACTORS
+    mid, half = (low + high) / 2, (high - low) / 2
+    ax.secondary_yaxis("right", functions=(lambda a: mid + half * a, lambda k: (k - mid) / half)
                        ).set_ylabel("K / K nominal")
     ax.legend(loc="best", ncol=len(labels), fontsize="small")
     return _save(fig, path)
