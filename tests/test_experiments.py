@@ -442,14 +442,19 @@ def test_ablation_reads_the_grid_settings_arms_from_the_grid_archive_until_it_tr
     row = next(line for line in text.splitlines() if line.startswith("| linear_today |"))
     # The grid's 200-epoch snapshot lies beyond the ablation's 150 epochs: not a first >= 0.95.
     assert "0.935 " in row and "(n=2)" in row and row.endswith("| s0: >50, s1: 50 |")
-    assert "box3d linear_today (2 seeds)" in text
+    assert "box3d linear_today (2 seeds: 0, 1)" in text
     assert next(line for line in text.splitlines() if line.startswith("| msvf_today |")).count("| - ") == 9  # no grid run of its own
-    # Once the ablation has evaluated its own run of that arm, the grid's are no longer read.
-    own = next(r for r in specs if r.entry.name == "box3d_linear_today" and r.seed == 0)
-    (own.dir / "eval").mkdir(parents=True)
-    (own.dir / "eval" / "epoch_50.json").write_text(json.dumps({"success_rate": 0.5, "mean_steps": 300.0}))
-    row = next(line for line in ablation.markdown(specs, grid_archive).splitlines() if line.startswith("| linear_today |"))
-    assert "0.500 (n=1)" in row and "linear_today (2 seeds)" not in ablation.markdown(specs, grid_archive)
+    # The ablation's own evaluated run of a seed replaces the grid's run of that seed; the other
+    # seeds still come from the grid (it has seeds 0-1 of the Franka tasks, the ablation trains
+    # seed 2: reading all or nothing once dropped the grid's two seeds).
+    for seed, rate in ((0, 0.5), (2, 0.8)):
+        own = next(r for r in specs if r.entry.name == "box3d_linear_today" and r.seed == seed)
+        (own.dir / "eval").mkdir(parents=True)
+        (own.dir / "eval" / "epoch_50.json").write_text(json.dumps({"success_rate": rate, "mean_steps": 300.0}))
+    text = ablation.markdown(specs, grid_archive)
+    row = next(line for line in text.splitlines() if line.startswith("| linear_today |"))
+    assert "| 0.757 " in row and "(n=3)" in row, row  # (0.5 + 0.97 + 0.8) / 3
+    assert "box3d linear_today (1 seed: 1)" in text and "(2 seeds" not in text
 
 
 def test_a_study_run_whose_training_fails_still_has_its_snapshots_evaluated(tmp_path, monkeypatch):

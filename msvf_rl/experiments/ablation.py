@@ -151,7 +151,7 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
 
 def markdown(specs: list[RunSpec], grid_archive: Path = GRID_ARCHIVE) -> str:
     """The ablation's section of docs/results.md ("What makes the prior help"); the arms of
-    ``GRID_ARMS`` that no run of ``specs`` has evaluated yet come from ``grid_archive``."""
+    ``GRID_ARMS`` take from ``grid_archive`` each seed that no run of ``specs`` has evaluated yet."""
     out = ["## What makes the prior help (ablation, issue #23)", "",
            f"`python benchmarks/prior_ablation.py`: {', '.join(TASKS)}, seeds {', '.join(map(str, SEEDS))}, "
            f"{EPOCHS} epochs x 10,000 env steps, thesis PPO settings, {EPISODES:,} stochastic episodes per "
@@ -168,11 +168,14 @@ def markdown(specs: list[RunSpec], grid_archive: Path = GRID_ARCHIVE) -> str:
     borrowed = []
     for task, arms in by_task.items():
         for arm, method in GRID_ARMS.items():
-            if any(eval_results(r) for r in arms.get(arm, [])):
-                continue
-            if rs := [r for r in archived_grid_runs(f"{task}_baseline", method, grid_archive) if eval_results(r)]:
-                arms[arm] = rs
-                borrowed.append(f"{task} {arm} ({len(rs)} seeds)")
+            # per seed: the grid has seeds 0-1 of the Franka tasks, the ablation trains seed 2
+            own = {r.seed: r for r in arms.get(arm, []) if eval_results(r)}
+            grid = {r.seed: r for r in archived_grid_runs(f"{task}_baseline", method, grid_archive)
+                    if r.seed not in own and eval_results(r)}
+            if grid:
+                arms[arm] = [{**own, **grid}[s] for s in sorted({**own, **grid})]
+                borrowed.append(f"{task} {arm} ({len(grid)} seed{'s' if len(grid) > 1 else ''}: "
+                                f"{', '.join(map(str, grid))})")
     if borrowed:
         out += [f"Read from the reproduction grid's archived runs ({grid_archive}, the same settings and seeds, "
                 f"300 epochs, snapshots every 50: no @25, first >= 0.95 at 50-epoch resolution): "
