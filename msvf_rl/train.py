@@ -30,7 +30,6 @@ register_configs()
 # What a resumed run may change on the command line: its epoch budget (it may grow) and how it
 # runs on this machine; everything else is the run's own configuration.
 RESUME_OVERRIDES = ("epochs", "threads", "progress")
-# The config groups of conf/ an override may name (env=box3d, +experiment=vic).
 
 
 def resumed_config(cfg, overridden: set[str], load_checkpoint_too: bool = False):

@@ -20,8 +20,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not argv or argv[0] not in COMMANDS:
         got = repr(argv[0]) if argv else "nothing"
-        print(f"{usage}; got {got} "
-              f"(--help after a command lists its options)", file=sys.stderr)
+        print(f"{usage}; got {got} (--help after a command lists its options)", file=sys.stderr)
         return 2
     return COMMANDS[argv[0]](argv[1:], prog=f"python -m msvf_rl.experiments {argv[0]}")
 

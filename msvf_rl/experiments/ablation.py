@@ -173,7 +173,8 @@ def markdown(specs: list[RunSpec], grid_archive: Path = GRID_ARCHIVE) -> str:
             grid = {r.seed: r for r in archived_grid_runs(f"{task}_baseline", method, grid_archive)
                     if r.seed not in own and eval_results(r)}
             if grid:
-                arms[arm] = [{**own, **grid}[s] for s in sorted({**own, **grid})]
+                merged = {**own, **grid}
+                arms[arm] = [merged[s] for s in sorted(merged)]
                 borrowed.append(f"{task} {arm} ({len(grid)} seed{'s' if len(grid) > 1 else ''}: "
                                 f"{', '.join(map(str, grid))})")
     if borrowed:
