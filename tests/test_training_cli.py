@@ -100,6 +100,8 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
         ("epochs=-1", "epochs=-1 is not valid; it must be > 0"),
         ("clearance=1", "clearance=1.0 is not valid; it must be in (0, 0.05) metres"),
         ("threads=-2", "threads=-2 is not valid; it must be >= 0"),
+        # numpy's SeedSequence once refused it with a traceback, after the run dir was made
+        ("seed=-1", "seed=-1 is not valid; it must be an integer in [0, 2**63)"),
         ("device=cuda", "device=cuda but torch.cuda.is_available() is False"),
         ("resume=missing_run", "resume=missing_run does not exist"),
         ("sac.batch_size=64", "sac.batch_size: sac settings, but algo=ppo trains with the ppo.* settings"),
@@ -147,6 +149,17 @@ def test_command_on_a_missing_run_creates_nothing(module, tmp_path):
     line = error_line(run_cli(module, f"run={run}", cwd=cwd, timeout=120))
     assert f"run={run} does not exist" in line
     assert [p.name for p in tmp_path.iterdir()] == ["cwd"] and list(cwd.iterdir()) == []
+
+
+@pytest.mark.parametrize("module", ["msvf_rl.evaluate", "msvf_rl.record", "msvf_rl.demos", "msvf_rl.pretrain"])
+def test_negative_seed_of_every_seeded_command_is_one_clear_line(module, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text("env: {name: box2d}\n")  # enough for evaluate/record's run= check
+    args = [f"run={run}"] if module in ("msvf_rl.evaluate", "msvf_rl.record") else ["env=box2d"]
+    line = error_line(run_cli(module, *args, "seed=-3", cwd=tmp_path, timeout=120))
+    assert "seed=-3 is not valid; it must be an integer in [0, 2**63)" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"] and [p.name for p in run.iterdir()] == ["config.yaml"]
 
 
 @pytest.mark.parametrize(

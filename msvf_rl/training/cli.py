@@ -142,6 +142,14 @@ def check_run_target(prog: str, cfg) -> None:
         fail(prog, f"episodes={cfg.episodes} is not valid; it must be > 0")
     if cfg.threads < 0:
         fail(prog, f"threads={cfg.threads} is not valid; it must be >= 0 (0 = torch's default)")
+    check_seed(prog, cfg)
+
+
+def check_seed(prog: str, cfg) -> None:
+    from msvf_rl.training.config import seed_problem
+
+    if "seed" in cfg and (problem := seed_problem("seed", cfg.seed)):
+        fail(prog, problem)
 
 
 HELP_FLAGS = ("-h", "--help")
@@ -174,6 +182,8 @@ def parse_dotlist(prog: str, argv: list[str], schema, doc: str | None = None):
     argv = [a.lstrip("+") for a in argv]
     check_overrides(prog, argv, schema)
     try:
-        return OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.from_dotlist(argv))
+        cfg = OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.from_dotlist(argv))
     except (OmegaConfBaseException, ValueError) as exc:
         fail(prog, str(exc).splitlines()[0])
+    check_seed(prog, cfg)
+    return cfg
