@@ -3,7 +3,7 @@
 ``python -m msvf_rl.report outputs/ [multirun/] --out report [--epoch 300]`` writes
 ``<out>/tables.md`` (thesis tables 5.1/5.2 form, mean ± 95 % CI over seeds, thesis values in
 brackets; the methods ranked per task beside the thesis' ranking) and ``<out>/learning_curves_<block>.png``.
-A seed trained twice counts once (the latest run; the others are listed), and evaluations with
+A seed trained twice counts once (the latest run that finished an epoch; the others are listed), and evaluations with
 different episode counts are not averaged (the cell says so).
 """
 
@@ -50,8 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         md += "\n## Method ordering (mean steps to insert; thesis table 5.1 beside)\n\n" + ordering
     duplicates = duplicates_markdown(runs)
     if duplicates:
-        md += "\n## Runs not counted\n\nSeeds trained more than once count once (the latest run):\n\n" + duplicates
-        print(f"msvf_rl.report: seeds trained more than once count once (the latest run):\n{duplicates}",
+        md += "\n## Runs not counted\n\nSeeds trained more than once count once (the latest run that finished an epoch):\n\n" + duplicates
+        print(f"msvf_rl.report: seeds trained more than once count once (the latest run that finished an epoch):\n{duplicates}",
               end="", file=sys.stderr)
     md += "\n## Cost\n\n" + cost_markdown(runs) + "\n"
     (args.out / "tables.md").write_text(md)

@@ -549,7 +549,24 @@ def test_report_counts_a_seed_trained_twice_once(tmp_path):
     out = tmp_path / "report"
     assert main([str(tmp_path), "--out", str(out), "--no-thesis"]) == 0
     md = (out / "tables.md").read_text()
-    assert "## Runs not counted" in md and f"counted {new}; not counted (older): {old}" in md
+    assert "## Runs not counted" in md and f"counted {new}; not counted: {old} (older)" in md
+
+
+def test_report_a_run_killed_before_its_first_epoch_does_not_shadow_the_finished_one(tmp_path):
+    from omegaconf import OmegaConf
+
+    from msvf_rl.training.config import TrainConfig
+    from msvf_rl.training.report import duplicates_markdown, find_runs, tables_markdown
+
+    done = _report_run(tmp_path, "done", "msvf_residual", 0, 300, 60.0, 100, mtime=1_000)
+    killed = tmp_path / "killed"  # what train leaves when stopped before an epoch ends
+    killed.mkdir()
+    OmegaConf.save(OmegaConf.structured(TrainConfig), killed / "config.yaml")
+    (killed / "metrics.csv").write_text("epoch,frames,wall_s\n")
+    runs = find_runs([tmp_path])
+    assert [r.path for r in runs] == [done] and runs[0].duplicates == [killed]
+    assert "| msvf_residual | 60.00 (n=1) @300" in tables_markdown(runs, with_thesis=False)
+    assert f"not counted: {killed} (no epoch finished)" in duplicates_markdown(runs)
 
 
 def test_report_does_not_average_mixed_episode_counts(tmp_path):

@@ -4,7 +4,7 @@ curves drawn from the same runs are msvf_rl.experiments.curves.
 A run is grouped by (block, env, method); ``block`` is the thesis table block the run belongs
 to: baseline, fixed_rotation (learn_rotation=false), vic, force_obs, gains_only, with the
 clearance appended when it is not the default (e.g. ``vic_c0.002``). A cell's n counts seeds:
-of several runs of one (env, method, block, seed) only the latest counts (``find_runs``), and
+of several runs of one (env, method, block, seed) only the latest with a finished epoch counts (``find_runs``), and
 evaluations of different episode counts are never averaged into one cell.
 """
 
@@ -52,7 +52,8 @@ class Run:
     curve: dict[int, dict] = field(default_factory=dict)  # epoch -> result used for curves
     wall_s: float | None = None
     frames: int | None = None
-    duplicates: list[Path] = field(default_factory=list)  # older runs of the same key, not counted
+    duplicates: list[Path] = field(default_factory=list)  # other runs of the same key, not counted
+    empty_duplicates: list[Path] = field(default_factory=list)  # those of them with no finished epoch
 
     @property
     def key(self) -> tuple[str, str, str, int]:
@@ -117,25 +118,36 @@ def _written_at(run: Run) -> float:
     return 0.0
 
 
+def _has_epochs(run: Run) -> bool:
+    """Whether the run finished an epoch (a row in metrics.csv, or an evaluation)."""
+    return bool(run.frames) or bool(run.curve)
+
+
 def unique_runs(runs: list[Run]) -> list[Run]:
-    """One run per (env, method, block, seed): the latest written; the others are listed in its
-    ``duplicates`` (a seed trained twice, e.g. the quick start then a sweep, is one sample)."""
+    """One run per (env, method, block, seed): the latest written that finished an epoch; the
+    others are listed in its ``duplicates`` (a seed trained twice, e.g. the quick start then a
+    sweep, is one sample). A run killed before its first epoch is newer but holds nothing: it
+    once shadowed the finished run of its seed and left the cell empty."""
     by_key: dict[tuple, list[Run]] = defaultdict(list)
     for r in runs:
         by_key[r.key].append(r)
     out = []
     for rs in by_key.values():
-        rs = sorted(rs, key=_written_at)
+        rs = sorted(rs, key=lambda r: (_has_epochs(r), _written_at(r)))
         latest = rs[-1]
         latest.duplicates = [r.path for r in rs[:-1]]
+        latest.empty_duplicates = [r.path for r in rs[:-1] if not _has_epochs(r)]
         out.append(latest)
     return sorted(out, key=lambda r: (r.key, str(r.path)))
 
 
 def duplicates_markdown(runs: list[Run]) -> str:
     """The runs that ``unique_runs`` left out, one line per kept run; empty if none."""
-    lines = [f"- {r.env}/{r.method}/{r.block} seed {r.seed}: counted {r.path}; not counted (older): "
-             + ", ".join(map(str, r.duplicates)) for r in runs if r.duplicates]
+    def why(r: Run, path: Path) -> str:
+        return "no epoch finished" if path in r.empty_duplicates else "older"
+
+    lines = [f"- {r.env}/{r.method}/{r.block} seed {r.seed}: counted {r.path}; not counted: "
+             + ", ".join(f"{p} ({why(r, p)})" for p in r.duplicates) for r in runs if r.duplicates]
     return "\n".join(lines) + "\n" if lines else ""
 
 
