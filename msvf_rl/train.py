@@ -189,7 +189,7 @@ def main(cfg) -> float | None:
     tb = f"; tensorboard --logdir {run_dir / 'tensorboard'}" if cfg.tensorboard else ""
     print(f"{PROG}: {'resuming' if cfg.resume else 'training'} {cfg.env.name}/{cfg.policy.method} seed {cfg.seed} "
           f"with {cfg.algo.name}, "
-          f"{cfg.epochs} epochs, threads={cfg.threads}, in {run_dir}{tb}", flush=True)
+          f"epochs={cfg.epochs}, threads={cfg.threads}, in {run_dir}{tb}", flush=True)
     try:
         from msvf_rl.training.checkpoint import load_resume_state  # heavy imports after the checks
 
@@ -201,7 +201,9 @@ def main(cfg) -> float | None:
         if cfg.resume:
             resume_state = load_resume_state(run_dir)
             if resume_state["epoch"] >= cfg.epochs:
-                print(f"{PROG}: {run_dir} already finished {resume_state['epoch']} epochs", file=sys.stderr)
+                done = resume_state["epoch"]
+                print(f"{PROG}: {run_dir} already finished its epochs={done}; nothing to train (resume={run_dir} "
+                      f"epochs=<more than {done}> trains on)", file=sys.stderr)
                 return None
         row = train(cfg, run_dir, resume_state=resume_state)
     except KeyboardInterrupt:

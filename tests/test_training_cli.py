@@ -330,7 +330,7 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
     run = tmp_path / "run"
     first = run_cli("msvf_rl.train", *SMALL, "epochs=1", f"hydra.run.dir={run}", cwd=tmp_path, check_rc=0)
     banner = first.stdout.splitlines()[0]
-    assert banner.startswith("msvf_rl.train: training box2d/msvf_residual seed 0 with ppo, 1 epochs, threads=1, in ")
+    assert banner.startswith("msvf_rl.train: training box2d/msvf_residual seed 0 with ppo, epochs=1, threads=1, in ")
     assert banner.endswith(str(run))
     for noise in ("OpenGL.acceleratesupport", "[absl]", "MUJOCO_GL="):
         assert noise not in first.stdout + first.stderr
@@ -349,7 +349,7 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
             "(only epochs, threads, progress may be given)") in error_line(refused)
 
     resumed = run_cli("msvf_rl.train", f"resume={run}", "epochs=4", cwd=tmp_path, check_rc=0)
-    assert f"msvf_rl.train: resuming box2d/msvf_residual seed 0 with ppo, 4 epochs, threads=1, in {run}" in resumed.stdout
+    assert f"msvf_rl.train: resuming box2d/msvf_residual seed 0 with ppo, epochs=4, threads=1, in {run}" in resumed.stdout
     assert [p.name for p in tmp_path.iterdir()] == ["run"]
     assert _digest(run / ".hydra") == hydra_before  # the original run's Hydra record is kept
     header, rows = _csv(run / "metrics.csv")
@@ -363,6 +363,11 @@ def test_resume_writes_into_its_run_and_metrics_keep_one_header(tmp_path):
     assert logged == ["1/1", "2/4", "4/4"]
     assert [r["eval_steps"] != "" for r in rows] == [True, True, False, True]
     assert float(rows[1]["eval_success"]) == json.loads((run / "eval" / "train_epoch_2.json").read_text())["success_rate"]
+    after = _digest(run)
+    again = run_cli("msvf_rl.train", f"resume={run}", "epochs=4", cwd=tmp_path, check_rc=0)
+    assert (f"{run} already finished its epochs=4; nothing to train (resume={run} epochs=<more than 4> "
+            "trains on)") in again.stderr
+    assert _digest(run) == after
 
 
 def test_ctrl_c_ends_with_one_line_and_an_intact_checkpoint(tmp_path):
