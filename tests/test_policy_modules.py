@@ -12,6 +12,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from msvf_rl import registry
+from msvf_rl.export import policy_mean
 from msvf_rl.modules import (ImpedanceHead, LinearNominal, MLPResidual, MSVFNominal, find_msvf,
                              make_actor, make_critic, reset_noise_reference, scale_action_std,
                              switch_off_residual_command)
@@ -196,6 +197,10 @@ def test_bad_inputs_raise():
         actor(td)
     with pytest.raises(ValueError, match="expected 2"):
         LinearNominal("R2")(torch.zeros(3, 3))
+    # One x_hat beside a batch of poses: nominal + residual would broadcast to 8 actions silently.
+    mean = policy_mean(actor)
+    with pytest.raises(ValueError, match=r"batch shapes differ \(x_hat \(1, 6\), pose \(8, 7\)\)"):
+        mean(td["x_hat"][:1], td["pose"])
 
 
 def test_find_msvf_on_plain_modules():

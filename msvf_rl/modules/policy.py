@@ -146,6 +146,11 @@ class ResidualPolicyMean(nn.Module):
             raise ValueError(f"{type(self).__name__}: got {len(inputs)} input tensors; expected "
                              + ("x_hat only" if self.residual is None else
                                 "x_hat, then the residual inputs" if n_nominal else "the residual inputs"))
+        if any(x.shape[:-1] != inputs[0].shape[:-1] for x in inputs[1:]):
+            # a (1, n) x_hat beside (B, m) residual inputs once broadcast nominal + residual silently
+            shapes = ", ".join(f"{names[i]} {tuple(x.shape)}" for i, x in enumerate(inputs))
+            raise ValueError(f"{type(self).__name__}: the inputs' batch shapes differ ({shapes}); every input "
+                             "needs the same leading dimensions")
         if n_nominal:
             check_features(inputs[0], self.nominal.dim,
                            f"{type(self.nominal).__name__}({self.nominal.manifold}) {names[0]}", self.validate)
