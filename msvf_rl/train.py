@@ -105,21 +105,63 @@ def check_env_options(cfg) -> None:
 
     kw = env_kwargs(cfg)
     kw.pop("force_obs")  # an option of the TorchRL env, not of the task
+    key = f"{cfg.env.name} {kw!r}"
+    if key in _CHECKED_ENV_OPTIONS:  # a seed sweep's jobs share their task
+        return
     try:
         make_task(cfg.env.name, **kw)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"env={cfg.env.name}: {exc}") from None
+    _CHECKED_ENV_OPTIONS.add(key)
 
 
-def precheck(argv: list[str]) -> list[str]:
+_CHECKED_ENV_OPTIONS: set[str] = set()
+
+
+def sweep_jobs(argv: list[str]) -> list[list[str]]:
+    """The override lists of a sweep's jobs, as Hydra's basic sweeper (which the joblib and
+    submitit launchers run under) expands them: ``seed=0,1 env=box2d,box3d`` is four jobs, and
+    ``+experiment=vic`` adds its ``hydra.sweeper.params`` before the command line's."""
+    from hydra import compose, initialize_config_dir
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    parser = OverridesParser.create()
+    try:
+        fixed = [o.input_line for o in parser.parse_overrides(argv) if not o.is_sweep_override()]
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3", job_name=PROG):
+            hydra_cfg = compose(config_name="config", overrides=fixed, return_hydra_config=True).hydra
+        params = [f"{k}={v}" for k, v in (hydra_cfg.sweeper.get("params") or {}).items()]
+        parsed = parser.parse_overrides(params + argv)
+    except (HydraException, OmegaConfBaseException) as exc:
+        fail(PROG, str(exc).splitlines()[0])
+    return [job for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
+
+
+def precheck(argv: list[str], config_only: bool = False) -> list[str]:
     """Everything that can be checked before Hydra creates the run directory, in seconds: a bad
     value ends here with one line and leaves no folder behind. The config checks come first,
-    before torchrl is imported; the env options last, by building the composer task. Returns extra overrides: a resume writes into the run it resumes (its Hydra
-    log appended to <run>/train.log, its .hydra/ left as the original run wrote it) instead
-    of a new, empty outputs/<time>_... folder."""
+    before torchrl is imported; the env options last, by building the composer task
+    (``config_only``: stop before them). A sweep (-m) checks each of its jobs. Returns extra
+    overrides: a resume writes into the run it resumes (its Hydra log appended to
+    <run>/train.log, its .hydra/ left as the original run wrote it) instead of a new, empty
+    outputs/<time>_... folder."""
     check_overrides(PROG, argv, TrainConfig, groups=CONFIG_GROUPS)
+    flags = [a for a in argv if a.startswith("-")]
+    if flags and set(flags) <= {"-m", "--multirun"}:
+        # Every job of the sweep is checked as its own run would be, before the first starts: a bad
+        # value in one job (seed=0,-1) once ended the sweep after the jobs before it had trained.
+        # The configuration checks of all jobs first (seconds, no torchrl), then the heavier ones.
+        jobs = sweep_jobs([a for a in argv if a not in flags])
+        for job in jobs:
+            precheck(job, config_only=True)
+        for job in jobs:
+            precheck(job)
+        return []
     cfg = check_composition(PROG, argv, "config")
-    if cfg is None:  # a sweep (-m): each job checks its own configuration
+    if cfg is None:  # other Hydra flags (--cfg, --info, ...): Hydra answers them
         return []
     try:
         if cfg.resume:
@@ -136,6 +178,8 @@ def precheck(argv: list[str]) -> list[str]:
             for o in OverridesParser.create().parse_overrides([a for a in argv if a.startswith("hydra.run.dir=")]):
                 refuse_to_overwrite(Path(str(o.value())))
         validate_config(cfg)
+        if config_only:
+            return []
         if not cfg.resume:
             check_demo_sets(cfg)
             check_env_options(cfg)

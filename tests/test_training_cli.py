@@ -102,6 +102,10 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
         ("threads=-2", "threads=-2 is not valid; it must be >= 0"),
         # numpy's SeedSequence once refused it with a traceback, after the run dir was made
         ("seed=-1", "seed=-1 is not valid; it must be an integer in [0, 2**63)"),
+        # a sweep checks every job before the first trains (its seed=0 job once trained, then -1 failed)
+        ("-m seed=0,-1", "seed=-1 is not valid; it must be an integer in [0, 2**63)"),
+        ("-m env=box2d,box9 seed=0", "Could not find 'env/box9'"),
+        ("-m policy=mlp,msvf_residual +policy.msvf.speed=min_softplus", "policy='mlp' has none"),
         ("device=cuda", "device=cuda but torch.cuda.is_available() is False"),
         ("resume=missing_run", "resume=missing_run does not exist"),
         ("sac.batch_size=64", "sac.batch_size: sac settings, but algo=ppo trains with the ppo.* settings"),
@@ -286,6 +290,18 @@ def test_killed_run_resumes_to_the_uninterrupted_result(workers, tmp_path):
     _assert_same_state(_final_state(ref), _final_state(cut))
     rows = (cut / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + epochs  # header + one row per epoch, none duplicated by the resume
+
+
+def test_sweep_jobs_expand_as_hydras_basic_sweeper_does():
+    from msvf_rl.train import sweep_jobs
+
+    assert sweep_jobs(["seed=range(2)", "env=box2d,box3d", "epochs=1"]) == [
+        ["seed=0", "env=box2d", "epochs=1"], ["seed=0", "env=box3d", "epochs=1"],
+        ["seed=1", "env=box2d", "epochs=1"], ["seed=1", "env=box3d", "epochs=1"]]
+    # an experiment's hydra.sweeper.params are jobs too: 4 tasks x 3 methods x 3 seeds
+    jobs = sweep_jobs(["+experiment=vic"])
+    assert len(jobs) == 36 and jobs[0] == ["env=box2d", "policy=mlp", "seed=0", "+experiment=vic"]
+    assert {j[0] for j in jobs} == {"env=box2d", "env=box3d", "env=franka_box", "env=franka_ubongo"}
 
 
 @pytest.mark.slow
