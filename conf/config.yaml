@@ -6,6 +6,7 @@ defaults:
   - ppo: thesis
   - _self_
   - algo: ppo   # after _self_: algo=sac sets its own num_envs/epochs/eval_every defaults
+  - override hydra/help: train   # --help: usage and examples before the groups and keys
 
 seed: 0
 device: cpu          # cpu | cuda | auto

@@ -192,6 +192,16 @@ def test_help_of_a_run_reading_command_lists_its_keys_not_the_training_groups(mo
     assert list(tmp_path.iterdir()) == []
 
 
+def test_train_help_gives_usage_and_examples_before_the_groups(tmp_path):
+    # Hydra's default header was only "train is powered by Hydra."
+    out = run_cli("msvf_rl.train", "--help", cwd=tmp_path, timeout=120, check_rc=0).stdout
+    assert out.startswith("python -m msvf_rl.train [group=option ...] [key=value ...]")
+    assert "+policy.msvf.speed=min_softplus" in out and "+experiment=vic" in out and "resume=<run_dir>" in out
+    groups = out.index("== Configuration groups ==")
+    assert out.index("env: box2d, box3d, franka_box, franka_ubongo") > groups and "lr_actor: 0.0003" in out
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("module, flag, default", [("msvf_rl.demos", "--help", "episodes: 10"),
                                                    ("msvf_rl.pretrain", "-h", "iterations: 2000"),
                                                    ("msvf_rl.export", "--help", "format: both")])
