@@ -478,3 +478,24 @@ def test_a_study_run_whose_training_fails_still_has_its_snapshots_evaluated(tmp_
     assert len(failures) == 1 and failures[0].startswith(f"{r.id}: command failed") and "diverged" in failures[0]
     assert evaluated == [(r.id, 7), (other.id, 7)]
     assert (tmp_path / "out.md").read_text() == "report"
+
+
+def test_ablation_ranks_the_seeds_beside_the_intervals(tmp_path):
+    """3 seeds of rates near the limit: the t-intervals overlap, yet every MSVF seed inserts in
+    fewer steps than every linear seed; the report says both, and says which rule decides."""
+    specs = ablation.ablation_runs(tmp_path / "root")
+    steps = {"msvf_today": (93.6, 250.0, 390.0), "linear_today": (392.0, 395.0, 398.0),
+             "linear_limited": (396.0, 398.0, 399.0), "msvf_limited": (398.5, 399.0, 399.5)}
+    for r in specs:
+        if r.entry.env == "franka_box" and (arm := ablation.arm_of(r)) in steps:
+            (r.dir / "eval").mkdir(parents=True)
+            (r.dir / "eval" / "epoch_100.json").write_text(json.dumps(
+                {"success_rate": 0.5, "mean_steps": steps[arm][r.seed]}))
+    text = ablation.markdown(specs, tmp_path / "no_grid")
+    franka = text.split("### franka_box")[1]
+    line100 = next(ln for ln in franka.splitlines() if ln.startswith("- @100:"))
+    assert "no MSVF arm's steps interval is apart" in line100  # 244.5 ± 369.8 overlaps 395.0 ± 7.5
+    ranks = next(ln for ln in franka.splitlines() if ln.startswith("- @100 seed ranks"))
+    assert "msvf_today fewer steps than linear_today in 9 of 9 seed pairs (p = 0.05)" in ranks
+    assert "msvf_limited fewer steps than linear_today in 0 of 9 seed pairs (p = 1.00)" in ranks
+    assert "not the decision rule" in ranks and "- @50 seed ranks" not in franka

@@ -95,24 +95,51 @@ def _first_over(r: RunSpec, threshold: float = 0.95) -> str:
     return f">{evaluated[-1]}" if evaluated else "-"
 
 
+def _steps(task_runs: dict[str, list[RunSpec]], arm: str, epoch: int) -> list[float]:
+    return [x["mean_steps"] for r in task_runs.get(arm, []) if (x := _result(r, epoch))]
+
+
+def _best_linear(task_runs: dict[str, list[RunSpec]], epoch: int):
+    """((mean, ci), arm) of the linear arm with the fewest mean steps (>= 2 seeds), or None."""
+    linear = [(mean_ci95(v), a) for a in LINEAR_ARMS if len(v := _steps(task_runs, a, epoch)) >= 2]
+    return min(linear) if linear else None
+
+
 def separation(task_runs: dict[str, list[RunSpec]], epoch: int) -> list[str]:
     """MSVF arms whose steps interval lies wholly below the best linear arm's (fewer steps)."""
-    def steps(arm):
-        return [x["mean_steps"] for r in task_runs.get(arm, []) if (x := _result(r, epoch))]
-
-    linear = [(mean_ci95(v), a) for a in LINEAR_ARMS if len(v := steps(a)) >= 2]
-    if not linear:
+    if (found := _best_linear(task_runs, epoch)) is None:
         return []
-    (lm, lci), best = min(linear)
+    (lm, lci), best = found
     out = []
     for arm in ARMS:
-        if arm in LINEAR_ARMS or len(v := steps(arm)) < 2:
+        if arm in LINEAR_ARMS or len(v := _steps(task_runs, arm, epoch)) < 2:
             continue
         m, ci = mean_ci95(v)
         if m + ci < lm - lci:
             out.append(f"{arm} {m:.1f} ± {ci:.1f} < {best} {lm:.1f} ± {lci:.1f}")
         elif m - ci > lm + lci:
             out.append(f"{arm} {m:.1f} ± {ci:.1f} > {best} {lm:.1f} ± {lci:.1f} (worse)")
+    return out
+
+
+def seed_ordering(task_runs: dict[str, list[RunSpec]], epoch: int) -> list[str]:
+    """Beside the intervals, how the seeds of each MSVF arm rank against those of the best
+    linear arm: with 3 seeds a t-interval of a step count near the limit spans most of
+    [0, limit] although every seed of one arm may insert faster than every seed of the other.
+    Pairs won (fewer steps) and the exact one-sided Mann-Whitney p (3 vs 3: at least 0.05)."""
+    from scipy.stats import mannwhitneyu
+
+    if (found := _best_linear(task_runs, epoch)) is None:
+        return []
+    best = found[1]
+    lin = _steps(task_runs, best, epoch)
+    out = []
+    for arm in ARMS:
+        if arm in LINEAR_ARMS or len(v := _steps(task_runs, arm, epoch)) < 2:
+            continue
+        wins = sum(a < b for a in v for b in lin)
+        p = mannwhitneyu(v, lin, alternative="less", method="exact").pvalue
+        out.append(f"{arm} fewer steps than {best} in {wins} of {len(v) * len(lin)} seed pairs (p = {p:.2f})")
     return out
 
 
@@ -145,6 +172,10 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
         out.append(f"- @{e}{note}: " + ("; ".join(sep) if sep else
                                   "no MSVF arm's steps interval is apart from the best linear arm's "
                                   "(or fewer than 2 seeds per arm so far)"))
+    for e in (50, 100):
+        if order := seed_ordering(arms, e):
+            out.append(f"- @{e} seed ranks beside the intervals (steps; exact one-sided Mann-Whitney p, "
+                       f"not the decision rule): " + "; ".join(order))
     out.append("")
     return out
 
