@@ -232,7 +232,16 @@ def test_evaluate_noise_scale_writes_its_own_result_and_rejects_bad_values(tiny_
                        ({"noise_dims": [3]}, r"noise_dims=\[3\] is not valid; give action dimensions in 0..2")):
         with pytest.raises(ConfigError, match=match):
             evaluate_run(run, OmegaConf.merge(dims, bad))
+    # A stress test (another step limit, start region or clearance) without a tag once wrote over
+    # the policy's own epoch_2.json, which the reports read.
+    plain_cfg = OmegaConf.merge(ecfg, {"noise_scale": 1.0})
+    for bad, match in (({"env": {"max_steps": 50}}, "env.max_steps changes the task the policy is evaluated on"),
+                       ({"clearance": 0.002}, "clearance changes the task .* give a tag=<name>"),
+                       ({"env": {"max_steps": 0}, "tag": "short"}, "env.max_steps=0 is not valid; it must be > 0")):
+        with pytest.raises(ConfigError, match=match):
+            evaluate_run(run, OmegaConf.merge(plain_cfg, bad))
     assert sorted((run / "eval").iterdir()) == written  # rejected calls write nothing
+    assert json.loads((run / "eval" / "epoch_2.json").read_text()) == plain
 
 
 @pytest.mark.slow

@@ -102,6 +102,8 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
         ("threads=-2", "threads=-2 is not valid; it must be >= 0"),
         # numpy's SeedSequence once refused it with a traceback, after the run dir was made
         ("seed=-1", "seed=-1 is not valid; it must be an integer in [0, 2**63)"),
+        # box2d/box3d once read 0 as "the task's default" and trained with 300 steps
+        ("env.max_steps=0", "env.max_steps=0 is not valid; it must be > 0"),
         # a sweep checks every job before the first trains (its seed=0 job once trained, then -1 failed)
         ("-m seed=0,-1", "seed=-1 is not valid; it must be an integer in [0, 2**63)"),
         ("-m env=box2d,box9 seed=0", "Could not find 'env/box9'"),

@@ -98,7 +98,7 @@ class BoxInsertion(InsertionTask):
                               vic=vic, learn_rotation=learn_rotation)
         super().__init__(
             controller=FreeBodyController(layout, kp_force=[kp[0]] * dim + [kp[1]] * n_rot),
-            max_steps=max_steps or defaults["max_steps"],
+            max_steps=defaults["max_steps"] if max_steps is None else max_steps,
             start_region=region, max_force=defaults["max_force"],
             control_timestep=control_timestep, physics_timestep=physics_timestep, push=push)
 

@@ -99,6 +99,8 @@ class InsertionTask(composer.Task, abc.ABC):
             raise TypeError(f"controller must be a msvf_rl.control.ImpedanceController, got "
                             f"{type(controller).__name__}")
         self.controller = controller
+        if int(max_steps) != max_steps or max_steps < 1:
+            raise ValueError(f"max_steps must be a whole number of control steps >= 1, got {max_steps!r}")
         self.max_steps = int(max_steps)
         self.start_region = {k: (float(lo), float(hi)) for k, (lo, hi) in start_region.items()}
         self.max_force = np.asarray(max_force, dtype=np.float64)

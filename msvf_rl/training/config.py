@@ -276,6 +276,8 @@ def validate_config(cfg) -> None:
     _positive("num_envs", cfg.num_envs)
     _positive("threads", cfg.threads, allow_zero=True)
     _positive("env.workers", cfg.env.workers)
+    if cfg.env.get("max_steps") is not None:  # null: the task's own limit
+        _positive("env.max_steps", cfg.env.max_steps)
     _positive("ppo.horizon", cfg.ppo.horizon)
     _positive("ppo.mini_epochs", cfg.ppo.mini_epochs)
     _positive("ppo.minibatch_size", cfg.ppo.minibatch_size)

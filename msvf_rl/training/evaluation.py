@@ -180,6 +180,12 @@ def evaluation_config(run_dir: Path, ecfg):
     if push is not None and (not isinstance(push, dict) or set(push) != {"step", "impulse"}):
         raise ConfigError(f"env.push={push!r} is not valid; give env.push.step=<control step> and "
                           "env.push.impulse=[velocity change per task dim]")
+    changed = [f"env.{k}" for k in overrides] + (["clearance"] if ecfg.clearance is not None else [])
+    if changed and not ecfg.tag:
+        # the untagged file is the policy's own result on its training task, which reports read
+        verb = "changes" if len(changed) == 1 else "change"
+        raise ConfigError(f"{', '.join(changed)} {verb} the task the policy is evaluated on: give a tag=<name> "
+                          "for the result file (e.g. tag=stress), so it does not overwrite the policy's own result")
     if "start_region" in overrides:
         cfg.env.start_region = overrides["start_region"]
     if "max_steps" in overrides:
