@@ -59,6 +59,16 @@ def test_same_seed_bit_identical_different_seed_differs():
     assert all(torch.equal(x, y) for x, y in zip(a3, b3, strict=True))
 
 
+def test_a_bad_seed_is_refused_naming_it():
+    env = make_env("box2d", 2, 0)
+    try:
+        for bad in (-1, 1.5, "3"):
+            with pytest.raises(ValueError, match=f"seed={bad!r} is not valid; it must be a non-negative integer"):
+                env.set_seed(bad)
+    finally:
+        env.close()
+
+
 def test_partial_reset_only_masked_envs():
     env = make_env("box2d", 4, 0)
     td = env.reset()

@@ -131,6 +131,8 @@ class InsertionEnv(EnvBase):
     # ------------------------------------------------------------------ TorchRL API
     def _set_seed(self, seed: int | None) -> None:
         self._check_open("set_seed")
+        if seed is not None and not (isinstance(seed, (int, np.integer)) and seed >= 0):
+            raise ValueError(f"seed={seed!r} is not valid; it must be a non-negative integer (or None)")
         self._seeded_with = seed  # names this env's part of a ParallelEnv's saved state
         children = np.random.SeedSequence(seed).spawn(len(self._envs))
         for env, ss in zip(self._envs, children):
