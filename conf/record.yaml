@@ -12,6 +12,7 @@ deterministic: true  # the policy mean (false: sample actions)
 seed: 0
 out: null            # null = <run>/recordings/epoch_<N>.mcap (plots: <run>/plots/...)
 video: true
+overwrite: false     # record: true replaces an existing recording at the output paths
 threads: 1           # torch intra-op threads (0 = torch's default)
 # Hydra creates its run dir before the command starts: "." (which exists) and no .hydra/
 # subdir, so a command, failing or not, creates nothing but its results.

@@ -4,7 +4,8 @@
 [out=<path>] [video=true]`` runs ``episodes`` episodes one after the other and writes
 ``<run_dir>/recordings/epoch_<N>.mcap`` plus a video next to it (``epoch_<N>.mp4``).
 ``out=<file>.mcap`` names the MCAP (the video goes next to it as .mp4); ``out=<file>.gif`` or
-``out=<file>.mp4`` names the video (the MCAP goes next to it as .mcap). Topics and schemas:
+``out=<file>.mp4`` names the video (the MCAP goes next to it as .mcap); an existing file at
+either path is replaced only with ``overwrite=true``. Topics and schemas:
 ``msvf_rl/recording/mcap_writer.py``. Ctrl-C stops after the current step and still leaves a
 complete, readable MCAP file (exit status 130).
 

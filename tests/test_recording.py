@@ -265,6 +265,21 @@ def test_record_command_writes_mcap_and_video(tmp_path):
         frames = [f for f in reader]  # not list(reader): its length hint is inf
     assert len(frames) == 3  # steps 0 and 2 (every 2nd control step) and the final state
     assert frames[0].shape == (240, 320, 3) and frames[0].std() > 0  # not a blank image
+    # Again to the same paths: refused (out= could be an MCAP brought from elsewhere), unless asked.
+    before = {p: p.read_bytes() for p in (mcap, video)}
+    again = cli("msvf_rl.record", f"run={run}", "episodes=1", "seed=5")
+    _, err = again.communicate(timeout=600)
+    assert again.returncode == 2 and f"{mcap} and {video} already exist; give another out= or overwrite=true" in err
+    assert {p: p.read_bytes() for p in (mcap, video)} == before
+    bad = cli("msvf_rl.record", f"run={run}", "episodes=1", f"out={tmp_path / 'x.txt'}")
+    _, err = bad.communicate(timeout=600)
+    assert bad.returncode == 2 and f"out={tmp_path / 'x.txt'} is not valid; give a recording (.mcap)" in err
+    assert not (tmp_path / "x.txt").exists()
+    written_at = mcap.stat().st_mtime_ns
+    replaced = cli("msvf_rl.record", f"run={run}", "episodes=1", "video=false", "overwrite=true")
+    _, err = replaced.communicate(timeout=600)
+    assert replaced.returncode == 0, err
+    assert mcap.stat().st_mtime_ns > written_at and read_mcap(mcap)[1][TOPIC_TF]
 
 
 @pytest.mark.slow

@@ -20,10 +20,22 @@ def output_paths(run_dir: Path, epoch: int, out: str | None, video: bool) -> tup
     elif Path(out).suffix.lower() in VIDEO_SUFFIXES:
         vid = Path(out)
         mcap = vid.with_suffix(".mcap")
-    else:
+    elif Path(out).suffix.lower() == ".mcap":
         mcap = Path(out)
         vid = mcap.with_suffix(".mp4")
+    else:
+        raise ConfigError(f"out={out} is not valid; give a recording (.mcap) or a video "
+                          f"({', '.join(VIDEO_SUFFIXES)}) path, the other file goes next to it")
     return mcap, (vid if video else None)
+
+
+def refuse_to_overwrite(paths, overwrite: bool) -> None:
+    """A recording at an output path may be the only copy (an MCAP brought from elsewhere as
+    demonstrations, another run's episodes): it is replaced only with ``overwrite=true``."""
+    held = [str(p) for p in paths if p is not None and Path(p).exists()]
+    if held and not overwrite:
+        raise ConfigError(f"{' and '.join(held)} already exist{'s' if len(held) == 1 else ''}; give another out= "
+                          "or overwrite=true to replace (nothing was written)")
 
 
 def record_run(run_dir: Path, rcfg, prog: str = "msvf_rl.record") -> tuple[Path, Path | None]:
@@ -31,7 +43,12 @@ def record_run(run_dir: Path, rcfg, prog: str = "msvf_rl.record") -> tuple[Path,
     from msvf_rl.recording.video import TASK_CAMERAS
 
     pol = load_run_in_env(run_dir, rcfg.epoch, seed=rcfg.seed)
-    mcap, vid = output_paths(run_dir, pol.epoch, rcfg.out, rcfg.video)
+    try:
+        mcap, vid = output_paths(run_dir, pol.epoch, rcfg.out, rcfg.video)
+        refuse_to_overwrite((mcap, vid), rcfg.overwrite)
+    except ConfigError:
+        pol.close()
+        raise
     print(f"{prog}: recording {rcfg.episodes} episode(s) of epoch {pol.epoch} to {mcap}", flush=True)
     try:
         traces = record_episodes(pol.env, pol.actor, rcfg.episodes, deterministic=rcfg.deterministic,

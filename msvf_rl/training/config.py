@@ -222,6 +222,7 @@ class RecordConfig:
     seed: int = 0
     out: Optional[str] = None
     video: bool = True
+    overwrite: bool = False  # record: replace an existing recording (else refused, naming it)
     threads: int = 1  # torch intra-op threads, as TrainConfig.threads
 
 
