@@ -12,7 +12,8 @@ start region) are those of the evaluation.
 
 Options: ``env=<task>`` (needed for an MCAP recording made elsewhere, whose metadata does not
 name its task; else read from the demonstrations and checked), ``learn_rotation`` (must match the demonstrations), ``iterations`` (2000), ``lr``,
-``seed``, ``eval_episodes``, ``num_envs``, ``threads``, ``loss`` (``relative``, the default: each
+``seed``, ``eval_episodes``, ``num_envs``, ``threads``, ``overwrite`` (false: an existing
+checkpoint at ``out`` is kept and the command refused), ``loss`` (``relative``, the default: each
 pair's squared error divided by its target's squared size, so the slow, precise commands in front
 of the opening count as much as the fast approach; ``scaled``: the plain squared error of the
 limited commands, each dim scaled by its limit, which the far field dominates: seed-0 fits alone,
@@ -58,6 +59,7 @@ class PretrainConfig:
     num_envs: int = 100
     threads: int = 1
     progress: bool = True
+    overwrite: bool = False  # replace an existing checkpoint at out (runs may name it as nominal_init)
 
 
 def main(argv: list[str]) -> None:
@@ -100,6 +102,11 @@ def main(argv: list[str]) -> None:
         fail(PROG, str(exc))
     out = Path(cfg.out) if cfg.out else (demos_path / "nominal.pt" if demos_path.is_dir()
                                          else demos_path.with_suffix(".nominal.pt"))
+    if out.exists() and not cfg.overwrite:
+        # training runs name it (policy.nominal_init=<out>): a new fit there would change what
+        # their configuration starts from, without a word
+        fail(PROG, f"out={out} already holds a nominal checkpoint; give another out= or overwrite=true "
+                   "to replace it (nothing was written)")
     # The env gives the limits (and checks the task exists) before minutes of fitting.
     env = make_env(task, num_envs=min(cfg.num_envs, max(cfg.eval_episodes, 1)), seed=cfg.seed + 1,
                    **meta.get("env_options", {}))

@@ -307,6 +307,17 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "policy.msvf.stepz is not an MSVF option (did you mean 'steps'?)" in proc.stderr.strip().splitlines()[-1]
     assert not out.exists()
+    # An existing checkpoint (runs may name it as policy.nominal_init) is kept unless overwrite=true.
+    out.write_bytes(b"a fit that runs start from")
+    fit = [sys.executable, "-m", "msvf_rl.pretrain", f"demos={demos}", f"out={out}", "iterations=5",
+           "eval_episodes=0", "progress=false"]
+    proc = subprocess.run(fit, capture_output=True, text=True, env=ENV, cwd=REPO, timeout=900)
+    assert proc.returncode == 2 and (f"out={out} already holds a nominal checkpoint; give another out= or "
+                                     "overwrite=true") in proc.stderr
+    assert out.read_bytes() == b"a fit that runs start from"
+    proc = subprocess.run(fit + ["overwrite=true"], capture_output=True, text=True, env=ENV, cwd=REPO, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert out.read_bytes() != b"a fit that runs start from" and out.with_suffix(".json").is_file()
 
 
 def test_the_starting_noise_scan_runs_each_log_std_and_stops_at_the_largest_kept(monkeypatch):

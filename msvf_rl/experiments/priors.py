@@ -199,7 +199,8 @@ def ensure_prior(root: Path, task: str, seed: int, kind: str = "") -> dict:
         shutil.rmtree(d / "demos", ignore_errors=True)  # a half-written recording
         run_logged(demos_cmd, log)
     if not (d / "nominal.json").is_file():
-        run_logged(fit_cmd, log)
+        # a nominal.pt without its report is a fit cut off while writing: replace it
+        run_logged(fit_cmd + (["overwrite=true"] if (d / "nominal.pt").exists() else []), log)
     return prior_report(d)
 
 
