@@ -43,6 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     runs = find_runs(args.dirs)
     if not runs:
         p.error(f"no runs (directories with config.yaml) under {', '.join(map(str, args.dirs))}")
+    if args.epoch is not None:
+        have = sorted({e for r in runs for e in (r.evals or r.curve)})
+        if args.epoch not in have:  # the tables were all "-" without a word
+            p.error(f"--epoch {args.epoch}: no run has a result at that epoch; epochs with results: "
+                    f"{have or 'none (evaluate the runs first)'}")
     args.out.mkdir(parents=True, exist_ok=True)
     md = "# Results\n\n" + tables_markdown(runs, args.epoch, not args.no_thesis)
     ordering = ordering_markdown(runs, (args.epoch,))

@@ -561,6 +561,17 @@ def test_report_counts_a_seed_trained_twice_once(tmp_path):
     assert "## Runs not counted" in md and f"counted {new}; not counted: {old} (older)" in md
 
 
+def test_report_at_an_epoch_no_run_has_is_one_clear_line(tmp_path, capsys):
+    from msvf_rl.report import main
+
+    _report_run(tmp_path, "s0", "msvf_residual", 0, 300, 60.0, 100, mtime=1_000)
+    with pytest.raises(SystemExit) as exc:  # the tables were all "-" without a word
+        main([str(tmp_path), "--epoch", "7", "--out", str(tmp_path / "report")])
+    assert exc.value.code == 2
+    assert "--epoch 7: no run has a result at that epoch; epochs with results: [300]" in capsys.readouterr().err
+    assert not (tmp_path / "report").exists()
+
+
 def test_report_a_run_killed_before_its_first_epoch_does_not_shadow_the_finished_one(tmp_path):
     from omegaconf import OmegaConf
 
