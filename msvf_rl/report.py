@@ -33,7 +33,8 @@ def _option_hint(missing: list[str]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="msvf_rl.report", description=__doc__.split("\n\n")[0])
     p.add_argument("dirs", nargs="+", type=Path, help="run or sweep directories to search for runs")
-    p.add_argument("--out", type=Path, default=Path("docs/report"))
+    p.add_argument("--out", type=Path, default=Path("report"),
+                   help="directory for tables.md and the learning-curve PNGs (default: ./report)")
     p.add_argument("--epoch", type=int, default=None, help="epoch of the tables (default: last common)")
     p.add_argument("--no-thesis", action="store_true", help="leave out the thesis' reference values")
     args = p.parse_args(argv)
