@@ -11,6 +11,7 @@ band is the 95 % t-interval of the mean over seeds.
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 
 from msvf_rl.training.config import ENVS, METHODS
@@ -102,8 +103,10 @@ def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
             axes[1][j].set_ylabel("steps to insert")
             axes[1][j].set_xlabel("epoch")
             axes[0][j].legend(fontsize=7)
-        fig.suptitle(f"{block}: 95 % bands; success: Wilson interval of the rate pooled over all seeds' episodes;\n"
-                     "steps: t-interval of the mean over seeds", fontsize=9)
+        # wrapped to the figure's width: one task's figure cut the one-line title at both edges
+        title = (f"{block}: 95 % bands; success: Wilson interval of the rate pooled over all seeds' episodes; "
+                 "steps: t-interval of the mean over seeds")
+        fig.suptitle("\n".join(textwrap.wrap(title, int(fig.get_figwidth() * 14))), fontsize=9)
         fig.tight_layout()
         path = out_dir / f"learning_curves_{block}.png"
         fig.savefig(path, dpi=110)
