@@ -79,6 +79,16 @@ def refuse_to_overwrite(run_dir: Path) -> None:
                           f"it with python -m {PROG} resume={run_dir}, or give another hydra.run.dir (nothing was written)")
 
 
+def check_loggers(cfg) -> None:
+    """The optional loggers a training run opens are installed (evaluating a run needs none of
+    them, so this is not a ``validate_config`` check)."""
+    import importlib.util
+
+    if cfg.get("wandb") and importlib.util.find_spec("wandb") is None:  # once a torchrl traceback in the run
+        raise ConfigError("wandb=true needs the wandb package: pip install 'msvf_rl[wandb]' (WANDB_MODE=offline "
+                          "logs without a network), or wandb=false; metrics.csv and tensorboard/ log every run")
+
+
 def check_demo_sets(cfg) -> None:
     """The demonstration sets a new run reads (``policy.bc_init``, SAC's ``sac.demos``) exist,
     load and are of the run's task; their manifold and action size are checked again once the
@@ -178,6 +188,7 @@ def precheck(argv: list[str], config_only: bool = False) -> list[str]:
             for o in OverridesParser.create().parse_overrides([a for a in argv if a.startswith("hydra.run.dir=")]):
                 refuse_to_overwrite(Path(str(o.value())))
         validate_config(cfg)
+        check_loggers(cfg)
         if config_only:
             return []
         if not cfg.resume:

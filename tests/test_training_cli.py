@@ -4,6 +4,7 @@ never touches what is already on disk; a killed run resumes to the same result."
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 import re
@@ -104,6 +105,7 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
         ("seed=-1", "seed=-1 is not valid; it must be an integer in [0, 2**63)"),
         # box2d/box3d once read 0 as "the task's default" and trained with 300 steps
         ("env.max_steps=0", "env.max_steps=0 is not valid; it must be > 0"),
+        ("wandb=true", "wandb=true needs the wandb package: pip install 'msvf_rl[wandb]'"),
         # a sweep checks every job before the first trains (its seed=0 job once trained, then -1 failed)
         ("-m seed=0,-1", "seed=-1 is not valid; it must be an integer in [0, 2**63)"),
         ("-m env=box2d,box9 seed=0", "Could not find 'env/box9'"),
@@ -121,6 +123,8 @@ def test_bad_value_fails_fast_and_creates_no_directory(override, must_contain, t
     is imported, which once took 42-59 s; a property that holds however loaded the machine is."""
     if override == "device=cuda" and torch.cuda.is_available():
         pytest.skip("a CUDA device is available")
+    if override == "wandb=true" and importlib.util.find_spec("wandb") is not None:
+        pytest.skip("wandb is installed")
     child = f"""
 import atexit, json, runpy, sys
 atexit.register(lambda: print("LOADED " + json.dumps(sorted(m for m in {HEAVY_MODULES!r} if m in sys.modules))))
