@@ -499,3 +499,26 @@ def test_ablation_ranks_the_seeds_beside_the_intervals(tmp_path):
     assert "msvf_today fewer steps than linear_today in 9 of 9 seed pairs (p = 0.05)" in ranks
     assert "msvf_limited fewer steps than linear_today in 0 of 9 seed pairs (p = 1.00)" in ranks
     assert "not the decision rule" in ranks and "- @50 seed ranks" not in franka
+
+
+def test_ablation_conclusion_answers_the_issue_from_the_tables(tmp_path):
+    specs = ablation.ablation_runs(tmp_path / "root")
+
+    def write(steps):
+        for r in specs:
+            if r.entry.env == "box3d" and (arm := ablation.arm_of(r)) in steps:
+                (r.dir / "eval").mkdir(parents=True, exist_ok=True)
+                (r.dir / "eval" / "epoch_50.json").write_text(json.dumps(
+                    {"success_rate": 0.9, "mean_steps": steps[arm][r.seed]}))
+
+    # every seed ahead, intervals overlapping: no separation, and the ranks say so
+    write({"msvf_limited": (120.0, 150.0, 240.0), "linear_today": (250.0, 260.0, 330.0)})
+    text = ablation.markdown(specs, tmp_path / "no_grid")
+    tail = text.split("### Conclusion so far (0 of 42 runs trained)")[1]
+    assert "No MSVF arm separates from the best linear arm at @50 or @100 on either task" in tail
+    assert "box3d @50: msvf_limited fewer steps than linear_today in 9 of 9 seed pairs (p = 0.05)" in tail
+    # tight intervals apart: the verdict names the arm and says it becomes the default
+    write({"msvf_limited": (120.0, 121.0, 122.0), "linear_today": (250.0, 251.0, 252.0)})
+    tail = ablation.markdown(specs, tmp_path / "no_grid").split("### Conclusion so far")[1]
+    assert "An MSVF arm separates from the best linear arm (intervals apart): box3d @50: msvf_limited 121.0" in tail
+    assert "By the issue's rule it becomes the default." in tail

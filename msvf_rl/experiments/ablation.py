@@ -9,6 +9,7 @@ archive and restore); this module declares them, runs a sitting and writes its m
 from __future__ import annotations
 
 import csv
+import re
 from pathlib import Path
 
 from msvf_rl.experiments.grid import GRID_ARCHIVE, Entry, RunSpec, archived_grid_runs, expand
@@ -214,4 +215,32 @@ def markdown(specs: list[RunSpec], grid_archive: Path = GRID_ARCHIVE) -> str:
                 f"{', '.join(borrowed)}.", ""]
     for task in TASKS:
         out += _task_markdown(task, by_task.get(task, {}))
+    out += conclusion(by_task, done, len(specs))
     return "\n".join(out) + "\n"
+
+
+def conclusion(by_task: dict[str, dict[str, list[RunSpec]]], done: int, total: int) -> list[str]:
+    """The issue's question answered from the tables above: does an MSVF arm's steps interval lie
+    apart from (below) the best linear arm's at @50 or @100 on a task? Beside it, the arms whose
+    every seed inserts in fewer steps than every seed of that linear arm."""
+    found, ordered = [], []
+    for task in TASKS:
+        for e in (50, 100):
+            found += [f"{task} @{e}: {x}" for x in separation(by_task.get(task, {}), e) if "(worse)" not in x]
+            ordered += [f"{task} @{e}: {x}" for x in seed_ordering(by_task.get(task, {}), e)
+                        if (m := re.search(r"in (\d+) of (\d+) seed pairs", x)) and m[1] == m[2]]
+    head = "### Conclusion" if done == total else f"### Conclusion so far ({done} of {total} runs trained)"
+    if found:
+        verdict = ("An MSVF arm separates from the best linear arm (intervals apart): " + "; ".join(found)
+                   + ". By the issue's rule it becomes the default.")
+    else:
+        verdict = ("No MSVF arm separates from the best linear arm at @50 or @100 on either task: no MSVF arm's "
+                   "95 % interval of steps to insert lies apart from the best linear arm's, so by the issue's "
+                   "rule the prior has not earned its place" + ("" if done == total else " so far") + ".")
+    lines = [head, "", verdict]
+    if ordered:
+        lines += ["", "The seeds rank consistently where the intervals cannot separate: at these epochs every "
+                  "seed of the MSVF arm inserted in fewer steps than every seed of the best linear arm (all pairs "
+                  "won; with 3 seeds against 3 the smallest possible exact one-sided Mann-Whitney p is 0.05, so "
+                  "a rank test cannot say more with these seeds): " + "; ".join(ordered) + "."]
+    return lines + [""]
