@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import importlib
 import json
 import logging
 import math
@@ -188,11 +189,23 @@ def export_pt2(policy: DeterministicPolicy, example: list[torch.Tensor], path: P
     return ep
 
 
+def require_onnx(check: bool) -> None:
+    """The ``export`` extra's packages the ONNX export needs: onnx and onnxscript (torch.onnx's
+    exporter), and onnxruntime for the check. Missing ones fail before anything is written
+    (onnxruntime was a traceback after the .pt2 and .onnx files had been written)."""
+    missing = []
+    for name in ("onnx", "onnxscript", *(("onnxruntime",) if check else ())):
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            missing.append(name)
+    if missing:
+        raise RuntimeError(f"format=onnx needs {', '.join(missing)}: pip install 'msvf_rl[export]' "
+                           f"(or format=pt2{', or check=false' if missing == ['onnxruntime'] else ''}); nothing was written")
+
+
 def export_onnx(policy: DeterministicPolicy, example: list[torch.Tensor], path: Path) -> None:
-    try:
-        import onnxscript  # noqa: F401  (torch.onnx's exporter needs it)
-    except ImportError as exc:
-        raise RuntimeError("ONNX export needs onnx and onnxscript: pip install 'msvf_rl[export]'") from exc
+    require_onnx(check=False)
     with _quiet_onnx_exporter():
         torch.onnx.export(policy, tuple(example), str(path), dynamo=True, input_names=list(policy.input_keys),
                           output_names=["action"], dynamic_shapes=_dynamic_shapes(policy.input_keys),
@@ -313,6 +326,8 @@ def export_policy(run_dir, epoch: int | None = None, formats=FORMATS, out_dir=No
     bad = [f for f in formats if f not in FORMATS]
     if bad or not formats:
         raise ValueError(f"format {bad[0] if bad else formats!r} is not valid; valid: {list(FORMATS)} (or both)")
+    if "onnx" in formats:
+        require_onnx(check)
     run_dir = Path(run_dir)
     cfg, info, actor, epoch = load_run(run_dir, epoch)
     keys = input_keys(actor)

@@ -234,6 +234,20 @@ def test_export_formats_may_be_one_string():
         export_policy("no_run", formats="xyz")
 
 
+def test_onnx_export_without_its_packages_fails_before_writing(tmp_path, monkeypatch):
+    # onnxruntime (the check) once failed with a traceback after the .pt2 and .onnx were written
+    pytest.importorskip("onnxscript")
+    run = tmp_path / "run"
+    shutil.copytree(BOX3D_VIC, run, ignore=shutil.ignore_patterns("eval", "export"))
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import fails, as when not installed
+    with pytest.raises(RuntimeError, match=r"format=onnx needs onnxruntime: pip install 'msvf_rl\[export\]' "
+                                           r"\(or format=pt2, or check=false\); nothing was written"):
+        export_policy(run, out_dir=tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    meta = export_policy(run, formats="onnx", out_dir=tmp_path / "out", check=False)  # no check: no onnxruntime
+    assert meta["files"] == {"onnx": "policy_epoch_300.onnx"} and meta["checks"] == {}
+
+
 def test_export_cli_rejects_bad_arguments(capsys):
     from msvf_rl.export import main
 
