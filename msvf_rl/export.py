@@ -200,8 +200,9 @@ def require_onnx(check: bool) -> None:
         except ImportError:
             missing.append(name)
     if missing:
+        unchecked = ", or check=false" if missing == ["onnxruntime"] else ""
         raise RuntimeError(f"format=onnx needs {', '.join(missing)}: pip install 'msvf_rl[export]' "
-                           f"(or format=pt2{', or check=false' if missing == ['onnxruntime'] else ''}); nothing was written")
+                           f"(or format=pt2{unchecked}); nothing was written")
 
 
 def export_onnx(policy: DeterministicPolicy, example: list[torch.Tensor], path: Path) -> None:

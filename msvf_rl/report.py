@@ -3,8 +3,8 @@
 ``python -m msvf_rl.report outputs/ [multirun/] --out report [--epoch 300]`` writes
 ``<out>/tables.md`` (thesis tables 5.1/5.2 form, mean ± 95 % CI over seeds, thesis values in
 brackets; the methods ranked per task beside the thesis' ranking) and ``<out>/learning_curves_<block>.png``.
-A seed trained twice counts once (the latest run that finished an epoch; the others are listed), and evaluations with
-different episode counts are not averaged (the cell says so).
+A seed trained twice counts once (the latest run that finished an epoch; the others are listed),
+and evaluations with different episode counts are not averaged (the cell says so).
 """
 
 from __future__ import annotations
@@ -56,8 +56,9 @@ def main(argv: list[str] | None = None) -> int:
         md += "\n## Method ordering (mean steps to insert; thesis table 5.1 beside)\n\n" + ordering
     duplicates = duplicates_markdown(runs)
     if duplicates:
-        md += "\n## Runs not counted\n\nSeeds trained more than once count once (the latest run that finished an epoch):\n\n" + duplicates
-        print(f"msvf_rl.report: seeds trained more than once count once (the latest run that finished an epoch):\n{duplicates}",
+        rule = "Seeds trained more than once count once (the latest run that finished an epoch):"
+        md += f"\n## Runs not counted\n\n{rule}\n\n" + duplicates
+        print(f"msvf_rl.report: {rule[0].lower()}{rule[1:]}\n{duplicates}",
               end="", file=sys.stderr)
     md += "\n## Cost\n\n" + cost_markdown(runs) + "\n"
     (args.out / "tables.md").write_text(md)

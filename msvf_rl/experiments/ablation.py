@@ -9,7 +9,6 @@ archive and restore); this module declares them, runs a sitting and writes its m
 from __future__ import annotations
 
 import csv
-import re
 from pathlib import Path
 
 from msvf_rl.experiments.grid import GRID_ARCHIVE, Entry, RunSpec, archived_grid_runs, expand
@@ -123,25 +122,31 @@ def separation(task_runs: dict[str, list[RunSpec]], epoch: int) -> list[str]:
     return out
 
 
-def seed_ordering(task_runs: dict[str, list[RunSpec]], epoch: int) -> list[str]:
+def seed_ranks(task_runs: dict[str, list[RunSpec]], epoch: int) -> list[tuple[str, str, int, int, float]]:
     """Beside the intervals, how the seeds of each MSVF arm rank against those of the best
     linear arm: with 3 seeds a t-interval of a step count near the limit spans most of
     [0, limit] although every seed of one arm may insert faster than every seed of the other.
-    Pairs won (fewer steps) and the exact one-sided Mann-Whitney p (3 vs 3: at least 0.05)."""
+    Rows (arm, best linear arm, seed pairs won (fewer steps), pairs, exact one-sided
+    Mann-Whitney p; 3 seeds against 3: p >= 0.05)."""
     from scipy.stats import mannwhitneyu
 
     if (found := _best_linear(task_runs, epoch)) is None:
         return []
     best = found[1]
     lin = _steps(task_runs, best, epoch)
-    out = []
+    rows = []
     for arm in ARMS:
         if arm in LINEAR_ARMS or len(v := _steps(task_runs, arm, epoch)) < 2:
             continue
         wins = sum(a < b for a in v for b in lin)
         p = mannwhitneyu(v, lin, alternative="less", method="exact").pvalue
-        out.append(f"{arm} fewer steps than {best} in {wins} of {len(v) * len(lin)} seed pairs (p = {p:.2f})")
-    return out
+        rows.append((arm, best, wins, len(v) * len(lin), p))
+    return rows
+
+
+def _rank_text(row: tuple[str, str, int, int, float]) -> str:
+    arm, best, wins, pairs, p = row
+    return f"{arm} fewer steps than {best} in {wins} of {pairs} seed pairs (p = {p:.2f})"
 
 
 def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
@@ -174,9 +179,9 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
                                   "no MSVF arm's steps interval is apart from the best linear arm's "
                                   "(or fewer than 2 seeds per arm so far)"))
     for e in (50, 100):
-        if order := seed_ordering(arms, e):
+        if rows := seed_ranks(arms, e):
             out.append(f"- @{e} seed ranks beside the intervals (steps; exact one-sided Mann-Whitney p, "
-                       f"not the decision rule): " + "; ".join(order))
+                       f"not the decision rule): " + "; ".join(map(_rank_text, rows)))
     out.append("")
     return out
 
@@ -227,8 +232,8 @@ def conclusion(by_task: dict[str, dict[str, list[RunSpec]]], done: int, total: i
     for task in TASKS:
         for e in (50, 100):
             found += [f"{task} @{e}: {x}" for x in separation(by_task.get(task, {}), e) if "(worse)" not in x]
-            ordered += [f"{task} @{e}: {x}" for x in seed_ordering(by_task.get(task, {}), e)
-                        if (m := re.search(r"in (\d+) of (\d+) seed pairs", x)) and m[1] == m[2]]
+            ordered += [f"{task} @{e}: {_rank_text(row)}" for row in seed_ranks(by_task.get(task, {}), e)
+                        if row[2] == row[3]]  # every seed pair won
     head = "### Conclusion" if done == total else f"### Conclusion so far ({done} of {total} runs trained)"
     if found:
         verdict = ("An MSVF arm separates from the best linear arm (intervals apart): " + "; ".join(found)
