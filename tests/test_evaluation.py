@@ -131,6 +131,7 @@ def _evaluate_with_a_spy(tmp_path, monkeypatch, env=None, **options):
         return run_episodes(env, recorded, *args, **kwargs)
 
     monkeypatch.setattr(evaluation, "run_episodes", spy)
+    options.setdefault("tag", "short")  # a changed task (8 steps) writes a tagged result
     ecfg = OmegaConf.structured(EvaluateConfig(run=str(run), episodes=2, num_envs=2, **options))
     ecfg.env = {"max_steps": 8, **(env or {})}
     evaluation.evaluate_run(run, ecfg)

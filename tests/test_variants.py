@@ -388,11 +388,12 @@ def test_deterministic_evaluation_and_gains_plot(tmp_path):
     cfg = make_cfg("env=franka_box", "policy=msvf_residual", "vic=true", "force_obs=true", *TINY,
                    "epochs=1", "env.max_steps=6")
     train(cfg, run)
-    ecfg = OmegaConf.structured(EvaluateConfig(run=str(run), episodes=4, deterministic=True, num_envs=2))
+    ecfg = OmegaConf.structured(EvaluateConfig(run=str(run), episodes=4, deterministic=True, num_envs=2,
+                                               tag="short"))
     ecfg.env = {"max_steps": 5}
     (res,) = evaluate_run(run, ecfg)
     assert res["deterministic"] is True and res["episodes"] == 4 and res["epoch"] == 1
-    saved = json.loads((run / "eval" / "epoch_1_det.json").read_text())
+    saved = json.loads((run / "eval" / "epoch_1_det_short.json").read_text())
     assert saved["success_rate"] == res["success_rate"] and saved["max_steps"] == 5
     # Deterministic: the same result again; the action equals loc.
     (again,) = evaluate_run(run, ecfg)
