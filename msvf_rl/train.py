@@ -150,29 +150,40 @@ def sweep_jobs(argv: list[str]) -> list[list[str]]:
     return [job for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
 
 
-def precheck(argv: list[str], config_only: bool = False) -> list[str]:
+def precheck(argv: list[str]) -> list[str]:
     """Everything that can be checked before Hydra creates the run directory, in seconds: a bad
     value ends here with one line and leaves no folder behind. The config checks come first,
-    before torchrl is imported; the env options last, by building the composer task
-    (``config_only``: stop before them). A sweep (-m) checks each of its jobs. Returns extra
-    overrides: a resume writes into the run it resumes (its Hydra log appended to
-    <run>/train.log, its .hydra/ left as the original run wrote it) instead of a new, empty
-    outputs/<time>_... folder."""
-    check_overrides(PROG, argv, TrainConfig, groups=CONFIG_GROUPS)
+    before torchrl is imported; the task's checks last, by building the composer task. A sweep
+    (-m) checks each of its jobs. Returns extra overrides: a resume writes into the run it
+    resumes (its Hydra log appended to <run>/train.log, its .hydra/ left as the original run
+    wrote it) instead of a new, empty outputs/<time>_... folder."""
     flags = [a for a in argv if a.startswith("-")]
     if flags and set(flags) <= {"-m", "--multirun"}:
         # Every job of the sweep is checked as its own run would be, before the first starts: a bad
         # value in one job (seed=0,-1) once ended the sweep after the jobs before it had trained.
         # The configuration checks of all jobs first (seconds, no torchrl), then the heavier ones.
-        jobs = sweep_jobs([a for a in argv if a not in flags])
-        for job in jobs:
-            precheck(job, config_only=True)
-        for job in jobs:
-            precheck(job)
+        check_overrides(PROG, argv, TrainConfig, groups=CONFIG_GROUPS)
+        cfgs = [_checked_config(job) for job in sweep_jobs([a for a in argv if a not in flags])]
+        for cfg in cfgs:
+            if cfg is not None:
+                _check_task(cfg)
         return []
-    cfg = check_composition(PROG, argv, "config")
+    cfg = _checked_config(argv)
     if cfg is None:  # other Hydra flags (--cfg, --info, ...): Hydra answers them
         return []
+    _check_task(cfg)
+    if cfg.resume and "hydra.run.dir" not in _override_keys(argv):
+        return [quote_override("hydra.run.dir", cfg.resume), "hydra.output_subdir=null"]
+    return []
+
+
+def _checked_config(argv: list[str]):
+    """One run's composed and validated configuration (a resume's: the run's own), or None
+    where Hydra flags other than -m ask Hydra itself. No torchrl import, no task built."""
+    check_overrides(PROG, argv, TrainConfig, groups=CONFIG_GROUPS)
+    cfg = check_composition(PROG, argv, "config")
+    if cfg is None:
+        return None
     try:
         if cfg.resume:
             cfg = resumed_config(cfg, _override_keys(argv), load_checkpoint_too=True)
@@ -189,20 +200,25 @@ def precheck(argv: list[str], config_only: bool = False) -> list[str]:
                 refuse_to_overwrite(Path(str(o.value())))
         validate_config(cfg)
         check_loggers(cfg)
-        if config_only:
-            return []
-        if not cfg.resume:
-            check_demo_sets(cfg)
-            check_env_options(cfg)
-        if not cfg.resume and any(cfg.policy.get(k) for k in ("nominal_init", "freeze_nominal", "bc_init")):
+    except (ConfigError, CheckpointError) as exc:
+        fail(PROG, str(exc))
+    return cfg
+
+
+def _check_task(cfg) -> None:
+    """The checks that build things: the demonstration sets, the composer task and a prior's
+    checkpoint. A resume's were checked when the run started."""
+    if cfg.resume:
+        return
+    try:
+        check_demo_sets(cfg)
+        check_env_options(cfg)
+        if any(cfg.policy.get(k) for k in ("nominal_init", "freeze_nominal", "bc_init")):
             from msvf_rl.training.pretrain import prior_config  # imports the training stack
 
             prior_config(cfg)  # a wrong or mismatched prior checkpoint ends here too
     except (ConfigError, CheckpointError) as exc:
         fail(PROG, str(exc))
-    if cfg.resume and "hydra.run.dir" not in _override_keys(argv):
-        return [quote_override("hydra.run.dir", cfg.resume), "hydra.output_subdir=null"]
-    return []
 
 
 def _interrupted(run_dir: Path):

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import functools
+import re
 
+import numpy as np
 import pytest
 import torch
 from torchrl.envs import ParallelEnv
@@ -62,9 +64,10 @@ def test_same_seed_bit_identical_different_seed_differs():
 def test_a_bad_seed_is_refused_naming_it():
     env = make_env("box2d", 2, 0)
     try:
-        for bad in (-1, 1.5, "3"):
-            with pytest.raises(ValueError, match=f"seed={bad!r} is not valid; it must be a non-negative integer"):
+        for bad in (-1, 1.5, "3", True, 2**63):
+            with pytest.raises(ValueError, match=re.escape(f"seed={bad!r} is not valid; it must be an integer in [0, 2**63)")):
                 env.set_seed(bad)
+        env.set_seed(np.int64(5))  # numpy integers are seeds too
     finally:
         env.close()
 

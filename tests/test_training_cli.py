@@ -467,3 +467,22 @@ runpy.run_module("msvf_rl.train", run_name="__main__", alter_sys=True)
                         f"python -m msvf_rl.train resume={run}")
     assert _final_state(run)["epoch"] == 1
     assert not [p for p in run.iterdir() if p.name.startswith(".checkpoint.pt.")]  # no temp file left
+
+
+def test_python_dash_m_msvf_rl_lists_the_commands_and_runs_one(tmp_path):
+    """``python -m msvf_rl`` was "No module named msvf_rl.__main__". It lists every command
+    (each one a module that exists), refuses an unknown one naming the commands, and
+    ``python -m msvf_rl <command> args`` is ``python -m msvf_rl.<command> args``."""
+    from msvf_rl.__main__ import COMMANDS
+
+    listing = run_cli("msvf_rl", check_rc=0).stdout
+    for name, (module, _) in COMMANDS.items():
+        assert importlib.util.find_spec(module) is not None, module
+        assert re.search(rf"^  {name} ", listing, re.M), listing
+    assert error_line(run_cli("msvf_rl", "trian")) == (
+        f"msvf_rl: error: unknown command 'trian' (did you mean 'train'?); the commands are: {', '.join(COMMANDS)}")
+    # The command's own check answers, with the command's own name, and nothing is written.
+    line = error_line(run_cli("msvf_rl", "train", "seed=-2", f"hydra.run.dir={tmp_path / 'run'}", timeout=300))
+    assert line == "msvf_rl.train: error: seed=-2 is not valid; it must be an integer in [0, 2**63)", line
+    assert not (tmp_path / "run").exists()
+    assert "python -m msvf_rl.train [group=option ...]" in run_cli("msvf_rl", "train", "--help", check_rc=0).stdout

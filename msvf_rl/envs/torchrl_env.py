@@ -27,6 +27,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from msvf_rl.envs.registry import make_composer_env
+from msvf_rl.seeding import seed_problem
 from msvf_rl.geometry import POSE_DIM, POSITION_DIM, POSITION_MANIFOLD
 from msvf_rl.envs.task_base import control_step
 
@@ -131,8 +132,8 @@ class InsertionEnv(EnvBase):
     # ------------------------------------------------------------------ TorchRL API
     def _set_seed(self, seed: int | None) -> None:
         self._check_open("set_seed")
-        if seed is not None and not (isinstance(seed, (int, np.integer)) and seed >= 0):
-            raise ValueError(f"seed={seed!r} is not valid; it must be a non-negative integer (or None)")
+        if seed is not None and (problem := seed_problem(seed)):
+            raise ValueError(f"{problem} (or None)")
         self._seeded_with = seed  # names this env's part of a ParallelEnv's saved state
         children = np.random.SeedSequence(seed).spawn(len(self._envs))
         for env, ss in zip(self._envs, children):

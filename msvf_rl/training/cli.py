@@ -146,9 +146,9 @@ def check_run_target(prog: str, cfg) -> None:
 
 
 def check_seed(prog: str, cfg) -> None:
-    from msvf_rl.training.config import seed_problem
+    from msvf_rl.seeding import seed_problem
 
-    if "seed" in cfg and (problem := seed_problem("seed", cfg.seed)):
+    if "seed" in cfg and (problem := seed_problem(cfg.seed)):
         fail(prog, problem)
 
 

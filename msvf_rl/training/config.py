@@ -16,6 +16,7 @@ from hydra.core.config_store import ConfigStore
 
 from msvf_rl import registry
 from msvf_rl.registry import METHODS, RESIDUAL_OUTPUTS
+from msvf_rl.seeding import seed_problem
 
 # The built-in tasks, in table order (reports); a valid env.name is any of registry.task_names().
 ENVS = registry.BUILTIN_TASKS
@@ -245,19 +246,6 @@ def _positive(name: str, value, allow_zero: bool = False) -> None:
         raise ConfigError(f"{name}={value!r} is not valid; it must be {bound}")
 
 
-# numpy's SeedSequence takes any non-negative int and torch.manual_seed up to 2**64 - 1; the
-# commands derive further seeds as seed + k, so the bound leaves headroom below torch's.
-SEED_BOUND = 2**63
-
-
-def seed_problem(name: str, value) -> Optional[str]:
-    """Why ``value`` cannot seed numpy and torch, or None. A negative seed otherwise ended in a
-    numpy traceback ("expected non-negative integer") after the run directory was made."""
-    if not 0 <= value < SEED_BOUND:
-        return f"{name}={value!r} is not valid; it must be an integer in [0, 2**63)"
-    return None
-
-
 def validate_config(cfg) -> None:
     """Semantic checks of a composed TrainConfig; raises ConfigError on the first problem."""
     _choice("env", cfg.env.name, registry.task_names())
@@ -269,7 +257,7 @@ def validate_config(cfg) -> None:
 
         if not torch.cuda.is_available():
             raise ConfigError("device=cuda but torch.cuda.is_available() is False; use device=cpu or device=auto")
-    if problem := seed_problem("seed", cfg.seed):
+    if problem := seed_problem(cfg.seed):
         raise ConfigError(problem)
     _positive("epochs", cfg.epochs)
     _positive("eval_every", cfg.eval_every)
