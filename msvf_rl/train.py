@@ -18,8 +18,8 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail, quote_override
-from msvf_rl.training.config import (CONFIG_GROUPS, ConfigError, TrainConfig, check_algo_overrides, register_configs,
-                                     validate_config)
+from msvf_rl.training.config import (CONFIG_GROUPS, ConfigError, TrainConfig, check_algo_overrides, check_minibatch,
+                                     register_configs, validate_config)
 from msvf_rl.training.divergence import TrainingDiverged
 from msvf_rl.training.run_files import CheckpointError, DiskFullError, checkpoint_epoch, load_checkpoint, load_run_config
 
@@ -104,8 +104,10 @@ def check_demo_sets(cfg) -> None:
 def check_env_options(cfg) -> None:
     """Build the run's composer task once (its MJCF only: no physics step, no batched env), so a
     bad env option (a ``start_region`` key the task has not, a start range it cannot place the
-    object in, a clearance) is a ``ConfigError`` naming it, before the run directory exists."""
+    object in, a clearance) is a ``ConfigError`` naming it, before the run directory exists.
+    The task's pose then bounds PPO's minibatch (``check_minibatch``)."""
     from msvf_rl.build import env_kwargs
+    from msvf_rl.geometry import POSE_DIM
 
     with warnings.catch_warnings():
         # The first torchrl import, here in __main__ before Hydra's job: Python's default filter
@@ -116,16 +118,17 @@ def check_env_options(cfg) -> None:
     kw = env_kwargs(cfg)
     kw.pop("force_obs")  # an option of the TorchRL env, not of the task
     key = f"{cfg.env.name} {kw!r}"
-    if key in _CHECKED_ENV_OPTIONS:  # a seed sweep's jobs share their task
-        return
-    try:
-        make_task(cfg.env.name, **kw)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"env={cfg.env.name}: {exc}") from None
-    _CHECKED_ENV_OPTIONS.add(key)
+    manifold = _CHECKED_ENV_OPTIONS.get(key)  # a seed sweep's jobs share their task
+    if manifold is None:
+        try:
+            manifold = make_task(cfg.env.name, **kw).manifold_full
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"env={cfg.env.name}: {exc}") from None
+        _CHECKED_ENV_OPTIONS[key] = manifold
+    check_minibatch(cfg, has_quaternion=POSE_DIM[manifold] == 7)
 
 
-_CHECKED_ENV_OPTIONS: set[str] = set()
+_CHECKED_ENV_OPTIONS: dict[str, str] = {}  # task and options -> the task's pose manifold
 
 
 def sweep_jobs(argv: list[str]) -> list[list[str]]:

@@ -215,3 +215,19 @@ def test_actor_handles_an_empty_batch_and_keeps_log_probs():
     ref = IndependentNormal(out["loc"], out["scale"])
     assert torch.equal(actor.get_dist(td).log_prob(out["action"]), ref.log_prob(out["action"]))
     assert torch.equal(actor.get_dist(td).entropy(), ref.entropy())
+
+
+def test_the_minibatch_bound_is_the_batch_as_trained_on():
+    """A PPO minibatch over the batch was silently the whole batch. The batch is num_envs x
+    horizon frames, twice that where quaternion duplication doubles it (SO(3) tasks only)."""
+    from msvf_rl.training.config import ConfigError, check_minibatch
+
+    cfg = msvf_rl.compose_config(["num_envs=10", "ppo.horizon=50", "ppo.minibatch_size=1000"])
+    check_minibatch(cfg, has_quaternion=True)  # 10 x 50 x 2 = 1000
+    with pytest.raises(ConfigError, match=re.escape("num_envs=10 x ppo.horizon=50 = 500 frames")):
+        check_minibatch(cfg, has_quaternion=False)
+    cfg.ppo.quaternion_duplication = False
+    with pytest.raises(ConfigError, match="ppo.minibatch_size=1000 is larger than a PPO batch"):
+        check_minibatch(cfg, has_quaternion=True)
+    cfg.algo.name = "sac"  # SAC draws sac.batch_size from its replay buffer instead
+    check_minibatch(cfg, has_quaternion=False)

@@ -84,6 +84,13 @@ def error_line(proc) -> str:
         ("+policy.msvf.speed=fast", ["unknown speed 'fast'", "min_softplus"]),
         ("policy=mlp +policy.msvf.steps=4", ["policy.msvf.steps", "policy='mlp' has none", "msvf_residual"]),
         ("+env.start_region.q=[0,1]", ["env=box2d: unknown start_region key 'q'", "['theta', 'x', 'y']"]),
+        # clip 0 pins PPO's clipped ratio at 1; a minibatch over the batch was silently the whole batch
+        ("ppo.clip_epsilon=0", ["ppo.clip_epsilon=0.0 is not valid; it must be > 0"]),
+        ("ppo.entropy_coef=-0.01", ["ppo.entropy_coef=-0.01 is not valid; it must be >= 0"]),
+        ("num_envs=10 ppo.minibatch_size=1001", ["ppo.minibatch_size=1001 is larger than a PPO batch",
+                                                 "num_envs=10 x ppo.horizon=100 = 1000 frames"]),
+        ("env=box3d num_envs=10 ppo.minibatch_size=2001", ["ppo.minibatch_size=2001",
+                                                           "x 2 (quaternion duplication) = 2000 frames"]),
     ],
 )
 def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):

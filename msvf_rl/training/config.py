@@ -272,6 +272,11 @@ def validate_config(cfg) -> None:
     _positive("ppo.minibatch_size", cfg.ppo.minibatch_size)
     _positive("ppo.lr_actor", cfg.ppo.lr_actor)
     _positive("ppo.lr_critic", cfg.ppo.lr_critic)
+    _positive("ppo.clip_epsilon", cfg.ppo.clip_epsilon)  # 0 pins the clipped ratio at 1: no trust region left
+    _positive("ppo.critic_coef", cfg.ppo.critic_coef)
+    _positive("ppo.max_grad_norm", cfg.ppo.max_grad_norm)
+    for key in ("entropy_coef", "weight_decay", "fix_center_coef"):
+        _positive(f"ppo.{key}", cfg.ppo[key], allow_zero=True)
     cap = cfg.ppo.get("max_importance_ratio")
     if cap is not None and not cap > 1.0:
         raise ConfigError(f"ppo.max_importance_ratio={cap!r} is not valid; it must be > 1 (a cap on the "
@@ -304,6 +309,22 @@ def validate_config(cfg) -> None:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     _validate_msvf_options(cfg)
+
+
+def check_minibatch(cfg, has_quaternion: bool) -> None:
+    """A PPO minibatch no larger than the batch it is drawn from (num_envs x ppo.horizon frames,
+    twice that where quaternion duplication doubles it). A larger one was silently the whole
+    batch: one step per mini-epoch instead of the minibatches asked for. Needs the task's pose
+    (``has_quaternion``), so it runs where the task is built."""
+    if cfg.algo.name != "ppo":
+        return
+    doubled = bool(has_quaternion and cfg.ppo.quaternion_duplication)
+    batch = cfg.num_envs * cfg.ppo.horizon * (2 if doubled else 1)
+    if cfg.ppo.minibatch_size > batch:
+        raise ConfigError(
+            f"ppo.minibatch_size={cfg.ppo.minibatch_size} is larger than a PPO batch: num_envs={cfg.num_envs} x "
+            f"ppo.horizon={cfg.ppo.horizon}{' x 2 (quaternion duplication)' if doubled else ''} = {batch} frames; "
+            f"use ppo.minibatch_size<={batch} (={batch}: full-batch steps), or more envs or a longer horizon")
 
 
 def _validate_msvf_options(cfg) -> None:
