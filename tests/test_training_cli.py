@@ -118,6 +118,10 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
         ("-m env=box2d,box9 seed=0", "Could not find 'env/box9'"),
         ("-m policy=mlp,msvf_residual +policy.msvf.speed=min_softplus", "policy='mlp' has none"),
         ("device=cuda", "device=cuda but torch.cuda.is_available() is False"),
+        # NaN was a traceback from inside the env, after the run dir was made; no option takes one
+        ("policy.log_std_init=nan", "policy.log_std_init=nan is not valid; it must be a finite number"),
+        ("+env.start_region.x=[-0.9,inf]", "env.start_region.x[1]=inf is not valid; it must be a finite number"),
+        ("policy.lam=-1", "policy.lam=-1.0 is not valid; it must be >= 0"),
         ("resume=missing_run", "resume=missing_run does not exist"),
         ("sac.batch_size=64", "sac.batch_size: sac settings, but algo=ppo trains with the ppo.* settings"),
         # demonstration sets are opened before the run directory exists (they once failed after it)
@@ -493,3 +497,15 @@ def test_python_dash_m_msvf_rl_lists_the_commands_and_runs_one(tmp_path):
     assert line == "msvf_rl.train: error: seed=-2 is not valid; it must be an integer in [0, 2**63)", line
     assert not (tmp_path / "run").exists()
     assert "python -m msvf_rl.train [group=option ...]" in run_cli("msvf_rl", "train", "--help", check_rc=0).stdout
+
+
+@pytest.mark.parametrize("module, args, expected", [
+    ("msvf_rl.evaluate", ["noise_scale=nan"], "noise_scale=nan is not valid; it must be a finite number"),
+    ("msvf_rl.demos", ["env=box2d", "noise=inf"], "noise=inf is not valid; it must be a finite number"),
+])
+def test_a_nan_or_inf_option_of_the_other_commands_is_one_line(module, args, expected, tmp_path):
+    run = REPO / "docs/results/runs/box2d_baseline/msvf_residual/seed_0"
+    args = [f"run={run}", *args] if module == "msvf_rl.evaluate" else [*args, f"out={tmp_path / 'demos'}"]
+    line = error_line(run_cli(module, *args, timeout=300))
+    assert line == f"{module}: error: {expected}", line
+    assert not any(tmp_path.iterdir())

@@ -142,13 +142,17 @@ def check_run_target(prog: str, cfg) -> None:
         fail(prog, f"episodes={cfg.episodes} is not valid; it must be > 0")
     if cfg.threads < 0:
         fail(prog, f"threads={cfg.threads} is not valid; it must be >= 0 (0 = torch's default)")
-    check_seed(prog, cfg)
+    check_numbers(prog, cfg)
 
 
-def check_seed(prog: str, cfg) -> None:
+def check_numbers(prog: str, cfg) -> None:
+    """The checks every command's options share: the seed, and no NaN or infinite number."""
     from msvf_rl.seeding import seed_problem
+    from msvf_rl.training.config import nonfinite_problem
 
     if "seed" in cfg and (problem := seed_problem(cfg.seed)):
+        fail(prog, problem)
+    if problem := nonfinite_problem(cfg):
         fail(prog, problem)
 
 
@@ -185,5 +189,5 @@ def parse_dotlist(prog: str, argv: list[str], schema, doc: str | None = None):
         cfg = OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.from_dotlist(argv))
     except (OmegaConfBaseException, ValueError) as exc:
         fail(prog, str(exc).splitlines()[0])
-    check_seed(prog, cfg)
+    check_numbers(prog, cfg)
     return cfg

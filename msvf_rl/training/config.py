@@ -246,8 +246,31 @@ def _positive(name: str, value, allow_zero: bool = False) -> None:
         raise ConfigError(f"{name}={value!r} is not valid; it must be {bound}")
 
 
+def nonfinite_problem(cfg) -> Optional[str]:
+    """Why a number in ``cfg`` (a config or a dict) is not valid, or None: the first NaN or
+    infinite one, at any depth. No option takes either, and one (policy.log_std_init=nan) was
+    a traceback from inside the env, after the run directory was made."""
+    import math
+
+    from omegaconf import OmegaConf
+
+    def walk(node, key: str):
+        items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+        for k, v in items:
+            sub = f"{key}.{k}" if isinstance(node, dict) and key else f"{key}[{k}]" if isinstance(node, list) else str(k)
+            if isinstance(v, float) and not math.isfinite(v):
+                return f"{sub}={v!r} is not valid; it must be a finite number"
+            if (found := walk(v, sub)) is not None:
+                return found
+        return None
+
+    return walk(OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg, "")
+
+
 def validate_config(cfg) -> None:
     """Semantic checks of a composed TrainConfig; raises ConfigError on the first problem."""
+    if problem := nonfinite_problem(cfg):
+        raise ConfigError(problem)
     _choice("env", cfg.env.name, registry.task_names())
     _choice("policy", cfg.policy.method, METHODS)
     _choice("policy.residual_output", cfg.policy.residual_output, RESIDUAL_OUTPUTS)
@@ -270,6 +293,7 @@ def validate_config(cfg) -> None:
     _positive("ppo.horizon", cfg.ppo.horizon)
     _positive("ppo.mini_epochs", cfg.ppo.mini_epochs)
     _positive("ppo.minibatch_size", cfg.ppo.minibatch_size)
+    _positive("policy.lam", cfg.policy.lam, allow_zero=True)  # the residual's leverage (thesis eq. 4.1)
     _positive("ppo.lr_actor", cfg.ppo.lr_actor)
     _positive("ppo.lr_critic", cfg.ppo.lr_critic)
     _positive("ppo.clip_epsilon", cfg.ppo.clip_epsilon)  # 0 pins the clipped ratio at 1: no trust region left
