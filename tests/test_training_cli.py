@@ -502,8 +502,9 @@ def test_python_dash_m_msvf_rl_lists_the_commands_and_runs_one(tmp_path):
 @pytest.mark.parametrize("module, args, expected", [
     ("msvf_rl.evaluate", ["noise_scale=nan"], "noise_scale=nan is not valid; it must be a finite number"),
     ("msvf_rl.demos", ["env=box2d", "noise=inf"], "noise=inf is not valid; it must be a finite number"),
+    ("msvf_rl.evaluate", ["num_envs=0"], "num_envs=0 is not valid; it must be > 0"),  # was the env's ValueError
 ])
-def test_a_nan_or_inf_option_of_the_other_commands_is_one_line(module, args, expected, tmp_path):
+def test_a_bad_number_of_the_other_commands_is_one_line(module, args, expected, tmp_path):
     run = REPO / "docs/results/runs/box2d_baseline/msvf_residual/seed_0"
     args = [f"run={run}", *args] if module == "msvf_rl.evaluate" else [*args, f"out={tmp_path / 'demos'}"]
     line = error_line(run_cli(module, *args, timeout=300))
