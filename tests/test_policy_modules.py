@@ -201,6 +201,14 @@ def test_bad_inputs_raise():
     mean = policy_mean(actor)
     with pytest.raises(ValueError, match=r"batch shapes differ \(x_hat \(1, 6\), pose \(8, 7\)\)"):
         mean(td["x_hat"][:1], td["pose"])
+    # A float64 pipeline's input was torch's "expected m1 and m2 to have the same dtype".
+    td = make_td(6, 7)
+    td["x_hat"], td["pose"] = td["x_hat"].double(), td["pose"].double()
+    with pytest.raises(ValueError, match=r"MSVFNominal\(R3xSO3\) x_hat: got a torch.float64 input, but the module's "
+                                         r"parameters are torch.float32: .*module.to\(torch.float64\)"):
+        actor(td)
+    actor.double()  # the way out the message names
+    assert actor(td)["action"].dtype == torch.float64
 
 
 def test_find_msvf_on_plain_modules():

@@ -376,7 +376,8 @@ class MSVFNominal(nn.Module):
         return (y, jt.transpose(-1, -2)) if jacobian else y
 
     def _batch(self, x_hat: torch.Tensor, what: str, validate: bool = True) -> torch.Tensor:
-        check_features(x_hat, self.dim, f"MSVFNominal({self.manifold}) {what}", validate)
+        check_features(x_hat, self.dim, f"MSVFNominal({self.manifold}) {what}", validate,
+                       dtype=next(self.parameters()).dtype)
         return x_hat.reshape(-1, self.dim)
 
     def diffeo(self, x_hat: torch.Tensor, jacobian: bool = False):

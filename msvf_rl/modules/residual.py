@@ -25,9 +25,11 @@ def is_traced(*xs: torch.Tensor) -> bool:
     return torch.compiler.is_compiling() or any(_is_wrapped(x) for x in xs)
 
 
-def check_features(x: torch.Tensor, expected: int, what: str, validate: bool = True) -> None:
-    """Raise ``ValueError`` if ``x`` has the wrong last dimension or, with ``validate`` and
-    outside traced code (:func:`is_traced`), contains NaN or inf rows.
+def check_features(x: torch.Tensor, expected: int, what: str, validate: bool = True,
+                   dtype: torch.dtype | None = None) -> None:
+    """Raise ``ValueError`` if ``x`` has the wrong last dimension, is not of the module's
+    parameter ``dtype`` (when given) or, with ``validate`` and outside traced code
+    (:func:`is_traced`), contains NaN or inf rows.
 
     A NaN observation would otherwise propagate into a NaN action that the physics turns
     into a blow-up far from its cause, so it is rejected at the policy input. The shape check
@@ -37,6 +39,9 @@ def check_features(x: torch.Tensor, expected: int, what: str, validate: bool = T
         raise ValueError(
             f"{what}: expected {expected} features in the last dimension, got shape {tuple(x.shape)}"
         )
+    if dtype is not None and x.dtype != dtype:  # else torch's "expected m1 and m2 to have the same dtype"
+        raise ValueError(f"{what}: got a {x.dtype} input, but the module's parameters are {dtype}: "
+                         f"pass {dtype} tensors, or convert the module (module.to({x.dtype}))")
     if not validate or is_traced(x):
         return
     bad_rows = ~torch.isfinite(x).all(dim=-1)
@@ -84,7 +89,7 @@ class MLPResidual(nn.Module):
     def forward(self, *xs: torch.Tensor, validate: bool = True) -> torch.Tensor:
         """``validate=False``: skip the NaN/inf check (the caller checked its inputs)."""
         x = xs[0] if len(xs) == 1 else torch.cat(xs, dim=-1)
-        check_features(x, self.in_features, type(self).__name__, validate)
+        check_features(x, self.in_features, type(self).__name__, validate, dtype=self.net[-1].weight.dtype)
         return self.net(x)
 
 
