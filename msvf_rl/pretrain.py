@@ -102,6 +102,9 @@ def main(argv: list[str]) -> None:
         fail(PROG, str(exc))
     out = Path(cfg.out) if cfg.out else (demos_path / "nominal.pt" if demos_path.is_dir()
                                          else demos_path.with_suffix(".nominal.pt"))
+    if out.suffix != ".pt":  # out=fit.json was overwritten by its own report (fit.json beside fit.pt)
+        fail(PROG, f"out={out} is not valid; it must end in .pt (the checkpoint; the fit's report is written "
+                   f"beside it as {out.stem}.json)")
     if out.exists() and not cfg.overwrite:
         # training runs name it (policy.nominal_init=<out>): a new fit there would change what
         # their configuration starts from, without a word

@@ -318,6 +318,13 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
     proc = subprocess.run(fit + ["overwrite=true"], capture_output=True, text=True, env=ENV, cwd=REPO, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert out.read_bytes() != b"a fit that runs start from" and out.with_suffix(".json").is_file()
+    # out=<name>.json was overwritten by the fit's own report (<name>.json beside the checkpoint)
+    proc = subprocess.run([*fit[:4], f"out={tmp_path / 'fit.json'}", *fit[5:]], capture_output=True, text=True,
+                          env=ENV, cwd=REPO, timeout=900)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1] == (
+        f"msvf_rl.pretrain: error: out={tmp_path / 'fit.json'} is not valid; it must end in .pt (the checkpoint; "
+        "the fit's report is written beside it as fit.json)")
+    assert not (tmp_path / "fit.json").exists()
 
 
 def test_the_starting_noise_scan_runs_each_log_std_and_stops_at_the_largest_kept(monkeypatch):

@@ -45,8 +45,9 @@ def main(argv: list[str]) -> None:
         fail(PROG, f"env={cfg.env!r} is not valid; choose one of: {', '.join(available_tasks())}")
     if not cfg.out:
         fail(PROG, "out=<dir> is required (a new directory for the demonstrations)")
-    if cfg.episodes < 1 or cfg.num_envs < 1:
-        fail(PROG, f"episodes={cfg.episodes} and num_envs={cfg.num_envs} must be >= 1")
+    for key in ("episodes", "num_envs"):
+        if cfg[key] < 1:
+            fail(PROG, f"{key}={cfg[key]} is not valid; it must be > 0")
     from msvf_rl.demos import DemoError, ScriptedInsertion, check_noise, demonstrator_for, record_demos, save_demos
 
     try:

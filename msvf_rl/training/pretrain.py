@@ -86,7 +86,7 @@ def regress(params, loss_of, n: int, *, iterations: int, lr: float, batch_size: 
             sched.step()
         if bar is not None:
             bar.update(1)
-            if it % 50 == 0:
+            if it % 50 == 0 or it == iterations - 1:  # the last loss too (a short fit showed its first)
                 bar.set_postfix(loss=f"{float(loss.detach()):.4f}")  # (float() of a grad tensor warns)
     if bar is not None:
         bar.close()
