@@ -174,10 +174,27 @@ def precheck(argv: list[str]) -> list[str]:
     cfg = _checked_config(argv)
     if cfg is None:  # other Hydra flags (--cfg, --info, ...): Hydra answers them
         return []
+    _note_experiment_without_multirun(argv)
     _check_task(cfg)
     if cfg.resume and "hydra.run.dir" not in _override_keys(argv):
         return [quote_override("hydra.run.dir", cfg.resume), "hydra.output_subdir=null"]
     return []
+
+
+def _note_experiment_without_multirun(argv: list[str]) -> None:
+    """``+experiment=vic`` is a sweep (its ``hydra.sweeper.params``); without -m Hydra trains
+    one run with the config's own values of the swept keys, which a user easily takes for the
+    experiment. Say so, and go on: it is a valid run."""
+    experiments = [a.lstrip("+") for a in argv if a.lstrip("+").startswith("experiment=")]
+    if not experiments:
+        return
+    jobs = sweep_jobs(argv)
+    if len(jobs) > 1:
+        swept = sorted({o.split("=", 1)[0] for job in jobs for o in job} - {o.split("=", 1)[0] for o in argv})
+        keys = ", ".join(swept[:-1]) + f" and {swept[-1]}" if len(swept) > 1 else swept[0]
+        print(f"{PROG}: note: +{experiments[0]} is a sweep of {len(jobs)} runs (over {keys}); without -m this trains "
+              f"one run with the config's own {keys}. Add -m to run the sweep.",
+              file=sys.stderr, flush=True)
 
 
 def _checked_config(argv: list[str]):

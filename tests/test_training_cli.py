@@ -510,3 +510,17 @@ def test_a_bad_number_of_the_other_commands_is_one_line(module, args, expected, 
     line = error_line(run_cli(module, *args, timeout=300))
     assert line == f"{module}: error: {expected}", line
     assert not any(tmp_path.iterdir())
+
+
+def test_an_experiment_without_multirun_says_it_trains_one_run(tmp_path):
+    """``+experiment=vic`` without -m trains one run with the config's own env and policy, which
+    is easily taken for the 12-run sweep: a note says so before the run starts (here the task
+    check refuses a bad start region right after it, so nothing trains)."""
+    proc = run_cli("msvf_rl.train", "+experiment=vic", "seed=3", "+env.start_region.q=[0,1]",
+                   f"hydra.run.dir={tmp_path / 'run'}", timeout=300)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2 and len(lines) == 2, proc.stderr
+    assert lines[0] == ("msvf_rl.train: note: +experiment=vic is a sweep of 12 runs (over env and policy); without -m "
+                        "this trains one run with the config's own env and policy. Add -m to run the sweep.")
+    assert "unknown start_region key 'q'" in lines[1]
+    assert not (tmp_path / "run").exists()
