@@ -154,6 +154,7 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     md = docs.read_text()
     assert "Grid state: 1 of 46 runs finished, 0 partial, 45 missing" in md
     assert "@2 [thesis 61.92 ± 3.55]" in md  # box2d mlp steps, beside thesis table 5.1
+    assert "Brackets: the thesis' mean ± confidence interval over 15 seeds at epoch 300" in md  # what they are
     assert "| msvf | - [thesis 169.41 ± 85.72] |" in md  # a grid cell without a run
     assert "### vic: Success rate" in md  # declared blocks appear even with nothing finished
     assert (docs.parent / "results" / "learning_curves_baseline.png").stat().st_size > 1000

@@ -211,6 +211,10 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
         groups[(r.block, r.env, r.method)].append(r)
     thesis = thesis_tables() if with_thesis else None
     lines = []
+    if thesis is not None:  # a 2-epoch test run's cell sat beside them as if it were comparable
+        lines.append("Brackets: the thesis' mean ± confidence interval over 15 seeds at epoch 300 (100 envs x 100 "
+                     "steps per epoch: 3M env steps); a cell's @N is the epoch its runs were evaluated at, and the "
+                     "Cost table gives their env steps.\n")
     for block in sorted({r.block for r in runs}):
         envs = [e for e in ENVS if any(k[0] == block and k[1] == e for k in groups)]
         methods = [m for m in METHODS if any(k[0] == block and k[2] == m for k in groups)]
