@@ -153,6 +153,12 @@ def sweep_jobs(argv: list[str]) -> list[list[str]]:
     return [job for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
 
 
+# Hydra's mutually exclusive modes, by flag
+HYDRA_MODES = {"-m": "--multirun", "--multirun": "--multirun", "-r": "--run", "--run": "--run", "-c": "--cfg",
+               "--cfg": "--cfg", "-i": "--info", "--info": "--info", "-sc": "--shell-completion",
+               "--shell-completion": "--shell-completion"}
+
+
 def precheck(argv: list[str]) -> list[str]:
     """Everything that can be checked before Hydra creates the run directory, in seconds: a bad
     value ends here with one line and leaves no folder behind. The config checks come first,
@@ -161,6 +167,10 @@ def precheck(argv: list[str]) -> list[str]:
     resumes (its Hydra log appended to <run>/train.log, its .hydra/ left as the original run
     wrote it) instead of a new, empty outputs/<time>_... folder."""
     flags = [a for a in argv if a.startswith("-")]
+    modes = sorted({HYDRA_MODES[f] for f in flags if f in HYDRA_MODES})
+    if len(modes) > 1:  # Hydra's answer was a ValueError traceback
+        fail(PROG, f"{' and '.join(modes)} cannot be combined: Hydra runs one of them at a time (--cfg job "
+                   "prints one run's configuration; -m runs a sweep)")
     if flags and set(flags) <= {"-m", "--multirun"}:
         # Every job of the sweep is checked as its own run would be, before the first starts: a bad
         # value in one job (seed=0,-1) once ended the sweep after the jobs before it had trained.

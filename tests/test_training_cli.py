@@ -116,6 +116,7 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
         # a sweep checks every job before the first trains (its seed=0 job once trained, then -1 failed)
         ("-m seed=0,-1", "seed=-1 is not valid; it must be an integer in [0, 2**63)"),
         ("-m env=box2d,box9 seed=0", "Could not find 'env/box9'"),
+        ("-m seed=0,1 --cfg job", "--cfg and --multirun cannot be combined"),  # was Hydra's ValueError traceback
         ("-m policy=mlp,msvf_residual +policy.msvf.speed=min_softplus", "policy='mlp' has none"),
         ("device=cuda", "device=cuda but torch.cuda.is_available() is False"),
         # NaN was a traceback from inside the env, after the run dir was made; no option takes one
