@@ -137,6 +137,11 @@ def test_api_misuse_names_the_keyword_and_what_is_allowed():
     cfg = msvf_rl.compose_config(["num_envs=3"])
     with pytest.raises(ValueError, match="num_envs=3 and workers=2: workers must be >= 1 and divide num_envs"):
         msvf_rl.build_env(cfg, workers=2)
+    # vic="no" was truthy (a VIC env, silently); num_envs=2.5 was truncated to 2
+    with pytest.raises(ValueError, match=r"make_env\('box2d'\): vic='no' is not valid; it must be True or False"):
+        msvf_rl.build_env(task="box2d", vic="no")
+    with pytest.raises(ValueError, match=r"num_envs=2.5 is not valid; it must be an integer > 0"):
+        msvf_rl.build_env(task="box2d", num_envs=2.5)
     env = msvf_rl.build_env(task="box2d", num_envs=1)
     try:
         with pytest.raises(TypeError, match=r"unknown make_actor keyword\(s\) \['methd'\] \(did you mean 'method'\?\)"):
@@ -145,6 +150,11 @@ def test_api_misuse_names_the_keyword_and_what_is_allowed():
             msvf_rl.build_actor(env=env, method="linear")
         with pytest.raises(TypeError, match=r"not both \(got \['lam'\]"):
             msvf_rl.build_actor(cfg, env, lam=2.0)
+        # values the config check refuses are refused from keywords too (they were accepted)
+        with pytest.raises(ValueError, match=r"lam=-2.0 is not valid; it must be a finite number >= 0"):
+            msvf_rl.build_actor(env=env, method="msvf_residual", lam=-2.0)
+        with pytest.raises(ValueError, match=r"log_std_init=nan is not valid; it must be a finite number"):
+            msvf_rl.build_actor(env=env, method="msvf_residual", log_std_init=float("nan"))
         # a config's actor with the env's action spec goes into TorchRL's SACLoss as it is
         from torchrl.modules import MLP, ValueOperator
         from torchrl.objectives import SACLoss

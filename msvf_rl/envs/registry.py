@@ -14,6 +14,7 @@ import importlib
 import inspect
 from typing import Callable
 
+import numpy as np
 from dm_control import composer
 
 from msvf_rl import registry
@@ -109,6 +110,10 @@ def make_env(task: str, num_envs: int, seed: int, device="cpu", *, clearance=Non
             allowed = sorted(set(_MAKE_ENV_OPTIONS) | set(valid))
             raise ValueError(f"make_env({task!r}): unknown option {unknown[0]!r}"
                              f"{f' (and {unknown[1:]})' if len(unknown) > 1 else ''}; valid: {allowed}")
+    for key, value in (("force_obs", force_obs), ("transforms", transforms),
+                       *((k, task_kwargs[k]) for k in ("vic", "learn_rotation", "full_osc") if k in task_kwargs)):
+        if not isinstance(value, (bool, np.bool_)):  # vic="no" was truthy: a VIC env, silently
+            raise ValueError(f"make_env({task!r}): {key}={value!r} is not valid; it must be True or False")
     # An option left at None is not passed: the task's own default applies (0.005 m clearance
     # and the task's start region and step limit for the built-in tasks).
     given = dict(clearance=clearance, start_region=start_region, max_steps=max_steps, push=push)

@@ -18,6 +18,7 @@ finished env.
 from __future__ import annotations
 
 import copy
+import numbers
 
 import mujoco
 import numpy as np
@@ -50,8 +51,8 @@ class InsertionEnv(EnvBase):
 
     def __init__(self, task: str, num_envs: int, seed: int | None = 0, device="cpu",
                  force_obs: bool = False, **options):
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs!r}")
+        if isinstance(num_envs, bool) or not isinstance(num_envs, numbers.Integral) or num_envs < 1:
+            raise ValueError(f"num_envs={num_envs!r} is not valid; it must be an integer > 0")
         N = int(num_envs)
         super().__init__(device=device, batch_size=torch.Size([N]))
         self.task_name = task

@@ -376,8 +376,10 @@ class MSVFNominal(nn.Module):
         return (y, jt.transpose(-1, -2)) if jacobian else y
 
     def _batch(self, x_hat: torch.Tensor, what: str, validate: bool = True) -> torch.Tensor:
+        # (an attribute, not next(self.parameters()): losses that call the module with swapped-in
+        # plain tensors, TD3Loss' target networks, leave it no parameters)
         check_features(x_hat, self.dim, f"MSVFNominal({self.manifold}) {what}", validate,
-                       dtype=next(self.parameters()).dtype)
+                       dtype=self.h_layers[0].weight.dtype)
         return x_hat.reshape(-1, self.dim)
 
     def diffeo(self, x_hat: torch.Tensor, jacobian: bool = False):

@@ -124,6 +124,8 @@ class ResidualPolicyMean(nn.Module):
             raise ValueError("without a nominal the residual must output the command ('both')")
         if nominal_limit is not None and nominal is None:
             raise ValueError("nominal_limit limits the nominal command; this policy has no nominal")
+        if not (math.isfinite(lam) and lam >= 0):  # the residual's leverage (thesis eq. 4.1)
+            raise ValueError(f"lam={lam!r} is not valid; it must be a finite number >= 0")
         self.nominal = nominal
         self.nominal_limit = nominal_limit
         self.residual = residual
@@ -332,7 +334,9 @@ def make_actor(
     """
     parts = registry.method(method, key="method")
     registry.check_policy_options(method, residual_output=residual_output, gains=gain_dim > 0,
-                                  nominal_limit=nominal_limits is not None, noise=noise)
+                                  nominal_limit=nominal_limits is not None, noise=noise, noise_floor=noise_floor)
+    if not math.isfinite(log_std_init):  # a NaN std reached the env as a NaN action
+        raise ValueError(f"log_std_init={log_std_init!r} is not valid; it must be a finite number")
     if noise == "nominal_relative" and noise_limits is None:
         raise ValueError("noise='nominal_relative' needs noise_limits=(linear, angular), the task's command limits")
     spec = per_env_spec(spec, command_dim + gain_dim)
