@@ -241,3 +241,15 @@ def test_the_minibatch_bound_is_the_batch_as_trained_on():
         check_minibatch(cfg, has_quaternion=True)
     cfg.algo.name = "sac"  # SAC draws sac.batch_size from its replay buffer instead
     check_minibatch(cfg, has_quaternion=False)
+
+
+def test_ppo_train_refuses_a_minibatch_over_the_batch_before_any_file(tmp_path):
+    """The Python API's path (ppo.train on a composed config) gets the command line's check."""
+    from msvf_rl.training import ppo
+    from msvf_rl.training.config import ConfigError
+
+    cfg = msvf_rl.compose_config(["num_envs=2", "ppo.horizon=10", "ppo.minibatch_size=21", "epochs=1",
+                                  "eval_episodes=0", "tensorboard=false", "progress=false"])
+    with pytest.raises(ConfigError, match=re.escape("num_envs=2 x ppo.horizon=10 = 20 frames")):
+        ppo.train(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()

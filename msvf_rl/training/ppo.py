@@ -30,7 +30,7 @@ from msvf_rl.build import build_env, build_models, env_info
 from msvf_rl.envs.transforms import QuaternionSignDuplication
 from msvf_rl.modules import find_msvf, prior_diagnostics
 from msvf_rl.training.divergence import TrainingDiverged, check_finite, diverged_in_epoch
-from msvf_rl.training.config import check_minibatch
+from msvf_rl.training.config import ConfigError, check_minibatch
 from msvf_rl.training.checkpoint import (load_resume_state, restore_collection, restore_weights, save_checkpoint,
                                          save_snapshot)
 from msvf_rl.training.evaluation import run_episodes
@@ -177,7 +177,6 @@ def make_update(cfg, info: dict, actor, critic, value_norm) -> Update:
     # deactivate_vmap: the modules check their input for NaN rows (data-dependent control flow).
     gae = GAE(gamma=cfg.ppo.gamma, lmbda=cfg.ppo.gae_lambda, value_network=critic, average_gae=False,
               deactivate_vmap=True)
-    check_minibatch(cfg, info["has_quaternion"])  # python -m msvf_rl.train checked it before the run dir
     duplicate = (QuaternionSignDuplication(pose_key="pose", quat_slice=slice(3, 7))
                  if cfg.ppo.quaternion_duplication and info["has_quaternion"] else None)
     opt_actor = torch.optim.Adam(actor.parameters(), lr=cfg.ppo.lr_actor, weight_decay=cfg.ppo.weight_decay)
@@ -311,6 +310,12 @@ def train(cfg, run_dir: Path, resume_state: dict | None = None, stop_after_epoch
     run_dir = Path(run_dir)
     device = configure_torch(cfg)
     env, info = make_env(cfg)
+    if resume_state is None:  # (python -m msvf_rl.train checked it before the run dir; a run resumes as it trained)
+        try:
+            check_minibatch(cfg, info["has_quaternion"])
+        except ConfigError:
+            env.close()
+            raise
     actor, critic, value_norm = make_models(cfg, info, run_dir, fresh=resume_state is None, device=device)
     u = make_update(cfg, info, actor, critic, value_norm)
     progress = Progress(*restore_weights(resume_state, actor, critic, u.optim)) if resume_state else Progress()
