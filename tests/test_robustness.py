@@ -606,3 +606,26 @@ def test_report_does_not_average_mixed_episode_counts(tmp_path):
     order = next(ln for ln in ordering_markdown(runs, epochs=(None,)).splitlines() if ln.startswith("| baseline"))
     assert "mlp 81.0 (n=3) < linear_residual 90.0 (n=1)" in order
     assert "msvf_residual: mixed episode counts 5/100, not ranked" in order
+
+
+def test_report_keeps_runs_of_different_settings_apart(tmp_path):
+    """Two runs of one method and seed trained with different options (the ablation's
+    nominal_limit arm beside the default) were one key: the report kept one and hid the other."""
+    from msvf_rl import compose_config
+    from msvf_rl.training.report import find_runs, variant_of
+
+    for name, extra in (("default", []), ("limited", ["policy.nominal_limit=true"]),
+                        ("thesis", ["+policy.msvf.speed=softplus", "+policy.msvf.center=penalty"])):
+        cfg = compose_config(["env=box3d", "seed=0", "epochs=7", "threads=1", *extra])  # epochs/threads: no variant
+        (tmp_path / name).mkdir()
+        OmegaConf.save(cfg, tmp_path / name / "config.yaml")
+    runs = find_runs([tmp_path])
+    assert sorted(r.block for r in runs) == [
+        "baseline", "baseline [policy.msvf.center=penalty, policy.msvf.speed=softplus]",
+        "baseline [policy.nominal_limit=true]"]
+    assert all(not r.duplicates for r in runs)
+    # each seed's own prior file is one setting; the grid (variants=False) keys by its entries
+    a = compose_config(["policy.nominal_init=fits/box3d/seed_0/nominal.pt"])
+    b = compose_config(["policy.nominal_init=fits/box3d/seed_1/nominal.pt"])
+    assert variant_of(a) == variant_of(b) == "policy.nominal_init=fits/box3d/seed_*/nominal.pt"
+    assert {r.block for r in find_runs([tmp_path], variants=False)} == {"baseline"}

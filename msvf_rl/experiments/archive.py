@@ -29,7 +29,7 @@ def record_replaced(root: Path, aside: Path) -> None:
     from msvf_rl.training.report import find_runs
 
     ledger = [e for e in read_replaced(root / REPLACED) if e["path"] != str(aside)]
-    for r in find_runs([aside]):
+    for r in find_runs([aside], variants=False):  # the ledger keys runs as the studies do
         ledger.append(dict(path=str(aside), env=r.env, method=r.method, block=r.block, seed=r.seed,
                            frames=r.frames, wall_s=r.wall_s))
     atomic_write_text(root / REPLACED, json.dumps(ledger, indent=2))

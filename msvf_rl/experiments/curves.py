@@ -11,6 +11,7 @@ band is the 95 % t-interval of the mean over seeds.
 from __future__ import annotations
 
 import math
+import re
 import textwrap
 from pathlib import Path
 
@@ -108,7 +109,9 @@ def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
                  "steps: t-interval of the mean over seeds")
         fig.suptitle("\n".join(textwrap.wrap(title, int(fig.get_figwidth() * 14))), fontsize=9)
         fig.tight_layout()
-        path = out_dir / f"learning_curves_{block}.png"
+        # a variant block ("baseline [policy.nominal_limit=true]") as a name without spaces or brackets
+        name = re.sub(r"[^\w.=-]+", "_", block).strip("_")
+        path = out_dir / f"learning_curves_{name}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(path)

@@ -218,7 +218,8 @@ def _commands(grid_runs: list[RunSpec], states: dict, manifest: dict, by_dir: di
 def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> None:
     """Write ``docs`` (and its learning curves into ``docs.parent/results``) from the runs under ``root``."""
     docs = Path(docs)
-    found = find_runs([root / "runs"]) if (root / "runs").is_dir() else []
+    # variants=False: the grid's entries say which runs are a cell (--set applies to every run)
+    found = find_runs([root / "runs"], variants=False) if (root / "runs").is_dir() else []
     # Replaced runs whose directories are gone (a fresh clone restores the archive, not them)
     # still count in the budget and the cost table, from the ledger.
     present = {str(r.path) for r in found}

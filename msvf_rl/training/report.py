@@ -10,8 +10,10 @@ evaluations of different episode counts are never averaged into one cell.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from importlib import resources
@@ -61,6 +63,57 @@ class Run:
         return (self.env, self.method, self.block, self.seed)
 
 
+# Options that do not change what a run learns (or that block_of already names): two runs that
+# differ only in these are the same experiment.
+_NOT_A_VARIANT = {"seed", "epochs", "eval_every", "eval_episodes", "threads", "progress", "tensorboard", "wandb",
+                  "device", "resume", "env.name", "env.workers", "policy.method", "policy.residual_output", "vic",
+                  "force_obs", "learn_rotation", "clearance", "algo.name"}
+
+
+def _flat(node, prefix: str = "") -> dict:
+    out = {}
+    for k, v in node.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _defaults(algo: str, method: str) -> dict:
+    from msvf_rl.api import compose_config  # the shipped conf's defaults (conf/policy/<method>.yaml sets some)
+
+    return _flat(OmegaConf.to_container(compose_config([f"algo={algo}", f"policy={method}"]), resolve=True))
+
+
+def variant_of(cfg) -> str:
+    """The options a run was trained with beyond its block that differ from the shipped defaults
+    (``policy.nominal_limit=true``, ``+policy.msvf.speed=softplus``, ...), as ``k=v, ...``; "" for
+    a default run. Two runs of one method and seed with different options are two experiments,
+    not one seed trained twice (the report once kept one of them and hid the other). A path's
+    ``seed_N`` reads ``seed_*``: each seed's prior is its own file. A key absent from either side
+    (an option added or removed since the run) is not compared."""
+    algo = (cfg.get("algo") or {}).get("name", "ppo")
+    defaults = _defaults(algo, cfg.policy.method)
+    other = {"ppo": "sac.", "sac": "ppo."}.get(algo)
+    parts = []
+    for key, value in sorted(_flat(OmegaConf.to_container(cfg, resolve=True)).items()):
+        if key in _NOT_A_VARIANT or key.startswith("hydra") or (other and key.startswith(other)):
+            continue
+        if key in defaults and value == defaults[key]:
+            continue
+        if key not in defaults and not (key.startswith("policy.msvf.") or key.startswith("env.")):
+            continue  # an option this code no longer has
+        if value in (None, {}) and key not in defaults:
+            continue
+        text = re.sub(r"seed_\d+", "seed_*", str(value)) if isinstance(value, str) else (
+            str(value).lower() if isinstance(value, bool) else str(value))
+        parts.append(f"{key}={text}")
+    return ", ".join(parts)
+
+
 def block_of(cfg) -> str:
     if cfg.policy.get("residual_output", "both") == "gains":
         name = "gains_only"
@@ -86,7 +139,12 @@ def _load_json_dir(run_dir: Path, prefix: str) -> dict[int, dict]:
     return {e: json.loads(p.read_text()) for e, p in found.items() if e is not None}
 
 
-def find_runs(dirs: list[Path]) -> list[Run]:
+def find_runs(dirs: list[Path], variants: bool = True) -> list[Run]:
+    """The run directories under ``dirs``, one per experiment and seed (``unique_runs``).
+    ``variants``: a run's block names the options it was trained with beyond the block's
+    (``baseline [policy.nominal_limit=true]``, :func:`variant_of`), so runs of different
+    settings are never one experiment; a study that decides itself what its runs are (the
+    grid, whose ``--set`` applies to all of them) passes False."""
     runs = []
     for d in dirs:
         for cfg_path in sorted(Path(d).rglob("config.yaml")):
@@ -96,7 +154,10 @@ def find_runs(dirs: list[Path]) -> list[Run]:
             cfg = OmegaConf.load(cfg_path)
             if "policy" not in cfg or "env" not in cfg:
                 continue
-            run = Run(run_dir, cfg.env.name, cfg.policy.method, block_of(cfg), int(cfg.seed))
+            block = block_of(cfg)
+            if variants and (variant := variant_of(cfg)):
+                block += f" [{variant}]"
+            run = Run(run_dir, cfg.env.name, cfg.policy.method, block, int(cfg.seed))
             run.evals = _load_json_dir(run_dir, "epoch_")
             train_evals = _load_json_dir(run_dir, "train_epoch_")
             run.curve = run.evals or train_evals
