@@ -330,10 +330,13 @@ def test_report_cli_writes_tables_and_curves(tiny_grid, tmp_path, capsys):
     out = tmp_path / "report"
     assert report.main([str(root / "runs"), "--out", str(out)]) == 0
     md = (out / "tables.md").read_text()
-    assert "### baseline: Steps to insert (thesis table 5.1 form)" in md
+    # the tiny grid's --set options make its runs a setting of their own, beside the thesis' block
+    variant = "baseline [num_envs=4, ppo.horizon=25, ppo.mini_epochs=1, ppo.minibatch_size=50]"
+    assert f"### {variant}: Steps to insert (thesis table 5.1 form)" in md
     assert "| mlp | " in md and "[thesis 61.92 ± 3.55]" in md
     assert "## Method ordering" not in md  # one method only: nothing to rank
-    assert (out / "learning_curves_baseline.png").stat().st_size > 1000
+    name = "baseline_num_envs=4_ppo.horizon=25_ppo.mini_epochs=1_ppo.minibatch_size=50"
+    assert (out / f"learning_curves_{name}.png").stat().st_size > 1000
     with pytest.raises(SystemExit):
         report.main([str(tmp_path / "nowhere")])
     assert "directory not found" in capsys.readouterr().err

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from msvf_rl import registry
 from msvf_rl.training.config import ENVS, METHODS
 from msvf_rl.training.run_files import epoch_of, read_metrics
 
@@ -98,9 +99,13 @@ def variant_of(cfg) -> str:
     algo = (cfg.get("algo") or {}).get("name", "ppo")
     defaults = _defaults(algo, cfg.policy.method)
     other = {"ppo": "sac.", "sac": "ppo."}.get(algo)
+    method = registry.method(cfg.policy.method)
+    unused = set() if method.nominal else {"policy.residual_zero_init"}  # the MLP ignores it
     parts = []
     for key, value in sorted(_flat(OmegaConf.to_container(cfg, resolve=True)).items()):
-        if key in _NOT_A_VARIANT or key.startswith("hydra") or (other and key.startswith(other)):
+        if key in _NOT_A_VARIANT or key in unused or key.startswith("hydra") or (other and key.startswith(other)):
+            continue
+        if key.startswith("policy.msvf.") and not method.has_msvf:
             continue
         if key in defaults and value == defaults[key]:
             continue
@@ -299,7 +304,8 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                     else:
                         cell = mean_ci_cell(vals, fmt, 0.0, high) + (f" @{ep}" if ep is not None and vals else "")
                     if thesis is not None:
-                        ref = thesis[metric].get(block, {}).get(m)
+                        # a variant block ("baseline [num_envs=4]") beside its block's thesis figures
+                        ref = thesis[metric].get(block.split(" [")[0], {}).get(m)
                         if ref is not None and ref[ENVS.index(e)] is not None:
                             tm, tci = ref[ENVS.index(e)]
                             cell += f" [thesis {tm:{fmt}} ± {tci:{fmt}}]"
