@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
-from msvf_rl.training.cli import fail, parse_dotlist
+from msvf_rl.training.cli import check_counts, fail, parse_dotlist
 
 PROG = "msvf_rl.demos"
 
@@ -45,9 +45,7 @@ def main(argv: list[str]) -> None:
         fail(PROG, f"env={cfg.env!r} is not valid; choose one of: {', '.join(available_tasks())}")
     if not cfg.out:
         fail(PROG, "out=<dir> is required (a new directory for the demonstrations)")
-    for key in ("episodes", "num_envs"):
-        if cfg[key] < 1:
-            fail(PROG, f"{key}={cfg[key]} is not valid; it must be > 0")
+    check_counts(PROG, cfg, ("episodes", "num_envs"))
     from msvf_rl.demos import DemoError, ScriptedInsertion, check_noise, demonstrator_for, record_demos, save_demos
 
     try:

@@ -138,12 +138,17 @@ def check_run_target(prog: str, cfg) -> None:
     if not (Path(cfg.run) / "config.yaml").is_file():
         what = "does not exist" if not Path(cfg.run).exists() else "is not a run directory (no config.yaml)"
         fail(prog, f"run={cfg.run} {what}; give a directory written by python -m msvf_rl.train")
-    for key in ("episodes", "num_envs"):
-        if cfg.get(key) is not None and cfg[key] <= 0:
-            fail(prog, f"{key}={cfg[key]} is not valid; it must be > 0")
+    check_counts(prog, cfg, ("episodes", "num_envs"))
     if cfg.threads < 0:
         fail(prog, f"threads={cfg.threads} is not valid; it must be >= 0 (0 = torch's default)")
     check_numbers(prog, cfg)
+
+
+def check_counts(prog: str, cfg, keys: tuple[str, ...]) -> None:
+    """Each of ``keys`` that ``cfg`` sets must be > 0 (episode and env counts)."""
+    for key in keys:
+        if cfg.get(key) is not None and cfg[key] <= 0:
+            fail(prog, f"{key}={cfg[key]} is not valid; it must be > 0")
 
 
 def check_numbers(prog: str, cfg) -> None:

@@ -246,6 +246,20 @@ def _positive(name: str, value, allow_zero: bool = False) -> None:
         raise ConfigError(f"{name}={value!r} is not valid; it must be {bound}")
 
 
+def flat_options(node, prefix: str = "", lists: bool = False) -> dict:
+    """``{"a.b": leaf}`` of a nested dict (a config's container); an empty dict is a leaf. With
+    ``lists``, a list's items are leaves too, keyed ``a.b[i]``; without, the list is one leaf."""
+    out = {}
+    items = node.items() if isinstance(node, dict) else enumerate(node)
+    for k, v in items:
+        key = f"{prefix}[{k}]" if isinstance(node, list) else f"{prefix}.{k}" if prefix else str(k)
+        if (isinstance(v, dict) and v) or (lists and isinstance(v, list)):
+            out.update(flat_options(v, key, lists))
+        else:
+            out[key] = v
+    return out
+
+
 def nonfinite_problem(cfg) -> Optional[str]:
     """Why a number in ``cfg`` (a config or a dict) is not valid, or None: the first NaN or
     infinite one, at any depth. No option takes either, and one (policy.log_std_init=nan) was
@@ -254,17 +268,11 @@ def nonfinite_problem(cfg) -> Optional[str]:
 
     from omegaconf import OmegaConf
 
-    def walk(node, key: str):
-        items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
-        for k, v in items:
-            sub = f"{key}.{k}" if isinstance(node, dict) and key else f"{key}[{k}]" if isinstance(node, list) else str(k)
-            if isinstance(v, float) and not math.isfinite(v):
-                return f"{sub}={v!r} is not valid; it must be a finite number"
-            if (found := walk(v, sub)) is not None:
-                return found
-        return None
-
-    return walk(OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg, "")
+    container = OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg
+    for key, v in flat_options(container, lists=True).items():
+        if isinstance(v, float) and not math.isfinite(v):
+            return f"{key}={v!r} is not valid; it must be a finite number"
+    return None
 
 
 def validate_config(cfg) -> None:

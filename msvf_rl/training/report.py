@@ -22,7 +22,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from msvf_rl import registry
-from msvf_rl.training.config import ENVS, METHODS
+from msvf_rl.training.config import ENVS, METHODS, flat_options
 from msvf_rl.training.run_files import epoch_of, read_metrics
 
 # Two-sided 95 % Student-t quantiles t_{0.975, dof}; the CI of a mean over n seeds is
@@ -71,22 +71,11 @@ _NOT_A_VARIANT = {"seed", "epochs", "eval_every", "eval_episodes", "threads", "p
                   "force_obs", "learn_rotation", "clearance", "algo.name"}
 
 
-def _flat(node, prefix: str = "") -> dict:
-    out = {}
-    for k, v in node.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict) and v:
-            out.update(_flat(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 @functools.lru_cache(maxsize=None)
 def _defaults(algo: str, method: str) -> dict:
     from msvf_rl.api import compose_config  # the shipped conf's defaults (conf/policy/<method>.yaml sets some)
 
-    return _flat(OmegaConf.to_container(compose_config([f"algo={algo}", f"policy={method}"]), resolve=True))
+    return flat_options(OmegaConf.to_container(compose_config([f"algo={algo}", f"policy={method}"]), resolve=True))
 
 
 def variant_of(cfg) -> str:
@@ -102,7 +91,7 @@ def variant_of(cfg) -> str:
     method = registry.method(cfg.policy.method)
     unused = set() if method.nominal else {"policy.residual_zero_init"}  # the MLP ignores it
     parts = []
-    for key, value in sorted(_flat(OmegaConf.to_container(cfg, resolve=True)).items()):
+    for key, value in sorted(flat_options(OmegaConf.to_container(cfg, resolve=True)).items()):
         if key in _NOT_A_VARIANT or key in unused or key.startswith("hydra") or (other and key.startswith(other)):
             continue
         if key.startswith("policy.msvf.") and not method.has_msvf:
