@@ -10,7 +10,7 @@ Franka arm: the arm-only option ``env.full_osc`` is allowed). :func:`register_ta
 (``msvf_rl.register_task`` / ``msvf_rl.envs.register_task`` are this function); it is then a
 valid ``env.name`` for ``compose_config``, ``validate_config``, ``build_env`` and training in
 the same process (a ``ParallelEnv`` worker, started by spawn, registers nothing: train a
-registered task with ``env.workers=1``, or register it in a module the factory string names).
+registered task with ``env.workers=1``, or install it as an entry point, ``ENTRY_POINT_GROUP``).
 
 A method is a name and which parts its actor has: a nominal field (linear or MSVF) and a
 residual MLP. Every rule about what a method can do (gains need a residual; a nominal limit
@@ -24,14 +24,14 @@ from dataclasses import dataclass
 from typing import Callable
 
 __all__ = ["BUILTIN_TASKS", "METHODS", "NOISE_KINDS", "RESIDUAL_OUTPUTS", "Method", "Task", "check_noise_floor", "check_policy_options", "method",
-           "did_you_mean", "method_names", "register_task", "task", "task_names", "unknown_name_message", "unregister_task"]
+           "did_you_mean", "has_arm", "method_names", "register_task", "task", "task_factory", "task_names", "unknown_name_message", "unregister_task"]
 
 
 @dataclass(frozen=True)
 class Task:
     name: str
     factory: Callable | str
-    has_arm: bool = False
+    has_arm: bool | None = False  # None: the factory's has_arm attribute says (has_arm())
 
 
 @dataclass(frozen=True)
@@ -87,25 +87,93 @@ def unknown_name_message(kind: str, value, allowed) -> str:
     return f"{kind}={value!r} is not valid{did_you_mean(value, allowed)}; choose one of: {', '.join(str(a) for a in allowed)}"
 
 
+# Installed packages add tasks under this entry-point group (pyproject.toml:
+# [project.entry-points."msvf_rl.tasks"] my_task = "my_pkg.tasks:make_my_task"), so that the
+# command line, sweeps and ParallelEnv workers (spawned: they register nothing themselves) all
+# see them. The factory is imported only when its task is built (or its has_arm is asked).
+ENTRY_POINT_GROUP = "msvf_rl.tasks"
+_discovered = False
+
+
+def _discover() -> None:
+    """Register the entry-point tasks of the installed packages, once per process. A bad entry
+    (a name that is built in or not an identifier) is skipped with a warning: one broken
+    package must not stop every run."""
+    global _discovered
+    if _discovered:
+        return
+    _discovered = True
+    import warnings
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        where = f"entry point {ep.name} = {ep.value!r} (group {ENTRY_POINT_GROUP!r}"
+        where += f", package {ep.dist.name})" if getattr(ep, "dist", None) is not None else ")"
+        if ep.name in _TASKS:
+            if _TASKS[ep.name].factory != ep.value:
+                warnings.warn(f"{where} is skipped: task {ep.name!r} is already registered", stacklevel=2)
+            continue
+        try:
+            register_task(ep.name, ep.value, has_arm=None)
+        except ValueError as exc:
+            warnings.warn(f"{where} is skipped: {exc}", stacklevel=2)
+
+
 def task_names() -> tuple[str, ...]:
-    """Every task that can be built now: the built-in ones, then those registered."""
+    """Every task that can be built now: the built-in ones, those installed packages declare
+    (``ENTRY_POINT_GROUP``), then those registered in this process."""
+    _discover()
     return tuple(_TASKS)
 
 
 def task(name: str) -> Task:
+    _discover()
     if name not in _TASKS:
         raise ValueError(unknown_name_message("env", name, task_names()))
     return _TASKS[name]
 
 
-def register_task(name: str, factory: Callable | str, *, has_arm: bool = False, overwrite: bool = False) -> None:
+def task_factory(name: str) -> Callable:
+    """The task's factory; a lazy ``"module:function"`` entry is imported here, once."""
+    import importlib
+
+    entry = task(name)  # ValueError naming the valid tasks
+    f = entry.factory
+    if isinstance(f, str):
+        module, _, attr = f.partition(":")
+        try:
+            f = importlib.import_module(module)
+            for part in attr.split("."):
+                f = getattr(f, part)
+        except (ImportError, AttributeError) as e:
+            raise ValueError(f"task {name!r}: cannot load its factory {entry.factory!r}: {e}") from e
+        if not callable(f):
+            raise ValueError(f"task {name!r}: its factory {entry.factory!r} is {type(f).__name__}, not a callable")
+        _TASKS[name] = Task(name, f, has_arm=entry.has_arm)
+    return f
+
+
+def has_arm(name: str) -> bool:
+    """Whether the task drives a Franka arm (``env.full_osc`` is allowed). An entry-point task
+    says so with a ``has_arm = True`` attribute on its factory, read when first asked."""
+    entry = task(name)
+    if entry.has_arm is None:
+        arm = bool(getattr(task_factory(name), "has_arm", False))
+        _TASKS[name] = Task(name, _TASKS[name].factory, has_arm=arm)
+        return arm
+    return entry.has_arm
+
+
+def register_task(name: str, factory: Callable | str, *, has_arm: bool | None = False, overwrite: bool = False) -> None:
     """Add a task: ``factory(**options) -> InsertionTask`` (a callable, or a lazy
     ``"module:function"`` string), taking the keyword options ``clearance``, ``start_region``,
     ``max_steps``, ``vic``, ``learn_rotation`` (and any task option it forwards; a factory
     taking ``**kwargs`` can name the class whose keyword-only options it forwards as its
-    ``task_class`` attribute, so that ``make_env`` rejects unknown options by name)."""
+    ``task_class`` attribute, so that ``make_env`` rejects unknown options by name).
+    ``has_arm=None`` reads the factory's ``has_arm`` attribute when it is first needed."""
     if not isinstance(name, str) or not name.isidentifier():
         raise ValueError(f"task name {name!r} is not valid; use letters, digits and '_' (e.g. 'box2d_wide')")
+    _discover()  # an installed task of the same name is already there: overwrite=True replaces it
     if name in _TASKS and not overwrite:
         raise ValueError(f"task {name!r} is already registered (overwrite=True replaces it)")
     if not (callable(factory) or (isinstance(factory, str) and ":" in factory)):
@@ -120,11 +188,6 @@ def unregister_task(name: str) -> None:
         raise ValueError(f"task {name!r} is built in and cannot be removed")
     task(name)  # ValueError naming the registered tasks
     del _TASKS[name]
-
-
-def _resolved(name: str, factory: Callable) -> None:
-    """Cache the imported factory of a lazy entry (``msvf_rl.envs.registry``)."""
-    _TASKS[name] = Task(name, factory, has_arm=_TASKS[name].has_arm)
 
 
 def method_names() -> tuple[str, ...]:

@@ -89,3 +89,102 @@ def test_a_registered_task_builds_and_trains_one_epoch(wide_slot_task, tmp_path)
     assert [r["epoch"] for r in rows] == ["1"] and rows[0]["eval_success"] != ""
     policy = msvf_rl.load_policy(tmp_path)
     assert policy.epoch == 1 and policy.cfg.env.name == TASK and policy.info["max_steps"] == 30
+
+
+# ----------------------------------------------------------------------------- installed tasks
+PLUGIN_MODULE = '''
+from msvf_rl.envs.box_tasks import BoxInsertion
+
+
+def make_box2d_plugin(*, clearance=0.012, max_steps=30, **options):
+    return BoxInsertion(2, clearance=clearance, max_steps=max_steps, **options)
+
+
+make_box2d_plugin.task_class = BoxInsertion
+
+
+def make_armed(**options):
+    return BoxInsertion(2, **options)
+
+
+make_armed.has_arm = True
+'''
+
+
+def install_plugin(root, entries: dict[str, str], module: str = "msvf_plugin_tasks") -> None:
+    """What ``pip install`` of a package declaring ``[project.entry-points."msvf_rl.tasks"]``
+    leaves on sys.path: the module and a dist-info with entry_points.txt."""
+    (root / f"{module}.py").write_text(PLUGIN_MODULE)
+    info = root / "msvf_plugin_demo-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: msvf-plugin-demo\nVersion: 0.1\n")
+    lines = "".join(f"{name} = {value}\n" for name, value in entries.items())
+    (info / "entry_points.txt").write_text(f"[{registry.ENTRY_POINT_GROUP}]\n{lines}")
+
+
+@pytest.fixture
+def fresh_registry(monkeypatch, tmp_path):
+    """The registry as a new process sees it, with tmp_path on sys.path (restored afterwards)."""
+    import importlib
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(registry, "_TASKS", {k: v for k, v in registry._TASKS.items() if k in registry.BUILTIN_TASKS})
+    monkeypatch.setattr(registry, "_discovered", False)
+    importlib.invalidate_caches()
+    return tmp_path
+
+
+def test_an_installed_task_is_found_lazily_and_a_bad_entry_is_skipped_with_a_warning(fresh_registry):
+    import sys
+
+    install_plugin(fresh_registry, {"box2d_plugin": "msvf_plugin_tasks:make_box2d_plugin",
+                                    "armed_plugin": "msvf_plugin_tasks:make_armed",
+                                    "box2d": "msvf_plugin_tasks:make_armed",            # a built-in name
+                                    "missing_plugin": "msvf_plugin_tasks:no_such_factory"})
+    with pytest.warns(UserWarning, match="entry point box2d = 'msvf_plugin_tasks:make_armed'.*msvf-plugin-demo.*already registered"):
+        names = registry.task_names()
+    assert names[:4] == registry.BUILTIN_TASKS and registry.task("box2d").factory != "msvf_plugin_tasks:make_armed"
+    assert {"box2d_plugin", "armed_plugin", "missing_plugin"} <= set(names)
+    assert "msvf_plugin_tasks" not in sys.modules  # listing the tasks imports no plugin
+    # has_arm comes from the factory's attribute, read (and the module imported) when asked
+    assert registry.has_arm("armed_plugin") and not registry.has_arm("box2d_plugin")
+    assert "msvf_plugin_tasks" in sys.modules
+    with pytest.raises(ValueError, match="task 'missing_plugin': cannot load its factory 'msvf_plugin_tasks:no_such_factory'"):
+        registry.task_factory("missing_plugin")
+    cfg = msvf_rl.compose_config(["env.name=armed_plugin", "env.full_osc=true"])  # allowed: it has an arm
+    assert cfg.env.name == "armed_plugin"
+    from msvf_rl.envs.registry import make_task
+
+    assert make_task("box2d_plugin").fixture._w == pytest.approx((BOX_SIZE + 0.012) / 2)
+
+
+@pytest.mark.slow
+def test_an_installed_task_trains_from_the_command_line_with_spawned_workers(fresh_registry):
+    """The reason for entry points: ``python -m msvf_rl.train`` (a fresh process) and its
+    ParallelEnv workers (spawned, they run no user code) find the task by its name."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tmp_path = plugin = fresh_registry  # on this process' sys.path too, for load_policy below
+    install_plugin(plugin, {"box2d_plugin": "msvf_plugin_tasks:make_box2d_plugin"})
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([str(plugin), str(repo)])}
+
+    def train(*args):
+        return subprocess.run([sys.executable, "-m", "msvf_rl.train", *args], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=900)
+
+    proc = train("env=box2d_plugin")
+    assert proc.returncode == 2 and "choose it with env.name=box2d_plugin" in proc.stderr, proc.stderr
+    run = tmp_path / "run"
+    proc = train("env.name=box2d_plugin", "env.workers=2", "num_envs=2", "epochs=1", "ppo.horizon=10",
+                 "ppo.minibatch_size=20", "eval_every=1", "eval_episodes=2", "tensorboard=false",
+                 "progress=false", f"hydra.run.dir={run}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(run / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["epoch"] for r in rows] == ["1"] and rows[0]["eval_success"] != ""
+    policy = msvf_rl.load_policy(run)
+    assert policy.cfg.env.name == "box2d_plugin" and policy.info["max_steps"] == 30

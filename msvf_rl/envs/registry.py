@@ -10,9 +10,7 @@ when its task is built (the Franka tasks are registered this way).
 
 from __future__ import annotations
 
-import importlib
 import inspect
-from typing import Callable
 
 import numpy as np
 from dm_control import composer
@@ -25,24 +23,10 @@ def available_tasks() -> list[str]:
     return sorted(registry.task_names())
 
 
-def _resolve(task: str) -> Callable:
-    entry = registry.task(task)  # ValueError naming the valid tasks
-    f = entry.factory
-    if isinstance(f, str):
-        module, _, name = f.partition(":")
-        try:
-            f = getattr(importlib.import_module(module), name)
-        except (ImportError, AttributeError) as e:
-            raise ValueError(f"task {task!r}: cannot load its factory {entry.factory!r}: "
-                             f"{e}") from e
-        registry._resolved(task, f)
-    return f
-
-
 def task_options(task: str) -> list[str] | None:
     """The keyword options the task's factory accepts, or None when it cannot tell (a factory
     taking ``**kwargs`` without a ``task_class`` attribute naming the class it builds)."""
-    f = _resolve(task)
+    f = registry.task_factory(task)
     target = getattr(f, "task_class", f)
     params = inspect.signature(target).parameters.values()
     if target is f and any(p.kind is p.VAR_KEYWORD for p in params):
@@ -53,7 +37,7 @@ def task_options(task: str) -> list[str] | None:
 
 def make_task(task: str, **options):
     """Build the composer task (``InsertionTask``) registered under ``task``."""
-    return _resolve(task)(**options)
+    return registry.task_factory(task)(**options)
 
 
 def make_composer_env(task: str, seed=None, **options) -> composer.Environment:

@@ -109,6 +109,7 @@ def check_composition(prog: str, argv: list[str], config_name: str):
     from omegaconf.errors import OmegaConfBaseException
 
     overrides = [a for a in argv if not a.lstrip("+~").startswith("hydra")]
+    _check_task_group(prog, overrides)
     try:
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3", job_name=prog):
             return compose(config_name=config_name, overrides=overrides)
@@ -125,6 +126,20 @@ def quote_override(key: str, value: str) -> str:
     """``key='value'`` in Hydra's override grammar: a path may hold characters (spaces, =, ,)
     that Hydra would otherwise parse; inside quotes only the quote itself needs escaping."""
     return f"{key}='" + str(value).replace("'", "\\'") + "'"
+
+
+def _check_task_group(prog: str, overrides: list[str]) -> None:
+    """``env=<task>`` picks a file of conf/env/; a task a package installs (entry point) or a
+    script registers has none, and Hydra's "Could not find 'env/<task>'" would not say how it
+    is chosen: ``env.name=<task>``."""
+    from msvf_rl import registry
+
+    for arg in overrides:
+        if arg.startswith("env="):
+            name = arg.split("=", 1)[1]
+            if name in registry.task_names() and not (Path(CONF_DIR) / "env" / f"{name}.yaml").is_file():
+                fail(prog, f"env={name}: task {name!r} is registered but has no config file in conf/env/; "
+                           f"choose it with env.name={name} (the default env options apply)")
 
 
 def check_run_target(prog: str, cfg) -> None:

@@ -319,7 +319,8 @@ def validate_config(cfg) -> None:
         raise ConfigError(f"ppo.target_kl={target_kl!r} is not valid; it must be > 0 (the approximate KL "
                           "at which an epoch's update stops), or null for none")
     _validate_sac(cfg)
-    if cfg.env.get("full_osc") and not registry.task(cfg.env.name).has_arm:
+    if cfg.env.get("full_osc") and not registry.has_arm(cfg.env.name):
+        # (tasks whose has_arm is not known yet are not imported for the message)
         arms = " or ".join(f"env={t}" for t in registry.task_names() if registry.task(t).has_arm)
         raise ConfigError(f"env.full_osc=true is a Franka controller option; env={cfg.env.name!r} has no "
                           f"arm: use {arms}")
