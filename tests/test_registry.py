@@ -4,6 +4,7 @@ come from it, and a task a user registers trains through the normal entry point.
 from __future__ import annotations
 
 import csv
+import re
 
 import pytest
 
@@ -89,6 +90,14 @@ def test_a_registered_task_builds_and_trains_one_epoch(wide_slot_task, tmp_path)
     assert [r["epoch"] for r in rows] == ["1"] and rows[0]["eval_success"] != ""
     policy = msvf_rl.load_policy(tmp_path)
     assert policy.epoch == 1 and policy.cfg.env.name == TASK and policy.info["max_steps"] == 30
+    # the report has a column for a task the thesis did not have (and no thesis figure in it)
+    from msvf_rl.experiments.curves import plot_learning_curves
+    from msvf_rl.training.report import find_runs, tables_markdown
+
+    runs = find_runs([tmp_path])
+    table = tables_markdown(runs)
+    assert f"| method | {TASK} |" in table and re.search(r"\| msvf_residual \| [0-9.]+ \(n=1\) @1 \|", table)
+    assert len(plot_learning_curves(runs, tmp_path / "curves")) == 1
 
 
 # ----------------------------------------------------------------------------- installed tasks

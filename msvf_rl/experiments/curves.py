@@ -15,8 +15,8 @@ import re
 import textwrap
 from pathlib import Path
 
-from msvf_rl.training.config import ENVS, METHODS
-from msvf_rl.training.report import Run, mean_ci95
+from msvf_rl.training.config import METHODS
+from msvf_rl.training.report import Run, mean_ci95, task_order
 
 Z95 = 1.959963984540054  # the standard normal's 0.975 quantile
 BAND_CAPTION = ("success rate: the rate pooled over every seed's episodes with its 95 % Wilson score interval "
@@ -82,7 +82,7 @@ def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
     written = []
     for block in sorted({r.block for r in runs}):
         brs = [r for r in runs if r.block == block and r.curve]
-        envs = [e for e in ENVS if any(r.env == e for r in brs)]
+        envs = task_order(r.env for r in brs)
         if not envs:
             continue
         fig, axes = plt.subplots(2, len(envs), figsize=(max(4.2 * len(envs), 5.0), 6.8), squeeze=False)

@@ -279,7 +279,10 @@ def validate_config(cfg) -> None:
     """Semantic checks of a composed TrainConfig; raises ConfigError on the first problem."""
     if problem := nonfinite_problem(cfg):
         raise ConfigError(problem)
-    _choice("env", cfg.env.name, registry.task_names())
+    if cfg.env.name not in registry.task_names():
+        raise ConfigError(registry.unknown_name_message("env", cfg.env.name, registry.task_names())
+                          + f" (another package's task is listed once that package is installed: entry-point "
+                          f"group {registry.ENTRY_POINT_GROUP!r}, README 'Your own task')")
     _choice("policy", cfg.policy.method, METHODS)
     _choice("policy.residual_output", cfg.policy.residual_output, RESIDUAL_OUTPUTS)
     _choice("device", cfg.device, DEVICES)

@@ -259,6 +259,19 @@ def _mixed(counts: list) -> str:
     return "mixed episode counts " + "/".join("?" if c is None else str(c) for c in counts)
 
 
+def task_order(names) -> list[str]:
+    """The built-in tasks in the thesis' table order, then any other (a task a package installs
+    or a script registers) by name: a report lists every task it has runs of."""
+    names = set(names)
+    return [e for e in ENVS if e in names] + sorted(names - set(ENVS))
+
+
+def thesis_figure(ref, env: str):
+    """The thesis' (mean, ci) of one task from a row of thesis_tables(), or None (no row, no
+    figure for the task, or a task the thesis did not have)."""
+    return ref[ENVS.index(env)] if ref is not None and env in ENVS else None
+
+
 def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool = True) -> str:
     """Markdown tables in the form of thesis tables 5.1 and 5.2, one pair per block."""
     groups: dict[tuple[str, str, str], list[Run]] = defaultdict(list)
@@ -271,7 +284,7 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                      "steps per epoch: 3M env steps); a cell's @N is the epoch its runs were evaluated at, and the "
                      "Cost table gives their env steps.\n")
     for block in sorted({r.block for r in runs}):
-        envs = [e for e in ENVS if any(k[0] == block and k[1] == e for k in groups)]
+        envs = task_order(k[1] for k in groups if k[0] == block)
         methods = [m for m in METHODS if any(k[0] == block and k[2] == m for k in groups)]
         for metric, key, fmt, title in (
             ("steps", "mean_steps", ".2f", "Steps to insert (thesis table 5.1 form)"),
@@ -294,9 +307,9 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                         cell = mean_ci_cell(vals, fmt, 0.0, high) + (f" @{ep}" if ep is not None and vals else "")
                     if thesis is not None:
                         # a variant block ("baseline [num_envs=4]") beside its block's thesis figures
-                        ref = thesis[metric].get(block.split(" [")[0], {}).get(m)
-                        if ref is not None and ref[ENVS.index(e)] is not None:
-                            tm, tci = ref[ENVS.index(e)]
+                        ref = thesis_figure(thesis[metric].get(block.split(" [")[0], {}).get(m), e)
+                        if ref is not None:
+                            tm, tci = ref
                             cell += f" [thesis {tm:{fmt}} ± {tci:{fmt}}]"
                     cells.append(cell)
                 lines.append(f"| {m} | " + " | ".join(cells) + " |")
@@ -319,7 +332,8 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
             groups[(r.block, r.env)][r.method].append(r)
     lines = ["| block | env | epoch | ours (mean steps, n seeds) | thesis @300 (same methods) | same order |",
              "|---|---|---|---|---|---|"]
-    for (block, env), by_method in sorted(groups.items(), key=lambda kv: (kv[0][0], ENVS.index(kv[0][1]))):
+    order = task_order(k[1] for k in groups)
+    for (block, env), by_method in sorted(groups.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1]))):
         if len(by_method) < 2:
             continue
         last_common = _last_common_epoch([r for rs in by_method.values() for r in rs])
@@ -342,7 +356,7 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
                 overlap = na >= 2 and nb >= 2 and mb - cb <= ma + ca
                 parts.append(f"{'≈' if overlap else '<'} {b} {mb:.1f} (n={nb})")
             ref = {m: thesis.get(block, {}).get(m) for m in ours}
-            ref = {m: v[ENVS.index(env)][0] for m, v in ref.items() if v is not None and v[ENVS.index(env)] is not None}
+            ref = {m: fig[0] for m, v in ref.items() if (fig := thesis_figure(v, env)) is not None}
             theirs = sorted(ref, key=ref.get)
             th = " < ".join(f"{m} {ref[m]:.1f}" for m in theirs) if len(theirs) >= 2 else "-"
             same = ("-" if len(theirs) < 2 else
