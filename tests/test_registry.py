@@ -98,6 +98,18 @@ def test_a_registered_task_builds_and_trains_one_epoch(wide_slot_task, tmp_path)
     table = tables_markdown(runs)
     assert f"| method | {TASK} |" in table and re.search(r"\| msvf_residual \| [0-9.]+ \(n=1\) @1 \|", table)
     assert len(plot_learning_curves(runs, tmp_path / "curves")) == 1
+    # record renders from the task's own camera (it looked the camera up by built-in task name)
+    import imageio.v2 as imageio
+    from omegaconf import OmegaConf
+
+    from msvf_rl.recording.commands import record_run
+    from msvf_rl.training.config import RecordConfig
+
+    assert make_task(TASK).camera == "top" and make_task("franka_box").camera == "franka"
+    mcap, video = record_run(tmp_path, OmegaConf.structured(RecordConfig(run=str(tmp_path), episodes=1)))
+    with imageio.get_reader(video) as reader:
+        frames = [f for f in reader]
+    assert mcap.is_file() and len(frames) >= 2 and frames[0].std() > 0
 
 
 # ----------------------------------------------------------------------------- installed tasks

@@ -66,6 +66,7 @@ class BoxInsertion(InsertionTask):
         if dim not in (2, 3):
             raise ValueError(f"dim must be 2 or 3, got {dim!r}")
         defaults = BOX2D_DEFAULTS if dim == 2 else BOX3D_DEFAULTS
+        self.camera = "top" if dim == 2 else "side"  # entities.BoxArena's cameras
         region = dict(defaults["start_region"])
         for k, v in (start_region or {}).items():
             if k not in region:

@@ -189,6 +189,8 @@ class FrankaInsertionTask(InsertionTask):
     joint space as the minimum-norm joint velocity change that changes the object twist by dv.
     """
 
+    camera = "franka"  # added to the worldbody in __init__ (and "close", the scenes' close-up)
+
     def __init__(self, scene: str = "box", *, clearance: float = 0.005, vic: bool = False,
                  learn_rotation: bool = True, start_region=None, max_steps=None,
                  visual: bool = True, max_force=MAX_FORCE,

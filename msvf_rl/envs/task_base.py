@@ -92,6 +92,9 @@ class InsertionTask(composer.Task, abc.ABC):
     ang_limit = _layout_attribute("ang_limit")
     vic = _layout_attribute("vic")
     learn_rotation = _layout_attribute("learn_rotation")
+    # The fixed camera of the task's MJCF that videos (python -m msvf_rl.record) are rendered
+    # from; -1 is MuJoCo's free camera, for a task that names none.
+    camera: str | int = -1
 
     def __init__(self, *, controller: ImpedanceController, max_steps, start_region, max_force,
                  control_timestep, physics_timestep, max_start_attempts=1000, push=None):

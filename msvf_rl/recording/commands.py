@@ -40,7 +40,6 @@ def refuse_to_overwrite(paths, overwrite: bool) -> None:
 
 def record_run(run_dir: Path, rcfg, prog: str = "msvf_rl.record") -> tuple[Path, Path | None]:
     from msvf_rl.recording import load_run_in_env, record_episodes
-    from msvf_rl.recording.video import TASK_CAMERAS
 
     pol = load_run_in_env(run_dir, rcfg.epoch, seed=rcfg.seed)
     try:
@@ -52,7 +51,7 @@ def record_run(run_dir: Path, rcfg, prog: str = "msvf_rl.record") -> tuple[Path,
     print(f"{prog}: recording {rcfg.episodes} episode(s) of epoch {pol.epoch} to {mcap}", flush=True)
     try:
         traces = record_episodes(pol.env, pol.actor, rcfg.episodes, deterministic=rcfg.deterministic,
-                                 mcap_path=mcap, video_path=vid, camera=TASK_CAMERAS[pol.cfg.env.name],
+                                 mcap_path=mcap, video_path=vid,
                                  metadata=dict(task=pol.cfg.env.name, learn_rotation=pol.cfg.learn_rotation,
                                                vic=pol.cfg.vic, run=Path(run_dir).resolve(), epoch=pol.epoch))
     except KeyboardInterrupt as exc:

@@ -93,13 +93,14 @@ def _row(td, keys) -> dict[str, np.ndarray]:
 
 def record_episodes(env, actor, episodes: int, *, deterministic: bool = True,
                     mcap_path: str | Path | None = None, video_path: str | Path | None = None,
-                    camera: str | int = -1, frame_every: int = 2, size=(240, 320),
+                    camera: str | int | None = None, frame_every: int = 2, size=(240, 320),
                     metadata: dict | None = None) -> list[EpisodeTrace]:
     """Run ``episodes`` episodes of ``actor`` in env 0 of ``env``, one after the other.
 
     MCAP log time is simulation time: episode k starts one control step after episode k - 1
     ended. ``metadata`` goes into the MCAP as its ``msvf_rl.run`` record. The video gets every
-    ``frame_every``-th control step (real-time playback). On SIGINT/SIGTERM the loop stops after
+    ``frame_every``-th control step (real-time playback), from ``camera`` (None: the task's own,
+    ``InsertionTask.camera``). On SIGINT/SIGTERM the loop stops after
     the current step, the files are finalised, and then ``KeyboardInterrupt`` is raised.
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
@@ -109,6 +110,7 @@ def record_episodes(env, actor, episodes: int, *, deterministic: bool = True,
     from msvf_rl.recording.video import FrameRenderer, VideoWriter
 
     cenv = composer_env(env)
+    camera = getattr(cenv.task, "camera", -1) if camera is None else camera
     dt = float(cenv.task.control_timestep)
     step_ns = round(dt * 1e9)
     command_dim = int(cenv.task.command_dim)

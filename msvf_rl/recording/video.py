@@ -14,10 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-# Fixed camera of each task (defined in msvf_rl/envs/entities.py and franka_tasks.py).
-TASK_CAMERAS = {"box2d": "top", "box3d": "side", "franka_box": "franka", "franka_ubongo": "franka"}
-
-
 class FrameRenderer:
     """Renders a physics' current state from a named camera; ``close()`` frees the GL context
     (a context manager). Takes MuJoCo's ``MjModel``/``MjData`` so it works on any physics."""
