@@ -17,7 +17,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, fail, quote_override
+from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_task_group, fail, quote_override
 from msvf_rl.training.config import (CONFIG_GROUPS, ConfigError, TrainConfig, check_algo_overrides, check_minibatch,
                                      register_configs, validate_config)
 from msvf_rl.training.divergence import TrainingDiverged
@@ -144,6 +144,7 @@ def sweep_jobs(argv: list[str]) -> list[list[str]]:
     parser = OverridesParser.create()
     try:
         fixed = [o.input_line for o in parser.parse_overrides(argv) if not o.is_sweep_override()]
+        check_task_group(PROG, fixed)
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3", job_name=PROG):
             hydra_cfg = compose(config_name="config", overrides=fixed, return_hydra_config=True).hydra
         params = [f"{k}={v}" for k, v in (hydra_cfg.sweeper.get("params") or {}).items()]

@@ -197,8 +197,9 @@ def test_an_installed_task_trains_from_the_command_line_with_spawned_workers(fre
         return subprocess.run([sys.executable, "-m", "msvf_rl.train", *args], cwd=tmp_path, env=env,
                               capture_output=True, text=True, timeout=900)
 
-    proc = train("env=box2d_plugin")
-    assert proc.returncode == 2 and "choose it with env.name=box2d_plugin" in proc.stderr, proc.stderr
+    for args in (["env=box2d_plugin"], ["-m", "env=box2d_plugin", "seed=0,1"]):  # a sweep composes first
+        proc = train(*args)
+        assert proc.returncode == 2 and "choose it with env.name=box2d_plugin" in proc.stderr, proc.stderr
     run = tmp_path / "run"
     proc = train("env.name=box2d_plugin", "env.workers=2", "num_envs=2", "epochs=1", "ppo.horizon=10",
                  "ppo.minibatch_size=20", "eval_every=1", "eval_episodes=2", "tensorboard=false",

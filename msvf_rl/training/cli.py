@@ -109,7 +109,7 @@ def check_composition(prog: str, argv: list[str], config_name: str):
     from omegaconf.errors import OmegaConfBaseException
 
     overrides = [a for a in argv if not a.lstrip("+~").startswith("hydra")]
-    _check_task_group(prog, overrides)
+    check_task_group(prog, overrides)
     try:
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3", job_name=prog):
             return compose(config_name=config_name, overrides=overrides)
@@ -128,7 +128,7 @@ def quote_override(key: str, value: str) -> str:
     return f"{key}='" + str(value).replace("'", "\\'") + "'"
 
 
-def _check_task_group(prog: str, overrides: list[str]) -> None:
+def check_task_group(prog: str, overrides: list[str]) -> None:
     """``env=<task>`` picks a file of conf/env/; a task a package installs (entry point) or a
     script registers has none, and Hydra's "Could not find 'env/<task>'" would not say how it
     is chosen: ``env.name=<task>``."""
