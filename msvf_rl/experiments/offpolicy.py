@@ -148,7 +148,10 @@ def markdown(specs: list[RunSpec]) -> str:
            "First >= 0.95: env steps and training wall time (metrics.csv `wall_s`, evaluation not counted) "
            f"at the first snapshot whose 1,000-episode success reached 0.95 (SAC: snapshots every 25k env steps, "
            f"those with a quick 100-episode evaluation >= {SCREEN} evaluated in order). Cost: training seconds per "
-           "1,000 env steps, split into collection (env + policy) and updates. "
+           "1,000 env steps, split into collection (env + policy) and updates. The wall times were measured under "
+           "different loads (SAC's beside up to four other training processes, PPO's on a quieter machine); "
+           "`benchmarks/offpolicy_cost.py` measures both side by side (docs/benchmarks.md, \"Side by side under one "
+           "load\"). "
            f"Cells: {CELL_CAPTION}.", ""]
     done = sum(state_of(r)[0] == "done" for r in specs)
     out += [f"State: {done} of {len(specs)} SAC runs trained to {specs[0].epochs if specs else EPOCHS} epochs.", ""]
