@@ -26,7 +26,8 @@ def test_check_finite_names_what_diverged_and_ignores_finite_metrics():
         check_finite({"loss_objective": torch.tensor(float("nan"), requires_grad=True)},
                      {"grad_norm_critic": torch.tensor(float("inf"))})
     msg = str(diverged_in_epoch(TrainingDiverged("the update diverged (x=nan)"), 7, Path("run")))
-    assert msg.startswith("epoch 7: the update diverged (x=nan); run/checkpoint.pt holds epoch 6.")
+    assert msg.startswith("epoch 7: the update diverged (x=nan); run/checkpoint.pt holds epoch 6. resume= would "
+                          "repeat it")
     assert "nothing to resume" in str(diverged_in_epoch(TrainingDiverged("d"), 1, Path("run")))
 
 

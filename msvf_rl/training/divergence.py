@@ -29,6 +29,8 @@ def diverged_in_epoch(exc: TrainingDiverged, epoch: int, run_dir) -> TrainingDiv
     """``exc`` with where it happened and what is kept: the run's checkpoint of the epoch before."""
     kept = (f"{Path(run_dir) / 'checkpoint.pt'} holds epoch {epoch - 1}" if epoch > 1
             else "no epoch had finished, there is nothing to resume")
-    return TrainingDiverged(f"epoch {epoch}: {exc}; {kept}. A policy that already inserts is usually started "
+    again = (" resume= would repeat it (a resumed run replays the same updates, and keeps its options):"
+             " train a new run with a change." if epoch > 1 else "")
+    return TrainingDiverged(f"epoch {epoch}: {exc}; {kept}.{again} A policy that already inserts is usually started "
                             "with too little noise for the update's step (policy.log_std_init: benchmarks/prior_noise.py; ppo.lr_actor; "
                             "ppo.max_importance_ratio=100 where the losses are finite and a gradient is not)")
