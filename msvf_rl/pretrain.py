@@ -115,21 +115,27 @@ def main(argv: list[str]) -> None:
                    **meta.get("env_options", {}))
     try:
         limits = tuple(env.base_env.command_limits)
+        if cfg.eval_episodes and env.base_env.gain_dim:  # before minutes of fitting, not after
+            fail(PROG, "the demonstrations were recorded with vic=true; the nominal alone outputs no gains, so it "
+                       "cannot be run in their env: give eval_episodes=0 (nothing was written)")
+        n_eps = len(set(td["episode"].tolist()))
+        n_ok = len(set(td["episode"][td["episode_success"]].tolist()))
+        if n_ok == 0:  # a recording of a policy that never inserted is accepted as demonstrations too
+            print(f"{PROG}: note: none of the {n_eps} demonstrations inserted; the prior is fitted to what "
+                  "they did", flush=True)
         try:
             fit = fit_msvf(msvf, td["x_hat"], td["command"], limits, iterations=cfg.iterations, lr=cfg.lr,
                            seed=cfg.seed, progress=cfg.progress, loss=cfg.loss)
         except FloatingPointError as exc:
             fail(PROG, f"{exc}; nothing written")
-        n_eps = len(set(td["episode"].tolist()))
-        print(f"{PROG}: {task}: fitted to {fit['transitions']} transitions of {n_eps} demonstrations in "
+        print(f"{PROG}: {task}: fitted to {fit['transitions']} transitions of {n_eps} demonstrations "
+              f"({n_ok} inserted) in "
               f"{fit['fit_seconds']:.1f} s: error {fit['initial_error']:.4f} -> {fit['final_error']:.4f}, "
               f"median cosine {fit['median_cosine']:.3f}")
         if cfg.eval_episodes:
             actor = make_actor("msvf", manifold, env.base_env.command_dim, 0, residual_in_dim=0,
                                msvf_kwargs=msvf_kwargs, nominal_limits=limits)
             find_msvf(actor).load_state_dict(msvf.state_dict())
-            if env.base_env.gain_dim:
-                fail(PROG, "the demonstrations were recorded with vic; the nominal alone outputs no gains")
             stats = run_episodes(env, actor, cfg.eval_episodes, True, env.base_env.max_steps)
             fit["nominal_alone"] = stats.to_dict()
             print(f"{PROG}: the fitted nominal alone: success {stats.success_rate:.3f}, mean steps "

@@ -317,6 +317,7 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
     assert out.read_bytes() == b"a fit that runs start from"
     proc = subprocess.run(fit + ["overwrite=true"], capture_output=True, text=True, env=ENV, cwd=REPO, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"transitions of 2 demonstrations ({summary['success_rate'] * 2:.0f} inserted)" in proc.stdout
     assert out.read_bytes() != b"a fit that runs start from" and out.with_suffix(".json").is_file()
     # out=<name>.json was overwritten by the fit's own report (<name>.json beside the checkpoint)
     proc = subprocess.run([*fit[:4], f"out={tmp_path / 'fit.json'}", *fit[5:]], capture_output=True, text=True,
@@ -325,6 +326,14 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
         f"msvf_rl.pretrain: error: out={tmp_path / 'fit.json'} is not valid; it must end in .pt (the checkpoint; "
         "the fit's report is written beside it as fit.json)")
     assert not (tmp_path / "fit.json").exists()
+    # vic demonstrations: the nominal alone cannot be run in their env, said before the fit, not after it
+    td, summary = _record("box2d", 2, vic=True)
+    vic_demos = save_demos(tmp_path / "dv", td, {"task": "box2d", "manifold": "R2xSO2", "env_options": {"vic": True},
+                                                 **summary})
+    proc = subprocess.run([*fit[:3], f"demos={vic_demos}", f"out={tmp_path / 'v.pt'}", "iterations=5", "progress=false"],
+                          capture_output=True, text=True, env=ENV, cwd=REPO, timeout=900)
+    assert proc.returncode == 2 and "recorded with vic=true" in proc.stderr and "eval_episodes=0" in proc.stderr
+    assert "fitted to" not in proc.stdout and not (tmp_path / "v.pt").exists()
 
 
 def test_the_starting_noise_scan_runs_each_log_std_and_stops_at_the_largest_kept(monkeypatch):
