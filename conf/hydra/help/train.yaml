@@ -13,6 +13,7 @@ header: |
     python -m msvf_rl.train resume=<run_dir> [epochs=N]            # continue a run in its directory
     python -m msvf_rl.train -m seed='range(3)' hydra/launcher=local   # a seed sweep, jobs in parallel
     python -m msvf_rl.train -m +experiment=vic     # a thesis table block (experiment takes a leading +)
+    python -m msvf_rl.train env.name=<task>        # a task an installed package adds (README "Your own task")
 
   Then: python -m msvf_rl.evaluate run=<run_dir>, python -m msvf_rl.report outputs/
   (README.md: "Training", "Evaluation and reports").
