@@ -64,11 +64,12 @@ def train(run_dir: Path, overrides: list[str]) -> None:
 def archived_first95(task: str, method: str) -> dict[str, tuple[float, int, int]]:
     """algo -> (mean env steps to the first 1,000-episode success >= 0.95 over the seeds that
     reached it, seeds that reached it, seeds archived)."""
+    from msvf_rl.experiments.grid import archived
     from msvf_rl.experiments.offpolicy import _ppo_dirs, offpolicy_runs, run_figures
 
-    archive = REPO / "docs" / "results" / "offpolicy"  # mirrors a study root's runs/ (experiments.archive)
-    sac = [d for r in offpolicy_runs(archive) if r.entry.env == task and r.method == method
-           and ((d := archive / r.dir.relative_to(archive / "runs")) / "metrics.csv").is_file()]
+    archive = REPO / "docs" / "results" / "offpolicy"
+    sac = [r.dir for r in archived(offpolicy_runs(archive), archive) if r.entry.env == task and r.method == method
+           and (r.dir / "metrics.csv").is_file()]
     out = {}
     for algo, dirs, per_epoch in (("ppo", _ppo_dirs(task, method), PPO_FRAMES_PER_EPOCH),
                                   ("sac", sac, SAC_FRAMES_PER_EPOCH)):

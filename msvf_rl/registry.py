@@ -134,7 +134,9 @@ def task(name: str) -> Task:
 
 
 def task_factory(name: str) -> Callable:
-    """The task's factory; a lazy ``"module:function"`` entry is imported here, once."""
+    """The task's factory; a lazy ``"module:function"`` entry is imported here, once, and an
+    unknown ``has_arm`` is read from the factory's attribute then (the one place either is
+    resolved)."""
     import importlib
 
     entry = task(name)  # ValueError naming the valid tasks
@@ -149,19 +151,18 @@ def task_factory(name: str) -> Callable:
             raise ValueError(f"task {name!r}: cannot load its factory {entry.factory!r}: {e}") from e
         if not callable(f):
             raise ValueError(f"task {name!r}: its factory {entry.factory!r} is {type(f).__name__}, not a callable")
-        _TASKS[name] = Task(name, f, has_arm=entry.has_arm)
+    if f is not entry.factory or entry.has_arm is None:
+        arm = bool(getattr(f, "has_arm", False)) if entry.has_arm is None else entry.has_arm
+        _TASKS[name] = Task(name, f, has_arm=arm)
     return f
 
 
 def has_arm(name: str) -> bool:
     """Whether the task drives a Franka arm (``env.full_osc`` is allowed). An entry-point task
     says so with a ``has_arm = True`` attribute on its factory, read when first asked."""
-    entry = task(name)
-    if entry.has_arm is None:
-        arm = bool(getattr(task_factory(name), "has_arm", False))
-        _TASKS[name] = Task(name, _TASKS[name].factory, has_arm=arm)
-        return arm
-    return entry.has_arm
+    if task(name).has_arm is None:
+        task_factory(name)
+    return task(name).has_arm
 
 
 def register_task(name: str, factory: Callable | str, *, has_arm: bool | None = False, overwrite: bool = False) -> None:

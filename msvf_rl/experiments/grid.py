@@ -154,9 +154,13 @@ def archived_grid_runs(entry: str, method: str, archive: Path = GRID_ARCHIVE) ->
     """The archived runs of one grid cell (``entry``, e.g. "box3d_baseline", x ``method``), seed
     order, those the archive holds; their ``dir`` is the archive's copy (read-only use)."""
     (e,) = [e for e in GRID if e.name == entry]
-    # The archive mirrors <root>/runs (msvf_rl.experiments.archive): the same relative path.
-    return [replace(r, dir=d) for r in expand([e], archive)
-            if r.method == method and (d := archive / r.dir.relative_to(archive / "runs")).is_dir()]
+    return [r for r in archived(expand([e], archive), archive) if r.method == method]
+
+
+def archived(specs: list[RunSpec], archive: Path) -> list[RunSpec]:
+    """``specs`` (expanded with ``archive`` as their root) pointed at the archive's copies, those
+    it holds: the archive mirrors <root>/runs (msvf_rl.experiments.archive), the same relative path."""
+    return [replace(r, dir=d) for r in specs if (d := archive / r.dir.relative_to(archive / "runs")).is_dir()]
 
 
 def selection_words(runs: list[RunSpec]) -> set[str]:
