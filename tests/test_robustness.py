@@ -313,6 +313,18 @@ def test_ordering_ranks_methods_at_one_budget():
     assert len(rows) == 1 and "| 50 | linear_residual 390.0 (n=1) < mlp 398.0 (n=1)" in rows[0]
 
 
+def test_ordering_of_a_variant_block_compares_with_its_base_block():
+    """A variant block ("baseline [num_envs=4]") stands beside the thesis' baseline figures in
+    the ordering as it does in the tables (the ordering looked the full name up and found none)."""
+    from dataclasses import replace
+    from msvf_rl.training.report import ordering_markdown, tables_markdown
+    runs = [replace(_run(m, 0, {300: v}), block="baseline [num_envs=4]")
+            for m, v in (("msvf_residual", 52), ("mlp", 62))]
+    row = next(ln for ln in ordering_markdown(runs, epochs=(None,)).splitlines() if ln.startswith("| baseline ["))
+    assert "msvf_residual 51.8 < mlp 61.9" in row and row.endswith("| yes |")
+    assert "[thesis 51.82 ± " in tables_markdown(runs)
+
+
 def test_ordering_marks_overlapping_intervals():
     from msvf_rl.training.report import ordering_markdown
     runs = [_run("msvf_residual", s, {300: v}) for s, v in enumerate((60, 70, 80))]

@@ -266,6 +266,11 @@ def task_order(names) -> list[str]:
     return [e for e in ENVS if e in names] + sorted(names - set(ENVS))
 
 
+def base_block(block: str) -> str:
+    """The thesis block a variant block stands beside ("baseline [num_envs=4]" -> "baseline")."""
+    return block.split(" [")[0]
+
+
 def thesis_figure(ref, env: str):
     """The thesis' (mean, ci) of one task from a row of thesis_tables(), or None (no row, no
     figure for the task, or a task the thesis did not have)."""
@@ -306,8 +311,7 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                     else:
                         cell = mean_ci_cell(vals, fmt, 0.0, high) + (f" @{ep}" if ep is not None and vals else "")
                     if thesis is not None:
-                        # a variant block ("baseline [num_envs=4]") beside its block's thesis figures
-                        ref = thesis_figure(thesis[metric].get(block.split(" [")[0], {}).get(m), e)
+                        ref = thesis_figure(thesis[metric].get(base_block(block), {}).get(m), e)
                         if ref is not None:
                             tm, tci = ref
                             cell += f" [thesis {tm:{fmt}} ± {tci:{fmt}}]"
@@ -355,7 +359,7 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
                 (ma, ca, na), (mb, cb, nb) = stats[a], stats[b]
                 overlap = na >= 2 and nb >= 2 and mb - cb <= ma + ca
                 parts.append(f"{'≈' if overlap else '<'} {b} {mb:.1f} (n={nb})")
-            ref = {m: thesis.get(block, {}).get(m) for m in ours}
+            ref = {m: thesis.get(base_block(block), {}).get(m) for m in ours}
             ref = {m: fig[0] for m, v in ref.items() if (fig := thesis_figure(v, env)) is not None}
             theirs = sorted(ref, key=ref.get)
             th = " < ".join(f"{m} {ref[m]:.1f}" for m in theirs) if len(theirs) >= 2 else "-"
