@@ -181,11 +181,14 @@ def precheck(argv: list[str]) -> list[str]:
         for cfg in cfgs:
             if cfg is not None:
                 _check_task(cfg)
+        if cfgs and cfgs[0] is not None:
+            _note_no_sac_update(cfgs[0])
         return []
     cfg = _checked_config(argv)
     if cfg is None:  # other Hydra flags (--cfg, --info, ...): Hydra answers them
         return []
     _note_experiment_without_multirun(argv)
+    _note_no_sac_update(cfg)
     _check_task(cfg)
     if cfg.resume and "hydra.run.dir" not in _override_keys(argv):
         return [quote_override("hydra.run.dir", cfg.resume), "hydra.output_subdir=null"]
@@ -206,6 +209,20 @@ def _note_experiment_without_multirun(argv: list[str]) -> None:
         print(f"{PROG}: note: +{experiments[0]} is a sweep of {len(jobs)} runs (over {keys}); without -m this trains "
               f"one run with the config's own {keys}. Add -m to run the sweep.",
               file=sys.stderr, flush=True)
+
+
+def _note_no_sac_update(cfg) -> None:
+    """SAC takes no gradient step before ``sac.warmup_frames`` frames are in the buffer: a short
+    run (``epochs=2`` to try it out) collects, evaluates and snapshots the initial policy and
+    reads like training. Say so, and go on (a warm-up-only run is valid, e.g. to fill a buffer)."""
+    if cfg.algo.name != "sac":
+        return
+    frames = cfg.epochs * cfg.num_envs * cfg.sac.horizon
+    if frames < cfg.sac.warmup_frames:
+        print(f"{PROG}: note: algo=sac takes no update before sac.warmup_frames={cfg.sac.warmup_frames} frames; "
+              f"this run collects {frames} (epochs={cfg.epochs} x num_envs={cfg.num_envs} x "
+              f"sac.horizon={cfg.sac.horizon}), so its policy stays the initial one. Lower sac.warmup_frames "
+              f"or raise epochs to train.", file=sys.stderr, flush=True)
 
 
 def _checked_config(argv: list[str]):
