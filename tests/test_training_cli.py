@@ -229,6 +229,7 @@ def test_key_value_commands_answer_help_with_their_keys(module, flag, default, t
     assert proc.stdout.startswith(f"{module}: ") and f"python -m {module}" in proc.stdout  # its docstring
     assert "Options (key=value; defaults)" in proc.stdout
     assert default in proc.stdout, proc.stdout
+    assert "``" not in proc.stdout and ":func:`" not in proc.stdout  # the docstring's reST, shown as text
     assert list(tmp_path.iterdir()) == []
 
 

@@ -185,9 +185,13 @@ def print_help_if_asked(prog: str, argv: list[str], doc: str | None, defaults: d
     then every key with its default; exits 0. Without it ``--help`` was "not key=value"."""
     if not any(a in HELP_FLAGS for a in argv):
         return
+    import re
+
     from omegaconf import OmegaConf
 
-    print(f"{prog}: {(doc or '').strip()}\n\nOptions (key=value; defaults):\n\n"
+    # the docstring is reST for the API docs; a terminal shows its text (``x`` and :func:`x` as x)
+    text = re.sub(r":(?:class|func|meth|mod|attr):`~?([^`]+)`", r"\1", (doc or "").strip()).replace("``", "")
+    print(f"{prog}: {text}\n\nOptions (key=value; defaults):\n\n"
           f"{OmegaConf.to_yaml(OmegaConf.create(defaults)).rstrip()}")
     raise SystemExit(0)
 
