@@ -272,7 +272,7 @@ def test_demos_cli_writes_nothing_on_bad_input(tmp_path):
     assert json.loads((tmp_path / "a" / "meta.json").read_text())["episodes"] == 2
 
 
-def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
+def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path, monkeypatch):
     from msvf_rl.training.pretrain import regress
 
     w = torch.nn.Parameter(torch.ones(2))
@@ -285,7 +285,9 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
     with pytest.raises(FloatingPointError, match="non-finite loss at iteration 3 of 10 \\(lr=0.1\\)"):
         regress([w], loss_of, 5, iterations=10, lr=0.1)
     assert len(calls) == 4 and torch.isfinite(w).all()  # stopped there, before a NaN step
-    # With its progress bar it says nothing but the bar (float() of the loss once warned).
+    # With its progress bar it says nothing but the bar (float() of the loss once warned); the
+    # bar shows on a terminal only, so stderr plays one here.
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         w2 = torch.nn.Parameter(torch.ones(2))
@@ -315,8 +317,12 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path):
     assert proc.returncode == 2 and (f"out={out} already holds a nominal checkpoint; give another out= or "
                                      "overwrite=true") in proc.stderr
     assert out.read_bytes() == b"a fit that runs start from"
-    proc = subprocess.run(fit + ["overwrite=true"], capture_output=True, text=True, env=ENV, cwd=REPO, timeout=900)
+    # (with the default progress=true: stderr is a pipe here, where the bar's carriage-return
+    # updates once piled up into one long line, so it stays off)
+    proc = subprocess.run([a for a in fit if a != "progress=false"] + ["overwrite=true"], capture_output=True,
+                          text=True, env=ENV, cwd=REPO, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "\r" not in proc.stderr and "fit MSVF" not in proc.stderr, proc.stderr[-2000:]
     assert f"transitions of 2 demonstrations ({summary['success_rate'] * 2:.0f} inserted)" in proc.stdout
     assert out.read_bytes() != b"a fit that runs start from" and out.with_suffix(".json").is_file()
     # out=<name>.json was overwritten by the fit's own report (<name>.json beside the checkpoint)

@@ -106,9 +106,9 @@ def run_episodes(env, policy, episodes: int, deterministic: bool, max_steps: int
     explore = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     bar = None
     if progress is not None:
-        from tqdm.auto import tqdm
+        from msvf_rl.training.logs import progress_bar
 
-        bar = tqdm(total=episodes, desc=progress, unit="episode", leave=False)
+        bar = progress_bar(episodes, progress, "episode", leave=False)
     with set_exploration_type(explore), (bar if bar is not None else contextlib.nullcontext()):  # closes the bar
         td = env.reset()
         # Each env's episodes end within max_steps + 1 steps each: a bound against a done flag

@@ -28,6 +28,15 @@ EVAL_COLUMNS = ("eval_success", "eval_steps")  # filled at snapshot epochs only
 log = logging.getLogger("msvf_rl.train")
 
 
+def progress_bar(total: int, desc: str, unit: str, **kwargs):
+    """The one progress bar of training, fitting and evaluation: a terminal's, and a notebook's;
+    off where stderr is a file or a pipe (``... > fit.log``, a cluster job's log), where its
+    carriage-return updates piled up into one line of megabytes (``disable=None``)."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, disable=None, **kwargs)
+
+
 def metrics_columns(cfg) -> list[str]:
     """The columns of metrics.csv, fixed by the configuration before the first row, so every
     row of a run (evaluated or not, resumed or not) has the same, complete header. A row with
@@ -102,11 +111,10 @@ class RunLogs:
         self.cfg = cfg
         self.bar = self._redirect = None
         if cfg.progress:
-            from tqdm.auto import tqdm
             from tqdm.contrib.logging import logging_redirect_tqdm
 
             desc = f"{cfg.env.name}/{cfg.policy.method}/{cfg.algo.name}"
-            self.bar = tqdm(total=cfg.epochs, initial=start_epoch, desc=desc, unit="epoch")
+            self.bar = progress_bar(cfg.epochs, desc, "epoch", initial=start_epoch)
             # the console's log lines go above the bar instead of through it
             self._redirect = logging_redirect_tqdm()
             self._redirect.__enter__()

@@ -67,9 +67,9 @@ def regress(params, loss_of, n: int, *, iterations: int, lr: float, batch_size: 
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iterations) if cosine_lr else None
     bar = None
     if desc is not None:
-        from tqdm.auto import tqdm
+        from msvf_rl.training.logs import progress_bar
 
-        bar = tqdm(total=iterations, desc=desc, unit="it")
+        bar = progress_bar(iterations, desc, "it")
     for it in range(iterations):
         loss = loss_of(torch.randint(0, n, (min(batch_size, n),), generator=gen))
         if not torch.isfinite(loss):
