@@ -522,3 +522,27 @@ def test_ablation_conclusion_answers_the_issue_from_the_tables(tmp_path):
     tail = ablation.markdown(specs, tmp_path / "no_grid").split("### Conclusion so far")[1]
     assert "An MSVF arm separates from the best linear arm (intervals apart): box3d @50: msvf_limited 121.0" in tail
     assert "By the issue's rule it becomes the default." in tail
+
+
+def test_ablation_says_whether_the_latent_speed_collapsed_exploded_or_stayed(tmp_path):
+    """The issue asks of the thesis-faithful arm whether its latent speed collapses, explodes or
+    stays: the report reads the course from metrics.csv, per seed, and names which."""
+    specs = ablation.ablation_runs(tmp_path / "root")
+    courses = {("msvf_thesis", 0): {1: 0.7, 25: 3.0, 50: 5.0, 100: 8.0, 150: 10.0},
+               ("msvf_thesis", 1): {1: 0.8, 25: 3.0, 50: 6.0, 100: 9.0, 150: 9.05},
+               ("msvf_thesis_limited", 0): {1: 0.7, 25: 0.1, 50: 1e-4, 100: 1e-9, 150: 1e-11},
+               ("msvf_limited_uncapped", 0): {1: 1.0, 25: 50.0, 50: 900.0, 100: 5e3, 150: float("inf")}}
+    for r in specs:
+        if r.entry.env == "box3d" and (c := courses.get((ablation.arm_of(r), r.seed))):
+            r.dir.mkdir(parents=True)
+            (r.dir / "metrics.csv").write_text("epoch,msvf_speed\n" + "".join(f"{e},{v}\n" for e, v in c.items()))
+    box3d = ablation.markdown(specs, tmp_path / "no_grid").split("### box3d")[1].split("### franka_box")[0]
+    line = next(ln for ln in box3d.splitlines() if ln.startswith("- `msvf_thesis` latent speed"))
+    assert "0.75 -> 9.53 (mean of 2 seeds); it neither collapsed nor exploded (12.7x its start" in line
+    assert "in 1 of 2 seeds" in line  # seed 1 levelled off (9.0 -> 9.05)
+    assert "s0: 0.70 -> 3.00 -> 5.00 -> 8.00 -> 10.00" in line
+    limited = next(ln for ln in box3d.splitlines() if ln.startswith("- `msvf_thesis_limited` latent speed"))
+    assert "it collapsed (below 0.01)" in limited
+    uncapped = next(ln for ln in box3d.splitlines() if ln.startswith("- `msvf_limited_uncapped` latent speed"))
+    assert "it exploded (above 1000 or non-finite)" in uncapped
+    assert "- `msvf_limited` latent speed" not in box3d  # no metrics: no line

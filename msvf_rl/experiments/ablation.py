@@ -42,6 +42,11 @@ LINEAR_ARMS = ("linear_today", "linear_limited")
 # so its first 150 epochs are a 150-epoch run's).
 GRID_ARMS = {"msvf_today": "msvf_residual", "linear_today": "linear_residual"}
 DIAGNOSTICS = ("msvf_speed", "msvf_gain", "msvf_angle_deg", "prior_over_limit")
+# The latent speed over training (the issue asks of the thesis-faithful arm whether it collapses,
+# explodes or stays): the first epoch, then the snapshots.
+SPEED_EPOCHS = (1, *REPORT_EPOCHS)
+COLLAPSED, EXPLODED = 0.01, 1e3  # latent speed s: the grid's collapse was to ~1e-11
+RISING = 0.02
 BOUNDS = {"msvf_speed": (0.0, None), "msvf_gain": (0.0, None), "msvf_angle_deg": (0.0, 180.0),
           "prior_over_limit": (0.0, 1.0)}
 
@@ -83,6 +88,35 @@ def _diagnostics(r: RunSpec, epoch: int) -> dict[str, float]:
             if int(row["epoch"]) == epoch:
                 return {k: float(row[k]) for k in DIAGNOSTICS if row.get(k) not in (None, "")}
     return {}
+
+
+def speed_course(arm: str, runs: list[RunSpec]) -> str | None:
+    """One line: the arm's median latent speed at epoch 1 and @EPOCHS (mean over seeds, and per
+    seed), and whether it collapsed (< COLLAPSED), exploded (> EXPLODED or non-finite) or stayed
+    between, and if so whether it was still rising over the last snapshot interval. None before
+    a seed has reached @EPOCHS."""
+    import math
+
+    course = [(r.seed, [_diagnostics(r, e).get("msvf_speed") for e in SPEED_EPOCHS]) for r in runs]
+    course = [(seed, c) for seed, c in course if c[0] is not None and c[-1] is not None]
+    if not course:
+        return None
+    first, last = (sum(c[i] for _, c in course) / len(course) for i in (0, -1))
+    every = [x for _, c in course for x in c if x is not None]
+    if any(not math.isfinite(x) or x > EXPLODED for x in every):
+        verdict = f"it exploded (above {EXPLODED:g} or non-finite)"
+    elif min(every) < COLLAPSED:
+        verdict = f"it collapsed (below {COLLAPSED:g})"
+    else:
+        # rising: up by more than RISING over the last snapshot interval (a capped speed sits at its cap)
+        rising = sum(c[-1] > c[-2] * (1 + RISING) for _, c in course if c[-2] is not None)
+        verdict = (f"it neither collapsed nor exploded ({last / first:.1f}x its start; still rising, by more "
+                   f"than {RISING:.0%} over the last {REPORT_EPOCHS[-1] - REPORT_EPOCHS[-2]} epochs, in {rising} "
+                   f"of {len(course)} seed{'s' if len(course) > 1 else ''})")
+    per_seed = ", ".join(f"s{seed}: " + " -> ".join("-" if x is None else f"{x:.2f}" for x in c) for seed, c in course)
+    return (f"- `{arm}` latent speed s from epoch 1 to @{EPOCHS}: {first:.2f} -> {last:.2f} (mean of "
+            f"{len(course)} seed{'s' if len(course) > 1 else ''}); {verdict}. Per seed at epochs "
+            f"{', '.join(map(str, SPEED_EPOCHS))}: {per_seed}.")
 
 
 def _first_over(r: RunSpec, threshold: float = 0.95) -> str:
@@ -172,6 +206,8 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
         cells = [mean_ci_cell([x[k] for x in d if k in x], ".2f", *BOUNDS[k]) for k in DIAGNOSTICS]
         out.append(f"| {arm} | " + " | ".join(cells) + " |")
     out.append("")
+    courses = [c for arm in ARMS if arm not in LINEAR_ARMS and (c := speed_course(arm, arms.get(arm, [])))]
+    out += courses + ([""] if courses else [])
     for e in (25, 50, 100):  # the issue decides at @50 and @100; @25 shows how early a gap opens
         sep = separation(arms, e)
         note = " (before the decision epochs; the grid's runs have no @25 snapshot)" if e == 25 else ""
