@@ -522,6 +522,9 @@ def test_ablation_conclusion_answers_the_issue_from_the_tables(tmp_path):
     tail = ablation.markdown(specs, tmp_path / "no_grid").split("### Conclusion so far")[1]
     assert "An MSVF arm separates from the best linear arm (intervals apart): box3d @50: msvf_limited 121.0" in tail
     assert "By the issue's rule it becomes the default." in tail
+    # and the report says whether the shipped policy config already carries it out
+    assert ("conf/policy/msvf_residual.yaml does not set `msvf_limited`'s options yet (policy.nominal_limit)."
+            in tail)
 
 
 def test_ablation_says_whether_the_latent_speed_collapsed_exploded_or_stayed(tmp_path):

@@ -260,6 +260,26 @@ def markdown(specs: list[RunSpec], grid_archive: Path = GRID_ARCHIVE) -> str:
     return "\n".join(out) + "\n"
 
 
+def default_status(found: list[str]) -> str:
+    """Whether conf/policy/ already sets the separating arms' options (the report states what
+    the shipped config is, it does not assume the rule was carried out)."""
+    from omegaconf import OmegaConf
+
+    from msvf_rl.training.pretrain import policy_group_defaults
+
+    arms = dict.fromkeys(x.split(": ", 1)[1].split(" ", 1)[0] for x in found)
+    out = []
+    for arm in arms:
+        method, ov = ARMS[arm]
+        shipped = policy_group_defaults(method)
+        wanted = {k.lstrip("+"): OmegaConf.from_dotlist([o.lstrip("+")]) for o in ov for k in [o.split("=", 1)[0]]}
+        unset = [k for k, c in wanted.items() if OmegaConf.select(c, k) != OmegaConf.select(
+            OmegaConf.create({"policy": shipped}), k)]
+        out.append(f"conf/policy/{method}.yaml " + (f"sets `{arm}`'s options." if not unset else
+                   f"does not set `{arm}`'s options yet ({', '.join(unset)})."))
+    return " ".join(out)
+
+
 def conclusion(by_task: dict[str, dict[str, list[RunSpec]]], done: int, total: int) -> list[str]:
     """The issue's question answered from the tables above: does an MSVF arm's steps interval lie
     apart from (below) the best linear arm's at @50 or @100 on a task? Beside it, the arms whose
@@ -273,7 +293,7 @@ def conclusion(by_task: dict[str, dict[str, list[RunSpec]]], done: int, total: i
     head = "### Conclusion" if done == total else f"### Conclusion so far ({done} of {total} runs trained)"
     if found:
         verdict = ("An MSVF arm separates from the best linear arm (intervals apart): " + "; ".join(found)
-                   + ". By the issue's rule it becomes the default.")
+                   + ". By the issue's rule it becomes the default. " + default_status(found))
     else:
         verdict = ("No MSVF arm separates from the best linear arm at @50 or @100 on either task: no MSVF arm's "
                    "95 % interval of steps to insert lies apart from the best linear arm's, so by the issue's "

@@ -151,6 +151,19 @@ def load_nominal(path: Path) -> dict:
 _NOMINAL_CACHE: dict = {}
 
 
+_UNSET = object()
+
+
+def policy_group_defaults(method: str) -> dict:
+    """The values ``conf/policy/<method>.yaml`` sets ({} for a method without a file there)."""
+    from omegaconf import OmegaConf
+
+    from msvf_rl.training.cli import CONF_DIR
+
+    path = Path(CONF_DIR) / "policy" / f"{method}.yaml"
+    return OmegaConf.to_container(OmegaConf.load(path), resolve=True) if path.is_file() else {}
+
+
 def prior_config(cfg) -> None:
     """Make ``cfg.policy`` agree with its ``nominal_init`` checkpoint before anything is built:
     the MSVF options come from the checkpoint (so the run's resolved config rebuilds the same
@@ -167,7 +180,10 @@ def prior_config(cfg) -> None:
         if state.get("task") not in (None, cfg.env.name):
             raise ConfigError(f"nominal checkpoint {pol.nominal_init!r} was fitted on task {state['task']!r}, "
                               f"not env={cfg.env.name!r}")
-        given = dict(pol.msvf)
+        # Options the policy group sets by default (conf/policy/<method>.yaml) are not the user's:
+        # the checkpoint's replace them; an option given on top that differs is an error.
+        defaults = policy_group_defaults(pol.method).get("msvf") or {}
+        given = {k: v for k, v in dict(pol.msvf).items() if defaults.get(k, _UNSET) != v}
         conflict = {k: (v, state["msvf_kwargs"][k]) for k, v in given.items()
                     if k in state["msvf_kwargs"] and state["msvf_kwargs"][k] != v}
         extra = sorted(set(given) - set(state["msvf_kwargs"]))
