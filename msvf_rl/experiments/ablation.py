@@ -139,8 +139,9 @@ def _best_linear(task_runs: dict[str, list[RunSpec]], epoch: int):
     return min(linear) if linear else None
 
 
-def separation(task_runs: dict[str, list[RunSpec]], epoch: int) -> list[str]:
-    """MSVF arms whose steps interval lies wholly below the best linear arm's (fewer steps)."""
+def separation(task_runs: dict[str, list[RunSpec]], epoch: int) -> list[tuple[str, bool, str]]:
+    """(arm, fewer steps, text) of each MSVF arm whose steps interval lies wholly apart from the
+    best linear arm's: below it (fewer steps) or above it (worse)."""
     if (found := _best_linear(task_runs, epoch)) is None:
         return []
     (lm, lci), best = found
@@ -150,9 +151,9 @@ def separation(task_runs: dict[str, list[RunSpec]], epoch: int) -> list[str]:
             continue
         m, ci = mean_ci95(v)
         if m + ci < lm - lci:
-            out.append(f"{arm} {m:.1f} ± {ci:.1f} < {best} {lm:.1f} ± {lci:.1f}")
+            out.append((arm, True, f"{arm} {m:.1f} ± {ci:.1f} < {best} {lm:.1f} ± {lci:.1f}"))
         elif m - ci > lm + lci:
-            out.append(f"{arm} {m:.1f} ± {ci:.1f} > {best} {lm:.1f} ± {lci:.1f} (worse)")
+            out.append((arm, False, f"{arm} {m:.1f} ± {ci:.1f} > {best} {lm:.1f} ± {lci:.1f} (worse)"))
     return out
 
 
@@ -211,7 +212,7 @@ def _task_markdown(task: str, arms: dict[str, list[RunSpec]]) -> list[str]:
     for e in (25, 50, 100):  # the issue decides at @50 and @100; @25 shows how early a gap opens
         sep = separation(arms, e)
         note = " (before the decision epochs; the grid's runs have no @25 snapshot)" if e == 25 else ""
-        out.append(f"- @{e}{note}: " + ("; ".join(sep) if sep else
+        out.append(f"- @{e}{note}: " + ("; ".join(text for _, _, text in sep) if sep else
                                   "no MSVF arm's steps interval is apart from the best linear arm's "
                                   "(or fewer than 2 seeds per arm so far)"))
     for e in (50, 100):
@@ -260,21 +261,19 @@ def markdown(specs: list[RunSpec], grid_archive: Path = GRID_ARCHIVE) -> str:
     return "\n".join(out) + "\n"
 
 
-def default_status(found: list[str]) -> str:
-    """Whether conf/policy/ already sets the separating arms' options (the report states what
-    the shipped config is, it does not assume the rule was carried out)."""
+def default_status(arms) -> str:
+    """Whether conf/policy/ already sets these arms' options (the report states what the shipped
+    config is, it does not assume the rule was carried out)."""
     from omegaconf import OmegaConf
 
-    from msvf_rl.training.pretrain import policy_group_defaults
+    from msvf_rl.training.config import flat_options, shipped_defaults
 
-    arms = dict.fromkeys(x.split(": ", 1)[1].split(" ", 1)[0] for x in found)
     out = []
-    for arm in arms:
+    for arm in dict.fromkeys(arms):
         method, ov = ARMS[arm]
-        shipped = policy_group_defaults(method)
-        wanted = {k.lstrip("+"): OmegaConf.from_dotlist([o.lstrip("+")]) for o in ov for k in [o.split("=", 1)[0]]}
-        unset = [k for k, c in wanted.items() if OmegaConf.select(c, k) != OmegaConf.select(
-            OmegaConf.create({"policy": shipped}), k)]
+        shipped = shipped_defaults("ppo", method)
+        wanted = flat_options(OmegaConf.to_container(OmegaConf.from_dotlist([o.lstrip("+") for o in ov])))
+        unset = [k for k, v in wanted.items() if k not in shipped or shipped[k] != v]
         out.append(f"conf/policy/{method}.yaml " + (f"sets `{arm}`'s options." if not unset else
                    f"does not set `{arm}`'s options yet ({', '.join(unset)})."))
     return " ".join(out)
@@ -284,16 +283,18 @@ def conclusion(by_task: dict[str, dict[str, list[RunSpec]]], done: int, total: i
     """The issue's question answered from the tables above: does an MSVF arm's steps interval lie
     apart from (below) the best linear arm's at @50 or @100 on a task? Beside it, the arms whose
     every seed inserts in fewer steps than every seed of that linear arm."""
-    found, ordered = [], []
+    found, ordered, arms = [], [], []
     for task in TASKS:
         for e in (50, 100):
-            found += [f"{task} @{e}: {x}" for x in separation(by_task.get(task, {}), e) if "(worse)" not in x]
+            better = [(arm, text) for arm, fewer, text in separation(by_task.get(task, {}), e) if fewer]
+            found += [f"{task} @{e}: {text}" for _, text in better]
+            arms += [arm for arm, _ in better]
             ordered += [f"{task} @{e}: {_rank_text(row)}" for row in seed_ranks(by_task.get(task, {}), e)
                         if row[2] == row[3]]  # every seed pair won
     head = "### Conclusion" if done == total else f"### Conclusion so far ({done} of {total} runs trained)"
     if found:
         verdict = ("An MSVF arm separates from the best linear arm (intervals apart): " + "; ".join(found)
-                   + ". By the issue's rule it becomes the default. " + default_status(found))
+                   + ". By the issue's rule it becomes the default. " + default_status(arms))
     else:
         verdict = ("No MSVF arm separates from the best linear arm at @50 or @100 on either task: no MSVF arm's "
                    "95 % interval of steps to insert lies apart from the best linear arm's, so by the issue's "

@@ -9,6 +9,7 @@ allowed.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, fields
 from typing import Any, Dict, List, Optional
 
@@ -258,6 +259,17 @@ def flat_options(node, prefix: str = "", lists: bool = False) -> dict:
         else:
             out[key] = v
     return out
+
+
+@functools.lru_cache(maxsize=None)
+def shipped_defaults(algo: str, method: str) -> dict:
+    """The shipped conf's values (conf/config.yaml, conf/algo/<algo>.yaml and
+    conf/policy/<method>.yaml, which sets some) as :func:`flat_options`, composed once per pair."""
+    from omegaconf import OmegaConf
+
+    from msvf_rl.api import compose_config
+
+    return flat_options(OmegaConf.to_container(compose_config([f"algo={algo}", f"policy={method}"]), resolve=True))
 
 
 def nonfinite_problem(cfg) -> Optional[str]:

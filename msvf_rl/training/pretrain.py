@@ -151,17 +151,12 @@ def load_nominal(path: Path) -> dict:
 _NOMINAL_CACHE: dict = {}
 
 
-_UNSET = object()
+def shipped_msvf(algo: str, method: str) -> dict:
+    """The ``policy.msvf`` options the shipped conf sets for ``method`` (:func:`shipped_defaults`)."""
+    from msvf_rl.training.config import shipped_defaults
 
-
-def policy_group_defaults(method: str) -> dict:
-    """The values ``conf/policy/<method>.yaml`` sets ({} for a method without a file there)."""
-    from omegaconf import OmegaConf
-
-    from msvf_rl.training.cli import CONF_DIR
-
-    path = Path(CONF_DIR) / "policy" / f"{method}.yaml"
-    return OmegaConf.to_container(OmegaConf.load(path), resolve=True) if path.is_file() else {}
+    return {k[len("policy.msvf."):]: v for k, v in shipped_defaults(algo, method).items()
+            if k.startswith("policy.msvf.")}
 
 
 def prior_config(cfg) -> None:
@@ -182,8 +177,8 @@ def prior_config(cfg) -> None:
                               f"not env={cfg.env.name!r}")
         # Options the policy group sets by default (conf/policy/<method>.yaml) are not the user's:
         # the checkpoint's replace them; an option given on top that differs is an error.
-        defaults = policy_group_defaults(pol.method).get("msvf") or {}
-        given = {k: v for k, v in dict(pol.msvf).items() if defaults.get(k, _UNSET) != v}
+        defaults = shipped_msvf(cfg.algo.name, pol.method)
+        given = {k: v for k, v in dict(pol.msvf).items() if k not in defaults or defaults[k] != v}
         conflict = {k: (v, state["msvf_kwargs"][k]) for k, v in given.items()
                     if k in state["msvf_kwargs"] and state["msvf_kwargs"][k] != v}
         extra = sorted(set(given) - set(state["msvf_kwargs"]))

@@ -10,7 +10,6 @@ evaluations of different episode counts are never averaged into one cell.
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import re
@@ -22,7 +21,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from msvf_rl import registry
-from msvf_rl.training.config import ENVS, METHODS, flat_options
+from msvf_rl.training.config import ENVS, METHODS, flat_options, shipped_defaults
 from msvf_rl.training.run_files import epoch_of, read_metrics
 
 # Two-sided 95 % Student-t quantiles t_{0.975, dof}; the CI of a mean over n seeds is
@@ -71,13 +70,6 @@ _NOT_A_VARIANT = {"seed", "epochs", "eval_every", "eval_episodes", "threads", "p
                   "force_obs", "learn_rotation", "clearance", "algo.name"}
 
 
-@functools.lru_cache(maxsize=None)
-def _defaults(algo: str, method: str) -> dict:
-    from msvf_rl.api import compose_config  # the shipped conf's defaults (conf/policy/<method>.yaml sets some)
-
-    return flat_options(OmegaConf.to_container(compose_config([f"algo={algo}", f"policy={method}"]), resolve=True))
-
-
 def variant_of(cfg) -> str:
     """The options a run was trained with beyond its block that differ from the shipped defaults
     (``policy.nominal_limit=true``, ``+policy.msvf.speed=softplus``, ...), as ``k=v, ...``; "" for
@@ -86,7 +78,7 @@ def variant_of(cfg) -> str:
     ``seed_N`` reads ``seed_*``: each seed's prior is its own file. A key absent from either side
     (an option added or removed since the run) is not compared."""
     algo = (cfg.get("algo") or {}).get("name", "ppo")
-    defaults = _defaults(algo, cfg.policy.method)
+    defaults = shipped_defaults(algo, cfg.policy.method)
     other = {"ppo": "sac.", "sac": "ppo."}.get(algo)
     method = registry.method(cfg.policy.method)
     unused = set() if method.nominal else {"policy.residual_zero_init"}  # the MLP ignores it
