@@ -116,7 +116,7 @@ def test_seed_cell_keeps_a_rate_interval_inside_zero_one():
 
 def test_grid_expands_in_sitting_order_and_selects_by_words(tmp_path):
     runs = expand(GRID, tmp_path)
-    assert len(runs) == 46
+    assert len(runs) == 54  # 46 of the thesis' blocks, 8 of the default MSVF since #23
     assert [r.id for r in runs[:5]] == ["box2d_baseline/mlp/seed_0", "box2d_baseline/msvf/seed_0",
                                         "box2d_baseline/linear_residual/seed_0", "box2d_baseline/msvf_residual/seed_0",
                                         "box2d_baseline/mlp/seed_1"]
@@ -523,8 +523,8 @@ def test_ablation_conclusion_answers_the_issue_from_the_tables(tmp_path):
     assert "An MSVF arm separates from the best linear arm (intervals apart): box3d @50: msvf_limited 121.0" in tail
     assert "By the issue's rule it becomes the default." in tail
     # and the report says whether the shipped policy config already carries it out
-    assert ("conf/policy/msvf_residual.yaml does not set `msvf_limited`'s options yet (policy.nominal_limit)."
-            in tail)
+    assert ("conf/policy/msvf_residual.yaml does not set `msvf_limited`'s options yet (policy.nominal_limit, "
+            "policy.msvf.speed, policy.msvf.center, policy.msvf.lipschitz)." in tail)
 
 
 def test_ablation_says_whether_the_latent_speed_collapsed_exploded_or_stayed(tmp_path):
@@ -549,3 +549,45 @@ def test_ablation_says_whether_the_latent_speed_collapsed_exploded_or_stayed(tmp
     uncapped = next(ln for ln in box3d.splitlines() if ln.startswith("- `msvf_limited_uncapped` latent speed"))
     assert "it exploded (above 1000 or non-finite)" in uncapped
     assert "- `msvf_limited` latent speed" not in box3d  # no metrics: no line
+
+
+# ----------------------------------------------------------------------------- the MSVF default (#23)
+def test_every_grid_cell_is_labelled_with_the_msvf_its_runs_train():
+    """The grid's entries pin the MSVF their archived msvf_residual runs were trained with (before
+    the thesis-faithful one became the default), and label their block with it: a cell whose
+    composed config has MSVF options other than the default's carries the label, every other
+    cell is its plain block, so old and new default runs are never one cell."""
+    from omegaconf import OmegaConf
+
+    from msvf_rl.api import compose_config
+    from msvf_rl.experiments.grid import PRE23_MSVF
+    from msvf_rl.training.report import block_of, variant_of
+
+    pre23 = ", ".join(sorted(PRE23_MSVF))
+    runs = expand(GRID, Path("/nonexistent"))
+    for r in runs:
+        cfg = compose_config([o for o in r.overrides if o.split("=")[0] not in ("threads", "eval_every")])
+        variant = variant_of(cfg, prefix="policy.msvf.")
+        assert r.block == block_of(cfg) + (" [MSVF before #23]" if variant else ""), r.id
+        assert variant in ("", pre23), (r.id, variant)
+    labels = {(r.entry.env, r.block) for r in runs if r.method == "msvf_residual"}
+    for env in ("box2d", "box3d", "franka_box"):
+        assert {(env, "baseline [MSVF before #23]"), (env, "baseline")} <= labels
+    # the archived runs of the pinned cells hold what the label says: msvf: {} is MSVFNominal's defaults
+    old = OmegaConf.load(Path(__file__).parents[1] / "docs/results/runs/box3d_baseline/msvf_residual/seed_0/config.yaml")
+    assert OmegaConf.to_container(old.policy.msvf) == {} and variant_of(old) == pre23
+
+
+def test_the_default_msvf_is_the_thesis_one_and_old_runs_load_with_their_own():
+    """conf/policy/msvf_residual.yaml builds the thesis-faithful MSVF; a run trained before it
+    (config ``policy.msvf: {}``) loads with MSVFNominal's defaults, as it was trained."""
+    import msvf_rl
+    from msvf_rl.modules.policy import find_msvf
+
+    loaded = msvf_rl.load_policy(Path(__file__).parents[1] / "docs/results/runs/box3d_baseline/msvf_residual/seed_0")
+    old = find_msvf(loaded.actor)
+    assert (old.speed, old.center, old.lipschitz) == ("exp_tanh", "construction", True)
+    new = find_msvf(msvf_rl.build_actor(msvf_rl.compose_config(["env=box3d"]), info=loaded.info).actor)
+    assert (new.speed, new.center, new.lipschitz) == ("softplus", "penalty", False)
+    assert msvf_rl.compose_config(["policy=msvf"]).policy.msvf == {}  # policy=msvf was not ablated: unchanged
+    assert ablation.default_status(["msvf_thesis"]) == "conf/policy/msvf_residual.yaml sets `msvf_thesis`'s options."

@@ -152,7 +152,7 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     assert len(grid["runs"]) == 1 and len(grid["sittings"]) == 1
 
     md = docs.read_text()
-    assert "Grid state: 1 of 46 runs finished, 0 partial, 45 missing" in md
+    assert "Grid state: 1 of 54 runs finished, 0 partial, 53 missing" in md
     assert "@2 [thesis 61.92 ± 3.55]" in md  # box2d mlp steps, beside thesis table 5.1
     assert "Brackets: the thesis' mean ± confidence interval over 15 seeds at epoch 300" in md  # what they are
     assert "| msvf | - [thesis 169.41 ± 85.72] |" in md  # a grid cell without a run
@@ -385,7 +385,7 @@ def test_archive_keeps_the_evidence_of_finished_runs(tiny_grid, tmp_path):
     restored = fresh / "runs" / "box2d_baseline" / "mlp" / "seed_0"
     assert not (restored.parent / "seed_0.log").exists() and not (restored.parent / "seed_0.eval.log").exists()
     md = docs.read_text()
-    assert "Grid state: 1 of 46 runs finished" in md and f"- train: `{cmds[0]}`" in md
+    assert "Grid state: 1 of 54 runs finished" in md and f"- train: `{cmds[0]}`" in md
     out = _main("--dry-run", "--root", str(fresh), "--only", "box2d_baseline", "mlp", "seed_0", "--epochs", "3")
     assert "partial 2 epochs" in out and f"resume={restored} epochs=3" in out
 
@@ -501,7 +501,7 @@ def test_a_shorter_sitting_counts_at_the_epoch_it_reached(tiny_grid, tmp_path):
     docs = tmp_path / "results.md"
     _main("--root", str(root), "--docs", str(docs), "--report-only", "--episodes", "10")
     md = docs.read_text()
-    assert "Grid state: 0 of 46 runs finished, 1 partial, 45 missing" in md
+    assert "Grid state: 0 of 54 runs finished, 1 partial, 53 missing" in md
     assert "@2 [thesis 61.92 ± 3.55]" in md
     robust = next(ln for ln in md.splitlines() if ln.startswith("| baseline | mlp |") and "(n=1)" in ln)
     assert robust.count("(n=1) @2") == 5  # training starts, behind, wide_angle, push, det
@@ -543,13 +543,11 @@ def _report_run(root, name, method, seed, epoch, steps, episodes, mtime):
     """A run directory as the report reads it: config.yaml, one evaluation, metrics.csv."""
     from omegaconf import OmegaConf
 
-    from msvf_rl.training.config import TrainConfig
+    from msvf_rl.api import compose_config
 
     run = root / name
     (run / "eval").mkdir(parents=True)
-    cfg = OmegaConf.structured(TrainConfig)
-    cfg.policy.method, cfg.seed = method, seed
-    OmegaConf.save(cfg, run / "config.yaml")
+    OmegaConf.save(compose_config([f"policy={method}", f"seed={seed}"]), run / "config.yaml")  # as train writes it
     (run / "eval" / f"epoch_{epoch}.json").write_text(json.dumps(
         {"epoch": epoch, "episodes": episodes, "success_rate": 1.0, "mean_steps": steps}))
     (run / "metrics.csv").write_text(f"epoch,frames,wall_s\n{epoch},{epoch * 10_000},60.0\n")
@@ -591,13 +589,13 @@ def test_report_at_an_epoch_no_run_has_is_one_clear_line(tmp_path, capsys):
 def test_report_a_run_killed_before_its_first_epoch_does_not_shadow_the_finished_one(tmp_path):
     from omegaconf import OmegaConf
 
-    from msvf_rl.training.config import TrainConfig
+    from msvf_rl.api import compose_config
     from msvf_rl.training.report import duplicates_markdown, find_runs, tables_markdown
 
     done = _report_run(tmp_path, "done", "msvf_residual", 0, 300, 60.0, 100, mtime=1_000)
     killed = tmp_path / "killed"  # what train leaves when stopped before an epoch ends
     killed.mkdir()
-    OmegaConf.save(OmegaConf.structured(TrainConfig), killed / "config.yaml")
+    OmegaConf.save(compose_config(["policy=msvf_residual", "seed=0"]), killed / "config.yaml")
     (killed / "metrics.csv").write_text("epoch,frames,wall_s\n")
     runs = find_runs([tmp_path])
     assert [r.path for r in runs] == [done] and runs[0].duplicates == [killed]
@@ -630,13 +628,13 @@ def test_report_keeps_runs_of_different_settings_apart(tmp_path):
     from msvf_rl.training.report import find_runs, variant_of
 
     for name, extra in (("default", []), ("limited", ["policy.nominal_limit=true"]),
-                        ("thesis", ["+policy.msvf.speed=softplus", "+policy.msvf.center=penalty"])):
+                        ("old_msvf", ["policy.msvf.speed=exp_tanh", "policy.msvf.center=construction"])):
         cfg = compose_config(["env=box3d", "seed=0", "epochs=7", "threads=1", *extra])  # epochs/threads: no variant
         (tmp_path / name).mkdir()
         OmegaConf.save(cfg, tmp_path / name / "config.yaml")
     runs = find_runs([tmp_path])
     assert sorted(r.block for r in runs) == [
-        "baseline", "baseline [policy.msvf.center=penalty, policy.msvf.speed=softplus]",
+        "baseline", "baseline [policy.msvf.center=construction, policy.msvf.speed=exp_tanh]",
         "baseline [policy.nominal_limit=true]"]
     assert all(not r.duplicates for r in runs)
     # each seed's own prior file is one setting; the grid (variants=False) keys by its entries

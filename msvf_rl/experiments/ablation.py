@@ -11,7 +11,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from msvf_rl.experiments.grid import GRID_ARCHIVE, Entry, RunSpec, archived_grid_runs, expand
+from msvf_rl.experiments.grid import GRID_ARCHIVE, PRE23_MSVF, Entry, RunSpec, archived_grid_runs, expand
 from msvf_rl.experiments.state import eval_results, snapshots, state_of
 from msvf_rl.training.run_files import epoch_of
 from msvf_rl.experiments.sweep import ensure_evaluated
@@ -22,17 +22,20 @@ SEEDS = (0, 1, 2)
 EPOCHS = 150
 REPORT_EPOCHS = (25, 50, 100, 150)
 EPISODES = 1000
-THESIS_MSVF = ("+policy.msvf.speed=softplus", "+policy.msvf.center=penalty", "+policy.msvf.lipschitz=false")
+THESIS_MSVF = ("policy.msvf.speed=softplus", "policy.msvf.center=penalty", "policy.msvf.lipschitz=false")
 LIMITED = ("policy.nominal_limit=true",)
+# The arms trained before the thesis-faithful MSVF became the default (#23) name the MSVF they
+# were trained with (the grid's PRE23_MSVF; the uncapped arm only changed its speed).
+UNCAPPED = ("policy.msvf.speed=min_softplus", *(o for o in PRE23_MSVF if not o.startswith("policy.msvf.speed=")))
 # arm -> (method, overrides). Sitting order: the new arms first, the grid's own settings last
 # (the grid already has them at @50 / @100 / @150 from 300-epoch runs of the same seeds).
 ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "linear_limited": ("linear_residual", LIMITED),
-    "msvf_limited": ("msvf_residual", LIMITED),
-    "msvf_limited_uncapped": ("msvf_residual", LIMITED + ("+policy.msvf.speed=min_softplus",)),
+    "msvf_limited": ("msvf_residual", LIMITED + PRE23_MSVF),
+    "msvf_limited_uncapped": ("msvf_residual", LIMITED + UNCAPPED),
     "msvf_thesis": ("msvf_residual", THESIS_MSVF),
     "msvf_thesis_limited": ("msvf_residual", THESIS_MSVF + LIMITED),
-    "msvf_today": ("msvf_residual", ()),
+    "msvf_today": ("msvf_residual", PRE23_MSVF),
     "linear_today": ("linear_residual", ()),
 }
 LINEAR_ARMS = ("linear_today", "linear_limited")

@@ -28,21 +28,47 @@ class Entry:
     # The snapshots its study evaluates (() = every one): the archive keeps a run's checkpoint
     # and those snapshots while one of them is not evaluated, and only the last once all are.
     evaluated_epochs: tuple[int, ...] = ()
+    # Overrides of one method on top of ``overrides``, ((method, overrides, label), ...): a run's
+    # block then carries the label (``baseline [MSVF before #23]``), so its runs are never one
+    # cell with those of the default.
+    method_overrides: tuple[tuple[str, tuple[str, ...], str], ...] = ()
+
+    def overrides_of(self, method: str) -> tuple[str, ...]:
+        return next((ov for m, ov, _ in self.method_overrides if m == method), ())
+
+    def block_of(self, method: str) -> str:
+        """The table block of ``method``'s runs: ``block``, labelled with the method's own overrides."""
+        label = next((lb for m, _, lb in self.method_overrides if m == method), None)
+        return f"{self.block} [{label}]" if label else self.block
+
+
+# The MSVF of every msvf_residual run trained before the thesis-faithful one became the default
+# (issue #23: conf/policy/msvf_residual.yaml), MSVFNominal's own defaults: the entries that hold
+# such runs pin it, so their declared commands still train what their archived runs are.
+PRE23_MSVF = ("policy.msvf.speed=exp_tanh", "policy.msvf.center=construction", "policy.msvf.lipschitz=true")
+PRE23 = (("msvf_residual", PRE23_MSVF, "MSVF before #23"),)
 
 
 ALL4 = ("mlp", "msvf", "linear_residual", "msvf_residual")
 ALL3 = ("mlp", "linear_residual", "msvf_residual")
 GRID: list[Entry] = [
     # Thesis tables 5.1 / 5.2, block "baseline" (5.2.1-5.2.2, 5.2.6).
-    Entry("box2d_baseline", "box2d", ALL4, (0, 1, 2), 300),
-    Entry("box3d_baseline", "box3d", ALL4, (0, 1, 2), 300),
-    Entry("franka_box_baseline", "franka_box", ALL3, (0, 1), 300),
-    Entry("franka_ubongo_baseline", "franka_ubongo", ALL3, (0, 1), 300),
+    Entry("box2d_baseline", "box2d", ALL4, (0, 1, 2), 300, method_overrides=PRE23),
+    Entry("box3d_baseline", "box3d", ALL4, (0, 1, 2), 300, method_overrides=PRE23),
+    Entry("franka_box_baseline", "franka_box", ALL3, (0, 1), 300, method_overrides=PRE23),
+    Entry("franka_ubongo_baseline", "franka_ubongo", ALL3, (0, 1), 300, method_overrides=PRE23),
+    # The default msvf_residual since #23 (the thesis-faithful MSVF): the tasks of the ablation that
+    # decided it, and box2d, the default run's task (README).
+    Entry("box2d_msvf_default", "box2d", ("msvf_residual",), (0, 1, 2), 300),
+    Entry("box3d_msvf_default", "box3d", ("msvf_residual",), (0, 1, 2), 300),
+    Entry("franka_box_msvf_default", "franka_box", ("msvf_residual",), (0, 1), 300),
     # Block "vic" (5.2.4): the residual also outputs the stiffness.
-    Entry("box2d_vic", "box2d", ("msvf_residual",), (0, 1, 2), 300, "vic", ("vic=true",)),
-    Entry("box3d_vic", "box3d", ("msvf_residual",), (0, 1, 2), 300, "vic", ("vic=true",)),
-    Entry("franka_box_vic", "franka_box", ("msvf_residual",), (0, 1), 300, "vic", ("vic=true",)),
-    Entry("franka_ubongo_vic", "franka_ubongo", ("msvf_residual",), (0, 1), 300, "vic", ("vic=true",)),
+    Entry("box2d_vic", "box2d", ("msvf_residual",), (0, 1, 2), 300, "vic", ("vic=true",), method_overrides=PRE23),
+    Entry("box3d_vic", "box3d", ("msvf_residual",), (0, 1, 2), 300, "vic", ("vic=true",), method_overrides=PRE23),
+    Entry("franka_box_vic", "franka_box", ("msvf_residual",), (0, 1), 300, "vic", ("vic=true",),
+          method_overrides=PRE23),
+    Entry("franka_ubongo_vic", "franka_ubongo", ("msvf_residual",), (0, 1), 300, "vic", ("vic=true",),
+          method_overrides=PRE23),
 ]
 
 
@@ -121,6 +147,10 @@ class RunSpec:
     dir: Path
 
     @property
+    def block(self) -> str:
+        return self.entry.block_of(self.method)
+
+    @property
     def id(self) -> str:
         return f"{self.entry.name}/{self.method}/seed_{self.seed}"
 
@@ -140,7 +170,7 @@ def expand(grid: list[Entry], root: Path, epochs: int | None = None, extra: list
     for e in grid:
         for seed in e.seeds:
             for m in e.methods:
-                ov = [f"env={e.env}", f"policy={m}", f"seed={seed}", *COMMON, *e.overrides, *extra]
+                ov = [f"env={e.env}", f"policy={m}", f"seed={seed}", *COMMON, *e.overrides, *e.overrides_of(m), *extra]
                 runs.append(RunSpec(e, m, seed, epochs or e.epochs, ov, root / "runs" / e.name / m / f"seed_{seed}"))
     return runs
 

@@ -25,7 +25,7 @@ import json
 import math
 from pathlib import Path
 
-from msvf_rl.experiments.grid import Entry, RunSpec, archived_grid_runs, expand
+from msvf_rl.experiments.grid import PRE23, Entry, RunSpec, archived_grid_runs, expand
 from msvf_rl.experiments.state import snapshots, state_of
 from msvf_rl.experiments.sweep import ensure_evaluated
 from msvf_rl.training.report import CELL_CAPTION, mean_ci_cell, step_limit
@@ -42,7 +42,9 @@ SAC = ("algo=sac", "policy.nominal_limit=true", "eval_every=25")
 
 
 def offpolicy_entries(epochs: int = EPOCHS) -> list[Entry]:
-    return [Entry(f"{task}_sac", task, METHODS, SEEDS, epochs, "offpolicy", SAC) for task in TASKS]
+    # PRE23: the MSVF of the grid's PPO runs it compares against (and its own, trained before #23)
+    return [Entry(f"{task}_sac", task, METHODS, SEEDS, epochs, "offpolicy", SAC, method_overrides=PRE23)
+            for task in TASKS]
 
 
 def offpolicy_runs(root: Path, epochs: int = EPOCHS) -> list[RunSpec]:

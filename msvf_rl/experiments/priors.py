@@ -54,7 +54,7 @@ import time
 from pathlib import Path
 
 from msvf_rl import registry
-from msvf_rl.experiments.grid import Entry, RunSpec, expand
+from msvf_rl.experiments.grid import PRE23_MSVF, Entry, RunSpec, expand
 from msvf_rl.experiments.state import eval_results
 from msvf_rl.experiments.sweep import ensure_evaluated, run_logged
 from msvf_rl.training.report import CELL_CAPTION, mean_ci_cell, step_limit
@@ -106,7 +106,7 @@ ARMS: dict[str, tuple[str, tuple[str, ...]]] = {
     "prior_dart_matched": ("msvf_residual", ("policy.nominal_limit=true", "policy.nominal_init={prior_dart}",
                                              f"policy.log_std_init={LOG_STD_SLOT}", f"ppo.lr_actor={MATCHED_LR}",
                                              *NOISE)),
-    "scratch": ("msvf_residual", ()),
+    "scratch": ("msvf_residual", PRE23_MSVF),  # the grid's MSVF (trained before #23's default)
     "bc_mlp": ("mlp", ("policy.bc_init={demos}",)),
 }
 ARM_TASKS = {"prior_dart_matched": ("franka_box",)}  # the other arms run on every task of TASKS

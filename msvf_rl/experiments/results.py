@@ -74,7 +74,7 @@ def robustness_markdown(grid_runs: list[RunSpec]) -> str:
         lines.append("|---" * (len(conds) + 3) + "|")
         cells: dict[tuple[str, str], list[RunSpec]] = defaultdict(list)
         for r in rows:
-            cells[(r.entry.block, r.method)].append(r)
+            cells[(r.block, r.method)].append(r)
         for (block, method), rs in cells.items():
             vals, epochs = defaultdict(list), defaultdict(set)
             for r in rs:
@@ -103,10 +103,10 @@ def _placeholders(grid_runs: list[RunSpec], runs: list[Run]) -> list[Run]:
     have = {(r.block, r.env, r.method) for r in runs if r.evals}
     out, seen = [], set()
     for g in grid_runs:
-        key = (g.entry.block, g.entry.env, g.method)
+        key = (g.block, g.entry.env, g.method)
         if key not in have and key not in seen:
             seen.add(key)
-            out.append(Run(g.dir, g.entry.env, g.method, g.entry.block, g.seed))
+            out.append(Run(g.dir, g.entry.env, g.method, g.block, g.seed))
     return out
 
 
@@ -165,7 +165,9 @@ def _budget(grid_runs: list[RunSpec], states: dict, stranded: dict, found: list[
             else:
                 c[s].append(f"{g.method}/s{g.seed}" + (f" ({have} ep)" if s == "partial" else ""))
         out.append(f"| {e.name} | {e.env} | {e.block} | {', '.join(e.methods)} | {', '.join(map(str, e.seeds))} | "
-                   f"{rs[0].epochs} | {rs[0].frames_planned():,} | `{' '.join(rs[0].overrides[3:])}` | "
+                   f"{rs[0].epochs} | {rs[0].frames_planned():,} | "
+                   f"`{' '.join(o for o in rs[0].overrides[3:] if o not in e.overrides_of(rs[0].method))}`"
+                   + "".join(f"; {m}: `{' '.join(ov)}`" for m, ov, _ in e.method_overrides) + " | "
                    f"{len(c['done'])} | {', '.join(c['partial']) or 0} | {len(c['missing'])} |")
     planned = sum(g.frames_planned() for g in grid_runs)
     used = sum(r.frames or 0 for r in found)
@@ -219,7 +221,8 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     """Write ``docs`` (and its learning curves into ``docs.parent/results``) from the runs under ``root``."""
     docs = Path(docs)
     # variants=False: the grid's entries say which runs are a cell (--set applies to every run)
-    found = find_runs([root / "runs"], variants=False) if (root / "runs").is_dir() else []
+    blocks = {g.dir.resolve(): g.block for g in grid_runs}
+    found = find_runs([root / "runs"], variants=False, blocks=blocks) if (root / "runs").is_dir() else []
     # Replaced runs whose directories are gone (a fresh clone restores the archive, not them)
     # still count in the budget and the cost table, from the ledger.
     present = {str(r.path) for r in found}
@@ -240,14 +243,14 @@ def write_results(root: Path, docs: Path, grid_runs: list[RunSpec], args) -> Non
     out = _header(root, docs, len(grid_runs), counts, args)
     out += _budget(grid_runs, states, stranded, found)
     out.append("## Tables 5.1 and 5.2: ours beside the thesis\n")
-    out.append(tables_markdown(evaluated + _placeholders(grid_runs, evaluated)))
+    out.append(tables_markdown(evaluated + _placeholders(grid_runs, evaluated), variant_rows=True))
     out.append("## Method ordering\n")
     out.append("Methods ranked by mean steps to insert (failures count as the step limit, so a rank also reflects "
                "the success rate) at epoch 50 (learning speed) and at the last epoch every run of every method "
                "on the task has evaluated (one budget per row), beside the thesis' rank of the same methods at "
                "epoch 300 (table 5.1). `≈`: the neighbours' 95 % intervals overlap (n >= 2 both); `<` otherwise, "
                "which with n = 1 is one seed, not a significant difference.\n")
-    out.append(ordering_markdown(evaluated) or "Fewer than two methods evaluated on any task yet.\n")
+    out.append(ordering_markdown(evaluated, variant_rows=True) or "Fewer than two methods evaluated on any task yet.\n")
     out.append(_target_lines(evaluated))
     out.append(DIFFERENCES)
     out += _learning_curves(evaluated, docs, args.episodes)

@@ -97,7 +97,7 @@ def record(manifest: dict, r: RunSpec, **kw) -> None:
     """Write run ``r``'s state, commands and ``kw`` into its ``manifest`` entry."""
     state, have = state_of(r)
     entry = manifest["runs"].setdefault(r.id, {})
-    entry.update(dir=str(r.dir), env=r.entry.env, method=r.method, block=r.entry.block, seed=r.seed,
+    entry.update(dir=str(r.dir), env=r.entry.env, method=r.method, block=r.block, seed=r.seed,
                  epochs_planned=r.epochs, epochs_done=have, state=state,
                  train_commands=train_commands(r), **kw)
     entry.setdefault("overrides", r.overrides)  # the overrides the run was started with

@@ -498,6 +498,12 @@ MSVF_OPTIONS: tuple[str, ...] = tuple(
     p for p in inspect.signature(MSVFNominal.__init__).parameters if p not in ("self", "manifold", "goal_pose"))
 
 
+def msvf_defaults() -> dict:
+    """MSVFNominal's default of every option of ``MSVF_OPTIONS`` (what ``policy.msvf: {}`` builds)."""
+    params = inspect.signature(MSVFNominal.__init__).parameters
+    return {name: params[name].default for name in MSVF_OPTIONS}
+
+
 def msvf_from_options(options, manifold: str = "R3xSO3", key: str = "policy.msvf") -> MSVFNominal:
     """The ``MSVFNominal`` of ``options`` (a mapping of ``MSVF_OPTIONS``) on ``manifold``, or a
     ``ValueError`` naming the first bad option: an unknown name (with the closest spelling and

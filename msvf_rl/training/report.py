@@ -70,23 +70,31 @@ _NOT_A_VARIANT = {"seed", "epochs", "eval_every", "eval_episodes", "threads", "p
                   "force_obs", "learn_rotation", "clearance", "algo.name"}
 
 
-def variant_of(cfg) -> str:
+def variant_of(cfg, prefix: str = "") -> str:
     """The options a run was trained with beyond its block that differ from the shipped defaults
-    (``policy.nominal_limit=true``, ``+policy.msvf.speed=softplus``, ...), as ``k=v, ...``; "" for
+    (``policy.nominal_limit=true``, ``policy.msvf.speed=exp_tanh``, ...), as ``k=v, ...``; "" for
     a default run. Two runs of one method and seed with different options are two experiments,
     not one seed trained twice (the report once kept one of them and hid the other). A path's
     ``seed_N`` reads ``seed_*``: each seed's prior is its own file. A key absent from either side
-    (an option added or removed since the run) is not compared."""
+    (an option added or removed since the run) is not compared, except the MSVF's: both sides
+    are the options the network was built with (:func:`effective_msvf`), so a run that recorded
+    ``policy.msvf: {}`` under an older default reads as that default's options. ``prefix``: only
+    keys starting with it (the grid labels its cells by their MSVF options alone)."""
     algo = (cfg.get("algo") or {}).get("name", "ppo")
     defaults = shipped_defaults(algo, cfg.policy.method)
     other = {"ppo": "sac.", "sac": "ppo."}.get(algo)
     method = registry.method(cfg.policy.method)
     unused = set() if method.nominal else {"policy.residual_zero_init"}  # the MLP ignores it
+    options = flat_options(OmegaConf.to_container(cfg, resolve=True))
+    if method.has_msvf:
+        options, defaults = effective_msvf(options), effective_msvf(defaults)
     parts = []
-    for key, value in sorted(flat_options(OmegaConf.to_container(cfg, resolve=True)).items()):
+    for key, value in sorted(options.items()):
+        if not key.startswith(prefix):
+            continue
         if key in _NOT_A_VARIANT or key in unused or key.startswith("hydra") or (other and key.startswith(other)):
             continue
-        if key.startswith("policy.msvf.") and not method.has_msvf:
+        if key.startswith("policy.msvf") and not method.has_msvf:
             continue
         if key in defaults and value == defaults[key]:
             continue
@@ -98,6 +106,18 @@ def variant_of(cfg) -> str:
             str(value).lower() if isinstance(value, bool) else str(value))
         parts.append(f"{key}={text}")
     return ", ".join(parts)
+
+
+def effective_msvf(options: dict) -> dict:
+    """``options`` (:func:`flat_options` of a config) with every ``policy.msvf.<option>`` it does
+    not set filled in with MSVFNominal's default (what the network was built with), lists for
+    tuples, and without the empty ``policy.msvf`` leaf."""
+    from msvf_rl.modules.nominal import msvf_defaults  # torch: only for a method with an MSVF
+
+    out = {k: v for k, v in options.items() if k != "policy.msvf"}
+    for name, value in msvf_defaults().items():
+        out.setdefault(f"policy.msvf.{name}", list(value) if isinstance(value, tuple) else value)
+    return out
 
 
 def block_of(cfg) -> str:
@@ -125,12 +145,13 @@ def _load_json_dir(run_dir: Path, prefix: str) -> dict[int, dict]:
     return {e: json.loads(p.read_text()) for e, p in found.items() if e is not None}
 
 
-def find_runs(dirs: list[Path], variants: bool = True) -> list[Run]:
+def find_runs(dirs: list[Path], variants: bool = True, blocks: dict[Path, str] | None = None) -> list[Run]:
     """The run directories under ``dirs``, one per experiment and seed (``unique_runs``).
     ``variants``: a run's block names the options it was trained with beyond the block's
     (``baseline [policy.nominal_limit=true]``, :func:`variant_of`), so runs of different
     settings are never one experiment; a study that decides itself what its runs are (the
-    grid, whose ``--set`` applies to all of them) passes False."""
+    grid, whose ``--set`` applies to all of them) passes False, and ``blocks`` (resolved run
+    directory -> block) for the runs whose block it declares."""
     runs = []
     for d in dirs:
         for cfg_path in sorted(Path(d).rglob("config.yaml")):
@@ -141,7 +162,9 @@ def find_runs(dirs: list[Path], variants: bool = True) -> list[Run]:
             if "policy" not in cfg or "env" not in cfg:
                 continue
             block = block_of(cfg)
-            if variants and (variant := variant_of(cfg)):
+            if blocks and run_dir.resolve() in blocks:
+                block = blocks[run_dir.resolve()]
+            elif variants and (variant := variant_of(cfg)):
                 block += f" [{variant}]"
             run = Run(run_dir, cfg.env.name, cfg.policy.method, block, int(cfg.seed))
             run.evals = _load_json_dir(run_dir, "epoch_")
@@ -269,20 +292,36 @@ def thesis_figure(ref, env: str):
     return ref[ENVS.index(env)] if ref is not None and env in ENVS else None
 
 
-def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool = True) -> str:
-    """Markdown tables in the form of thesis tables 5.1 and 5.2, one pair per block."""
+def _rows(runs: list[Run], variant_rows: bool) -> tuple[dict[tuple[str, str, str], list[Run]], dict[str, str]]:
+    """``{(block, env, row): runs}`` and ``{row: method}``: a row is a method, and with
+    ``variant_rows`` a variant block's runs are a row of its base block's table instead of a table
+    of their own (``msvf_residual [MSVF before #23]`` beside the default's ``msvf_residual``)."""
     groups: dict[tuple[str, str, str], list[Run]] = defaultdict(list)
+    method_of: dict[str, str] = {}
     for r in runs:
-        groups[(r.block, r.env, r.method)].append(r)
+        block, row = r.block, r.method
+        if variant_rows and base_block(r.block) != r.block:
+            block, row = base_block(r.block), r.method + r.block[len(base_block(r.block)):]
+        groups[(block, r.env, row)].append(r)
+        method_of[row] = r.method
+    return groups, method_of
+
+
+def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool = True,
+                    variant_rows: bool = False) -> str:
+    """Markdown tables in the form of thesis tables 5.1 and 5.2, one pair per block (with
+    ``variant_rows``, per base block: see :func:`_rows`)."""
+    groups, method_of = _rows(runs, variant_rows)
     thesis = thesis_tables() if with_thesis else None
     lines = []
     if thesis is not None:  # a 2-epoch test run's cell sat beside them as if it were comparable
         lines.append("Brackets: the thesis' mean ± confidence interval over 15 seeds at epoch 300 (100 envs x 100 "
                      "steps per epoch: 3M env steps); a cell's @N is the epoch its runs were evaluated at, and the "
                      "Cost table gives their env steps.\n")
-    for block in sorted({r.block for r in runs}):
+    for block in sorted({k[0] for k in groups}):
         envs = task_order(k[1] for k in groups if k[0] == block)
-        methods = [m for m in METHODS if any(k[0] == block and k[2] == m for k in groups)]
+        rows = sorted((row for row in {k[2] for k in groups if k[0] == block} if method_of[row] in METHODS),
+                      key=lambda row: (METHODS.index(method_of[row]), row))
         for metric, key, fmt, title in (
             ("steps", "mean_steps", ".2f", "Steps to insert (thesis table 5.1 form)"),
             ("success", "success_rate", ".2f", "Success rate (thesis table 5.2 form)"),
@@ -290,10 +329,10 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
             lines.append(f"### {block}: {title}\n")
             lines.append("| method | " + " | ".join(envs) + " |")
             lines.append("|---" * (len(envs) + 1) + "|")
-            for m in methods:
+            for row in rows:
                 cells = []
                 for e in envs:
-                    rs = groups.get((block, e, m), [])
+                    rs = groups.get((block, e, row), [])
                     ep = _last_common_epoch(rs) if epoch is None else epoch
                     res, counts = _results(rs, ep)
                     vals = [x[key] for x in res]
@@ -303,29 +342,31 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                     else:
                         cell = mean_ci_cell(vals, fmt, 0.0, high) + (f" @{ep}" if ep is not None and vals else "")
                     if thesis is not None:
-                        ref = thesis_figure(thesis[metric].get(base_block(block), {}).get(m), e)
+                        ref = thesis_figure(thesis[metric].get(base_block(block), {}).get(method_of[row]), e)
                         if ref is not None:
                             tm, tci = ref
                             cell += f" [thesis {tm:{fmt}} ± {tci:{fmt}}]"
                     cells.append(cell)
-                lines.append(f"| {m} | " + " | ".join(cells) + " |")
+                lines.append(f"| {row} | " + " | ".join(cells) + " |")
             lines.append("")
     return "\n".join(lines)
 
 
-def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, None)) -> str:
+def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, None), variant_rows: bool = False) -> str:
     """Methods ranked by mean steps to insert (failures count as the step limit, so the rank
     also reflects success), ours beside the thesis' rank of the same methods (epoch 300).
 
     One row per (block, env) with at least two methods and per epoch of ``epochs`` (None: the
     last epoch every run of every method on that task has evaluated, so a rank never compares
     budgets that differ). Neighbours whose 95 % intervals overlap (both with n >= 2) are joined
-    by "≈", otherwise by "<"; n = 1 cells count as separated, and say so with their n."""
+    by "≈", otherwise by "<"; n = 1 cells count as separated, and say so with their n.
+    ``variant_rows``: a variant block's runs rank in their base block (:func:`_rows`); the
+    thesis' figure of a method stands for its variant only where the method has no plain row."""
     thesis = thesis_tables()["steps"]
+    rows, method_of = _rows([r for r in runs if r.evals or r.curve], variant_rows)
     groups: dict[tuple[str, str], dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
-    for r in runs:
-        if r.evals or r.curve:
-            groups[(r.block, r.env)][r.method].append(r)
+    for (block, env, row), rs in rows.items():
+        groups[(block, env)][row] = rs
     lines = ["| block | env | epoch | ours (mean steps, n seeds) | thesis @300 (same methods) | same order |",
              "|---|---|---|---|---|---|"]
     order = task_order(k[1] for k in groups)
@@ -351,10 +392,12 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
                 (ma, ca, na), (mb, cb, nb) = stats[a], stats[b]
                 overlap = na >= 2 and nb >= 2 and mb - cb <= ma + ca
                 parts.append(f"{'≈' if overlap else '<'} {b} {mb:.1f} (n={nb})")
-            ref = {m: thesis.get(base_block(block), {}).get(m) for m in ours}
+            # one row per method takes the thesis' figure: the plain one, else its first variant
+            stand_in = {method_of[m]: m for m in reversed(ours) if method_of[m] not in ours or m == method_of[m]}
+            ref = {m: thesis.get(base_block(block), {}).get(method) for method, m in stand_in.items()}
             ref = {m: fig[0] for m, v in ref.items() if (fig := thesis_figure(v, env)) is not None}
             theirs = sorted(ref, key=ref.get)
-            th = " < ".join(f"{m} {ref[m]:.1f}" for m in theirs) if len(theirs) >= 2 else "-"
+            th = " < ".join(f"{method_of[m]} {ref[m]:.1f}" for m in theirs) if len(theirs) >= 2 else "-"
             same = ("-" if len(theirs) < 2 else
                     "yes" if [m for m in ours if m in ref] == theirs else "no")
             note = f" ({'; '.join(mixed)})" if mixed else ""

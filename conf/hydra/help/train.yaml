@@ -9,7 +9,7 @@ header: |
 
     python -m msvf_rl.train env=franka_ubongo policy=msvf_residual vic=true
     python -m msvf_rl.train env=box3d policy=linear_residual policy.nominal_limit=true epochs=150
-    python -m msvf_rl.train +policy.msvf.speed=min_softplus      # MSVF options take a leading +
+    python -m msvf_rl.train policy.msvf.speed=min_softplus +policy.msvf.steps=4   # MSVF options (+: those conf/policy does not set)
     python -m msvf_rl.train resume=<run_dir> [epochs=N]            # continue a run in its directory
     python -m msvf_rl.train -m seed='range(3)' hydra/launcher=local   # a seed sweep, jobs in parallel
     python -m msvf_rl.train -m +experiment=vic     # a thesis table block (experiment takes a leading +)
