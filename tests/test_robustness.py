@@ -157,6 +157,9 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     assert "Brackets: the thesis' mean ± confidence interval over 15 seeds at epoch 300" in md  # what they are
     assert "| msvf | - [thesis 169.41 ± 85.72] |" in md  # a grid cell without a run
     assert "### vic: Success rate" in md  # declared blocks appear even with nothing finished
+    # the thesis entries' msvf_residual (pinned to the MSVF before #23) is a row beside the default's
+    assert "| msvf_residual | - [thesis 51.82 ± 0.80] |" in md
+    assert "| msvf_residual [MSVF before #23] | - [thesis 51.82 ± 0.80] |" in md
     assert (docs.parent / "results" / "learning_curves_baseline.png").stat().st_size > 1000
     assert "](results/learning_curves_baseline.png)" in md
     robust = next(ln for ln in md.splitlines() if ln.startswith("| baseline | mlp |") and "(n=1)" in ln)
@@ -185,7 +188,7 @@ def test_reproduce_end_to_end_on_a_tiny_grid(tiny_grid):
     assert "box2d_baseline/mlp/seed_0" in out.split("\n")[0] and "done" in out.split("\n")[0]
     assert "evaluated 1/1 snapshots" in out
     assert "box2d_baseline/msvf/seed_0" in out and "missing" in out
-    assert "15 runs selected: 1 done, 0 partial, 14 missing" in out
+    assert "18 runs selected: 1 done, 0 partial, 17 missing" in out
     out = _main("--dry-run", "--root", str(root), "--only", "box2d_baseline", "mlp", "seed_0",
                 "--epochs", "3")
     assert "partial 2 epochs" in out and f"resume={run} epochs=3" in out

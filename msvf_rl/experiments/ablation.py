@@ -235,7 +235,8 @@ def markdown(specs: list[RunSpec], grid_archive: Path = GRID_ARCHIVE) -> str:
            f"snapshot (eval seed 12345). Cells: {CELL_CAPTION}; "
            "steps to insert count the 400-step limit for failures (both tasks). Arms:", ""]
     for arm, (method, ov) in ARMS.items():
-        out.append(f"- `{arm}`: `policy={method}` {' '.join(f'`{o}`' for o in ov) or '(the grid settings)'}")
+        grid = " (the grid settings)" if arm in GRID_ARMS else ""
+        out.append(f"- `{arm}`: `policy={method}` {' '.join(f'`{o}`' for o in ov)}".rstrip() + grid)
     out.append("")
     by_task: dict[str, dict[str, list[RunSpec]]] = {}
     for r in specs:

@@ -70,7 +70,7 @@ _NOT_A_VARIANT = {"seed", "epochs", "eval_every", "eval_episodes", "threads", "p
                   "force_obs", "learn_rotation", "clearance", "algo.name"}
 
 
-def variant_of(cfg, prefix: str = "") -> str:
+def variant_of(cfg) -> str:
     """The options a run was trained with beyond its block that differ from the shipped defaults
     (``policy.nominal_limit=true``, ``policy.msvf.speed=exp_tanh``, ...), as ``k=v, ...``; "" for
     a default run. Two runs of one method and seed with different options are two experiments,
@@ -78,8 +78,7 @@ def variant_of(cfg, prefix: str = "") -> str:
     ``seed_N`` reads ``seed_*``: each seed's prior is its own file. A key absent from either side
     (an option added or removed since the run) is not compared, except the MSVF's: both sides
     are the options the network was built with (:func:`effective_msvf`), so a run that recorded
-    ``policy.msvf: {}`` under an older default reads as that default's options. ``prefix``: only
-    keys starting with it (the grid labels its cells by their MSVF options alone)."""
+    ``policy.msvf: {}`` under an older default reads as that default's options."""
     algo = (cfg.get("algo") or {}).get("name", "ppo")
     defaults = shipped_defaults(algo, cfg.policy.method)
     other = {"ppo": "sac.", "sac": "ppo."}.get(algo)
@@ -90,8 +89,6 @@ def variant_of(cfg, prefix: str = "") -> str:
         options, defaults = effective_msvf(options), effective_msvf(defaults)
     parts = []
     for key, value in sorted(options.items()):
-        if not key.startswith(prefix):
-            continue
         if key in _NOT_A_VARIANT or key in unused or key.startswith("hydra") or (other and key.startswith(other)):
             continue
         if key.startswith("policy.msvf") and not method.has_msvf:
