@@ -16,7 +16,7 @@ import textwrap
 from pathlib import Path
 
 from msvf_rl.training.config import METHODS
-from msvf_rl.training.report import Run, mean_ci95, task_order
+from msvf_rl.training.report import Run, mean_ci95, table_rows, task_order
 
 Z95 = 1.959963984540054  # the standard normal's 0.975 quantile
 BAND_CAPTION = ("success rate: the rate pooled over every seed's episodes with its 95 % Wilson score interval "
@@ -71,8 +71,10 @@ def curve(runs: list[Run], key: str) -> tuple[list[int], list[tuple[float, float
     return epochs, [mean_band([r.curve[ep][key] for r in runs]) for ep in epochs]
 
 
-def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
-    """One PNG per block: a panel per env, methods overlaid, each with its 95 % band."""
+def plot_learning_curves(runs: list[Run], out_dir: Path, variant_rows: bool = False) -> list[Path]:
+    """One PNG per block: a panel per env, methods overlaid, each with its 95 % band; with
+    ``variant_rows`` a variant block's runs are dashed curves in their base block's figure
+    (msvf_rl.training.report.table_rows, as the tables show them)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -80,22 +82,25 @@ def plot_learning_curves(runs: list[Run], out_dir: Path) -> list[Path]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for block in sorted({r.block for r in runs}):
-        brs = [r for r in runs if r.block == block and r.curve]
-        envs = task_order(r.env for r in brs)
+    groups, method_of = table_rows([r for r in runs if r.curve], variant_rows)
+    for block in sorted({k[0] for k in groups}):
+        envs = task_order(k[1] for k in groups if k[0] == block)
+        rows = sorted((row for row in {k[2] for k in groups if k[0] == block} if method_of[row] in METHODS),
+                      key=lambda row: (METHODS.index(method_of[row]), row))
         if not envs:
             continue
         fig, axes = plt.subplots(2, len(envs), figsize=(max(4.2 * len(envs), 5.0), 6.8), squeeze=False)
         for j, e in enumerate(envs):
-            for m in METHODS:
-                rs = [r for r in brs if r.env == e and r.method == m]
+            for row in rows:
+                rs = groups.get((block, e, row), [])
                 if not rs:
                     continue
                 for i, key in enumerate(("success_rate", "mean_steps")):
                     epochs, stats = curve(rs, key)
                     ax = axes[i][j]
-                    (line,) = ax.plot(epochs, [s[0] for s in stats], marker="o", ms=3, label=f"{m} (n={len(rs)})",
-                                      color=f"C{METHODS.index(m)}")  # one colour per method in every panel
+                    (line,) = ax.plot(epochs, [s[0] for s in stats], marker="o", ms=3, label=f"{row} (n={len(rs)})",
+                                      color=f"C{METHODS.index(method_of[row])}",  # one colour per method
+                                      linestyle="-" if row == method_of[row] else "--")
                     ax.fill_between(epochs, [s[1] for s in stats], [s[2] for s in stats],
                                     color=line.get_color(), alpha=0.2)
             axes[0][j].set_title(e)

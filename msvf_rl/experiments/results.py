@@ -184,7 +184,7 @@ def _budget(grid_runs: list[RunSpec], states: dict, stranded: dict, found: list[
 
 def _learning_curves(evaluated: list[Run], docs: Path, episodes: int) -> list[str]:
     out = ["## Learning curves\n"]
-    pngs = plot_learning_curves(evaluated, docs.parent / "results") if evaluated else []
+    pngs = plot_learning_curves(evaluated, docs.parent / "results", variant_rows=True) if evaluated else []
     if not pngs:
         return out + ["No evaluated run yet.\n"]
     out.append(f"Success rate and steps to insert at every snapshot (the {episodes}-episode evaluations); "

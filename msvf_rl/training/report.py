@@ -289,7 +289,7 @@ def thesis_figure(ref, env: str):
     return ref[ENVS.index(env)] if ref is not None and env in ENVS else None
 
 
-def _rows(runs: list[Run], variant_rows: bool) -> tuple[dict[tuple[str, str, str], list[Run]], dict[str, str]]:
+def table_rows(runs: list[Run], variant_rows: bool) -> tuple[dict[tuple[str, str, str], list[Run]], dict[str, str]]:
     """``{(block, env, row): runs}`` and ``{row: method}``: a row is a method, and with
     ``variant_rows`` a variant block's runs are a row of its base block's table instead of a table
     of their own (``msvf_residual [MSVF before #23]`` beside the default's ``msvf_residual``)."""
@@ -307,8 +307,8 @@ def _rows(runs: list[Run], variant_rows: bool) -> tuple[dict[tuple[str, str, str
 def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool = True,
                     variant_rows: bool = False) -> str:
     """Markdown tables in the form of thesis tables 5.1 and 5.2, one pair per block (with
-    ``variant_rows``, per base block: see :func:`_rows`)."""
-    groups, method_of = _rows(runs, variant_rows)
+    ``variant_rows``, per base block: see :func:`table_rows`)."""
+    groups, method_of = table_rows(runs, variant_rows)
     thesis = thesis_tables() if with_thesis else None
     lines = []
     if thesis is not None:  # a 2-epoch test run's cell sat beside them as if it were comparable
@@ -357,10 +357,10 @@ def ordering_markdown(runs: list[Run], epochs: tuple[int | None, ...] = (50, Non
     last epoch every run of every method on that task has evaluated, so a rank never compares
     budgets that differ). Neighbours whose 95 % intervals overlap (both with n >= 2) are joined
     by "≈", otherwise by "<"; n = 1 cells count as separated, and say so with their n.
-    ``variant_rows``: a variant block's runs rank in their base block (:func:`_rows`); the
+    ``variant_rows``: a variant block's runs rank in their base block (:func:`table_rows`); the
     thesis' figure of a method stands for its variant only where the method has no plain row."""
     thesis = thesis_tables()["steps"]
-    rows, method_of = _rows([r for r in runs if r.evals or r.curve], variant_rows)
+    rows, method_of = table_rows([r for r in runs if r.evals or r.curve], variant_rows)
     groups: dict[tuple[str, str], dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
     for (block, env, row), rs in rows.items():
         groups[(block, env)][row] = rs
