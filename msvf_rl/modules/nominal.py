@@ -148,8 +148,10 @@ class MSVFNominal(nn.Module):
     away; ``rho -> 0`` recovers the unit-direction field (``rho = 0`` is allowed, ``g(0) = 0``).
     Near the goal the pulled-back field is ``~ -(s/rho) x`` whatever ``F`` is (a conjugate of
     ``-s I`` is ``-s I``), so no MSVF can spiral right at the goal. Speed
-    ``speed="exp_tanh"`` (default): ``s = exp(tanh(S(y)))`` in ``[1/e, e]``, bounded away from 0
-    so regression cannot collapse it; ``speed="softplus"`` (thesis) is unbounded below;
+    ``speed="exp_tanh"`` (this constructor's default): ``s = exp(tanh(S(y)))`` in ``[1/e, e]``,
+    bounded away from 0 so regression cannot collapse it; ``speed="softplus"`` (thesis; with
+    ``center="penalty"`` and ``lipschitz=False`` the training default of
+    conf/policy/msvf_residual.yaml since #23's ablation) is unbounded below;
     ``speed="min_softplus"``: ``s = s_min + softplus(S(y) + b)`` with ``b`` chosen so that
     ``s = 1`` at ``S = 0``: bounded below by ``s_min`` (default 1/e, as ``exp_tanh``) but with
     no upper cap, so a gain PPO wants is a gain it can reach (``exp_tanh`` saturates at e).
