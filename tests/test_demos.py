@@ -174,7 +174,7 @@ def test_fit_lowers_the_error_and_the_prior_initialises_training(tmp_path):
     # The MSVF options the policy group sets (conf/policy/msvf_residual.yaml) yield to the
     # checkpoint's; an option given on top that differs from the checkpoint's is still an error.
     from msvf_rl import compose_config
-    from msvf_rl.training.pretrain import shipped_msvf
+    from msvf_rl.training.config import shipped_msvf
 
     prior = ["policy=msvf_residual", f"policy.nominal_init={ckpt}", "policy.nominal_limit=true"]
     cfg = compose_config(prior, validate=False)

@@ -1,4 +1,4 @@
-"""A CI-sized learning check: 20,000 frames of PPO must make the Box2D policy insert more often
+"""A CI-sized learning check: 40,000 frames of PPO must make the Box2D policy insert more often
 than the untrained one (the linear-like nominal, which sticks on the rim), measured as the
 project's tables measure success: sampled actions, not the mean action."""
 
@@ -12,12 +12,14 @@ from msvf_rl.api import compose_config
 from msvf_rl.training import ppo
 from msvf_rl.training.evaluation import run_episodes
 
-EPOCHS, ENVS, EVAL_EPISODES, EVAL_SEED = 10, 20, 100, 777
-# Measured with this budget (seed 0, 1 thread, 2026-12-17): sampled-action success 0.00 -> 0.14.
-# Half of that is asked. The mean action is too fragile a measure after 20k frames: it still
-# stalls at the rim (0.01 -> 0.01 on this machine's CPU, 0.02 -> 0.42 on an earlier one, the same
-# code and packages: a 20k-frame run diverges with the floating-point rounding of the CPU).
-MARGIN = 0.07
+EPOCHS, ENVS, EVAL_EPISODES, EVAL_SEED = 20, 20, 100, 777
+# Measured with this budget (seed 0, 1 thread, 2026-12-24, the default MSVF since #23, the
+# thesis-faithful one): sampled-action success 0.00 -> 0.21 (0.03 after 10 epochs, 0.08 after 15;
+# the MSVF before #23 reached 0.14 after 10, the budget this test had). Half of that is asked.
+# The mean action is too fragile a measure this early: it still stalls at the rim (0.01 -> 0.01
+# on this machine's CPU, 0.02 -> 0.42 on an earlier one, the same code and packages: a short run
+# diverges with the floating-point rounding of the CPU).
+MARGIN = 0.10
 
 
 @pytest.mark.slow

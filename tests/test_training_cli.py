@@ -80,8 +80,9 @@ def error_line(proc) -> str:
         ("+env.push.step=3", ["'env.push.step'", "valid options"]),
         # MSVF options and env options once failed with a traceback after the run dir existed
         ("+policy.msvf.stepz=4", ["policy.msvf.stepz is not an MSVF option", "did you mean 'steps'", "kappa"]),
-        ("+policy.msvf.steps=0", ["policy.msvf (steps=0)", "steps must be >= 1"]),
-        ("+policy.msvf.speed=fast", ["unknown speed 'fast'", "min_softplus"]),
+        ("+policy.msvf.steps=0", ["policy.msvf (", "steps=0)", "steps must be >= 1"]),
+        # conf/policy/msvf_residual.yaml sets speed, center and lipschitz: no + for those
+        ("policy.msvf.speed=fast", ["unknown speed 'fast'", "min_softplus"]),
         ("policy=mlp +policy.msvf.steps=4", ["policy.msvf.steps", "policy='mlp' has none", "msvf_residual"]),
         ("+env.start_region.q=[0,1]", ["env=box2d: unknown start_region key 'q'", "['theta', 'x', 'y']"]),
         # clip 0 pins PPO's clipped ratio at 1; a minibatch over the batch was silently the whole batch
@@ -117,7 +118,7 @@ def test_bad_configuration_is_one_clear_line(override, must_contain, tmp_path):
         ("-m seed=0,-1", "seed=-1 is not valid; it must be an integer in [0, 2**63)"),
         ("-m env=box2d,box9 seed=0", "Could not find 'env/box9'"),
         ("-m seed=0,1 --cfg job", "--cfg and --multirun cannot be combined"),  # was Hydra's ValueError traceback
-        ("-m policy=mlp,msvf_residual +policy.msvf.speed=min_softplus", "policy='mlp' has none"),
+        ("-m policy=mlp,msvf_residual +policy.msvf.steps=4", "policy='mlp' has none"),
         ("device=cuda", "device=cuda but torch.cuda.is_available() is False"),
         # NaN was a traceback from inside the env, after the run dir was made; no option takes one
         ("policy.log_std_init=nan", "policy.log_std_init=nan is not valid; it must be a finite number"),
@@ -214,7 +215,7 @@ def test_train_help_gives_usage_and_examples_before_the_groups(tmp_path):
     # Hydra's default header was only "train is powered by Hydra."
     out = run_cli("msvf_rl.train", "--help", cwd=tmp_path, timeout=120, check_rc=0).stdout
     assert out.startswith("python -m msvf_rl.train [group=option ...] [key=value ...]")
-    assert "+policy.msvf.speed=min_softplus" in out and "+experiment=vic" in out and "resume=<run_dir>" in out
+    assert "policy.msvf.speed=min_softplus +policy.msvf.steps=4" in out and "+experiment=vic" in out and "resume=<run_dir>" in out
     groups = out.index("== Configuration groups ==")
     assert out.index("env: box2d, box3d, franka_box, franka_ubongo") > groups and "lr_actor: 0.0003" in out
     assert list(tmp_path.iterdir()) == []

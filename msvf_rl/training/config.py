@@ -269,7 +269,15 @@ def shipped_defaults(algo: str, method: str) -> dict:
 
     from msvf_rl.api import compose_config
 
-    return flat_options(OmegaConf.to_container(compose_config([f"algo={algo}", f"policy={method}"]), resolve=True))
+    # unvalidated: validating the MSVF options compares them with these
+    return flat_options(OmegaConf.to_container(compose_config([f"algo={algo}", f"policy={method}"], validate=False),
+                                               resolve=True))
+
+
+def shipped_msvf(algo: str, method: str) -> dict:
+    """The ``policy.msvf`` options the shipped conf sets for ``method`` (:func:`shipped_defaults`)."""
+    return {k[len("policy.msvf."):]: v for k, v in shipped_defaults(algo, method).items()
+            if k.startswith("policy.msvf.")}
 
 
 def nonfinite_problem(cfg) -> Optional[str]:
@@ -378,22 +386,23 @@ def check_minibatch(cfg, has_quaternion: bool) -> None:
 def _validate_msvf_options(cfg) -> None:
     """``policy.msvf.<option>`` (an open dict, set with Hydra's ``+``): only for a method with an
     MSVF nominal, and only MSVFNominal's options with values it takes."""
+    from omegaconf import OmegaConf
+
     options = cfg.policy.get("msvf") or {}
-    if not options:
-        return
     method = registry.method(cfg.policy.method)
+    given = OmegaConf.to_container(options, resolve=True) if OmegaConf.is_config(options) else dict(options)
+    if not options or (method.has_msvf and given == shipped_msvf((cfg.get("algo") or {}).get("name", "ppo"),
+                                                                 method.name)):
+        return  # none, or the shipped ones, which build: a bad value elsewhere fails before torch is imported
     first = next(iter(options))
     if not method.has_msvf:
         with_msvf = " or ".join(m for m in METHODS if registry.method(m).has_msvf)
         raise ConfigError(f"policy.msvf.{first}: the policy.msvf options configure the MSVF nominal; "
                           f"policy={method.name!r} has none: use policy={with_msvf}, or drop them")
-    from omegaconf import OmegaConf
-
     from msvf_rl.modules.nominal import msvf_from_options  # torch: only when options are given
 
     try:
-        msvf_from_options(OmegaConf.to_container(options, resolve=True) if OmegaConf.is_config(options)
-                           else dict(options))
+        msvf_from_options(given)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 

@@ -24,7 +24,7 @@ from torch import nn
 
 from msvf_rl.modules import CommandLimit, MSVFNominal, find_msvf, reset_noise_reference
 from msvf_rl.registry import FIT_LOSSES
-from msvf_rl.training.config import ConfigError
+from msvf_rl.training.config import ConfigError, shipped_msvf
 from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, load_checkpoint
 
 __all__ = ["NOMINAL_FORMAT", "behaviour_clone", "fit_msvf", "init_from_prior", "load_nominal", "noise_row_text",
@@ -149,14 +149,6 @@ def load_nominal(path: Path) -> dict:
 
 
 _NOMINAL_CACHE: dict = {}
-
-
-def shipped_msvf(algo: str, method: str) -> dict:
-    """The ``policy.msvf`` options the shipped conf sets for ``method`` (:func:`shipped_defaults`)."""
-    from msvf_rl.training.config import shipped_defaults
-
-    return {k[len("policy.msvf."):]: v for k, v in shipped_defaults(algo, method).items()
-            if k.startswith("policy.msvf.")}
 
 
 def prior_config(cfg) -> None:
