@@ -566,7 +566,7 @@ def test_every_grid_cell_is_labelled_with_the_msvf_its_runs_train():
     pre23 = ", ".join(sorted(PRE23_MSVF))
     runs = expand(GRID, Path("/nonexistent"))
     for r in runs:
-        cfg = compose_config([o for o in r.overrides if o.split("=")[0] not in ("threads", "eval_every")])
+        cfg = compose_config(r.overrides)
         variant = variant_of(cfg)  # the grid's own overrides are no variant: only the MSVF pin is
         assert r.block == block_of(cfg) + (" [MSVF before #23]" if variant else ""), r.id
         assert variant in ("", pre23), (r.id, variant)

@@ -16,7 +16,7 @@ import textwrap
 from pathlib import Path
 
 from msvf_rl.training.config import METHODS
-from msvf_rl.training.report import Run, mean_ci95, table_rows, task_order
+from msvf_rl.training.report import Run, mean_ci95, rows_of, table_rows, task_order
 
 Z95 = 1.959963984540054  # the standard normal's 0.975 quantile
 BAND_CAPTION = ("success rate: the rate pooled over every seed's episodes with its 95 % Wilson score interval "
@@ -85,8 +85,7 @@ def plot_learning_curves(runs: list[Run], out_dir: Path, variant_rows: bool = Fa
     groups, method_of = table_rows([r for r in runs if r.curve], variant_rows)
     for block in sorted({k[0] for k in groups}):
         envs = task_order(k[1] for k in groups if k[0] == block)
-        rows = sorted((row for row in {k[2] for k in groups if k[0] == block} if method_of[row] in METHODS),
-                      key=lambda row: (METHODS.index(method_of[row]), row))
+        rows = rows_of(groups, method_of, block)
         if not envs:
             continue
         fig, axes = plt.subplots(2, len(envs), figsize=(max(4.2 * len(envs), 5.0), 6.8), squeeze=False)

@@ -297,11 +297,18 @@ def table_rows(runs: list[Run], variant_rows: bool) -> tuple[dict[tuple[str, str
     method_of: dict[str, str] = {}
     for r in runs:
         block, row = r.block, r.method
-        if variant_rows and base_block(r.block) != r.block:
-            block, row = base_block(r.block), r.method + r.block[len(base_block(r.block)):]
+        if variant_rows and (base := base_block(r.block)) != r.block:
+            block, row = base, r.method + r.block[len(base):]
         groups[(block, r.env, row)].append(r)
         method_of[row] = r.method
     return groups, method_of
+
+
+def rows_of(groups: dict[tuple[str, str, str], list[Run]], method_of: dict[str, str], block: str) -> list[str]:
+    """The rows of ``block`` in :func:`table_rows`' ``groups``: the known methods, in METHODS
+    order, each method's variants after it."""
+    return sorted((row for row in {k[2] for k in groups if k[0] == block} if method_of[row] in METHODS),
+                  key=lambda row: (METHODS.index(method_of[row]), row))
 
 
 def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool = True,
@@ -317,8 +324,7 @@ def tables_markdown(runs: list[Run], epoch: int | None = None, with_thesis: bool
                      "Cost table gives their env steps.\n")
     for block in sorted({k[0] for k in groups}):
         envs = task_order(k[1] for k in groups if k[0] == block)
-        rows = sorted((row for row in {k[2] for k in groups if k[0] == block} if method_of[row] in METHODS),
-                      key=lambda row: (METHODS.index(method_of[row]), row))
+        rows = rows_of(groups, method_of, block)
         for metric, key, fmt, title in (
             ("steps", "mean_steps", ".2f", "Steps to insert (thesis table 5.1 form)"),
             ("success", "success_rate", ".2f", "Success rate (thesis table 5.2 form)"),
