@@ -582,6 +582,7 @@ def test_the_default_msvf_is_the_thesis_one_and_old_runs_load_with_their_own():
     """conf/policy/msvf_residual.yaml builds the thesis-faithful MSVF; a run trained before it
     (config ``policy.msvf: {}``) loads with MSVFNominal's defaults, as it was trained."""
     import msvf_rl
+    from msvf_rl.modules.nominal import msvf_defaults
     from msvf_rl.modules.policy import find_msvf
 
     loaded = msvf_rl.load_policy(Path(__file__).parents[1] / "docs/results/runs/box3d_baseline/msvf_residual/seed_0")
@@ -589,5 +590,8 @@ def test_the_default_msvf_is_the_thesis_one_and_old_runs_load_with_their_own():
     assert (old.speed, old.center, old.lipschitz) == ("exp_tanh", "construction", True)
     new = find_msvf(msvf_rl.build_actor(msvf_rl.compose_config(["env=box3d"]), info=loaded.info).actor)
     assert (new.speed, new.center, new.lipschitz) == ("softplus", "penalty", False)
-    assert msvf_rl.compose_config(["policy=msvf"]).policy.msvf == {}  # policy=msvf was not ablated: unchanged
+    # policy=msvf was not ablated: it lists MSVFNominal's defaults, the MSVF of its runs that recorded msvf: {}
+    alone = msvf_rl.compose_config(["policy=msvf"]).policy.msvf
+    assert dict(alone) == {"speed": "exp_tanh", "center": "construction", "lipschitz": True}
+    assert all(msvf_defaults()[k] == v for k, v in alone.items())
     assert ablation.default_status(["msvf_thesis"]) == "conf/policy/msvf_residual.yaml sets `msvf_thesis`'s options."
