@@ -384,8 +384,9 @@ def check_minibatch(cfg, has_quaternion: bool) -> None:
 
 
 def _validate_msvf_options(cfg) -> None:
-    """``policy.msvf.<option>`` (an open dict, set with Hydra's ``+``): only for a method with an
-    MSVF nominal, and only MSVFNominal's options with values it takes."""
+    """``policy.msvf.<option>`` (an open dict: conf/policy/<method>.yaml sets speed, center and
+    lipschitz, other options take Hydra's ``+``): only for a method with an MSVF nominal, and only
+    MSVFNominal's options with values it takes."""
     from omegaconf import OmegaConf
 
     options = cfg.policy.get("msvf") or {}
