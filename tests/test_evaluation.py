@@ -164,3 +164,32 @@ def test_evaluate_start_region_reaches_the_starts_the_policy_sees(tmp_path, monk
     starts = torch.cat([s["pose"][s["step_count"].squeeze(-1) == 0] for s in seen])
     assert len(starts) >= 2
     assert ((starts[:, 0] >= -0.99) & (starts[:, 0] <= -0.9)).all(), starts[:, 0]
+
+
+@pytest.mark.parametrize("tag", ["a/b", "../x", "a b", "_x", "det", "det_behind", "noise0.3", "noise2_x"])
+def test_evaluate_refuses_a_tag_that_is_not_one_new_file_name(tmp_path, tag):
+    """A tag with a path separator would write into another folder, and ``tag=det`` sampled
+    would overwrite the mean action's result: refused before anything is built or written."""
+    import shutil
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    from msvf_rl.training.config import ConfigError, EvaluateConfig
+    from msvf_rl.training.evaluation import evaluate_run
+
+    src = Path(__file__).resolve().parents[1] / "docs/results/runs/box2d_baseline/msvf_residual/seed_0"
+    run = tmp_path / "run"
+    shutil.copytree(src, run)
+    before = sorted(p.relative_to(run) for p in run.rglob("*"))
+    ecfg = OmegaConf.structured(EvaluateConfig(run=str(run), episodes=2, num_envs=2, tag=tag))
+    with pytest.raises(ConfigError, match=f"tag={tag!r} is not valid"):
+        evaluate_run(run, ecfg)
+    assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
+
+
+def test_evaluate_tags_in_use_are_valid():
+    from msvf_rl.training.evaluation import check_tag
+
+    for tag in ["", "behind", "c2mm", "push", "wide_angle", "noisedims_rotation", "detail", "noise", "v1.2-b"]:
+        assert check_tag(tag) == tag

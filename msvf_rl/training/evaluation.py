@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import re
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -209,6 +210,24 @@ def noise_settings(ecfg) -> tuple[float, list[int] | None]:
     return noise, dims
 
 
+# A tag is one file-name word; its first "_"-part may not read as the name's own parts
+# (``_det``, ``_noise<S>``), or ``tag=det`` sampled would overwrite the mean action's result.
+_TAG = re.compile(r"[A-Za-z0-9][A-Za-z0-9.-]*(_[A-Za-z0-9.-]+)*")
+_TAG_TAKEN = re.compile(r"(det|noise[0-9][0-9.e+-]*)(_.*)?")
+
+
+def check_tag(tag) -> str:
+    """``tag`` of an evaluation config: a suffix of the result file name, validated."""
+    tag = "" if tag is None else str(tag)
+    if tag and not _TAG.fullmatch(tag):
+        raise ConfigError(f"tag={tag!r} is not valid; give letters, digits, '.', '-' and '_' "
+                          "(it names the result file eval/epoch_N[_det][_noiseS]_<tag>.json), e.g. tag=behind")
+    if _TAG_TAKEN.fullmatch(tag):
+        raise ConfigError(f"tag={tag!r} is not valid: the result file's name would read as another "
+                          "evaluation's (_det: the mean action, _noise<S>: a scaled std); give another tag")
+    return tag
+
+
 def check_residual_command(ecfg) -> bool:
     """``residual_command`` of an evaluation config: false needs a tag for its result file."""
     on = bool(ecfg.residual_command)
@@ -235,6 +254,7 @@ def evaluate_run(run_dir: Path, ecfg) -> list[dict]:
     from msvf_rl.modules import scale_action_std, switch_off_residual_command
 
     run_dir = Path(run_dir)
+    check_tag(ecfg.tag)
     cfg, push = evaluation_config(run_dir, ecfg)
     noise, dims = noise_settings(ecfg)
     residual_on = check_residual_command(ecfg)
