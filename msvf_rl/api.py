@@ -85,9 +85,9 @@ class LoadedPolicy:
     epoch: int
 
 
-def load_policy(run_dir, epoch: int | None = None) -> LoadedPolicy:
-    """Load ``<run_dir>/policy/epoch_<epoch>.pt`` (default: the last snapshot) into the actor
-    the run's ``config.yaml`` describes. The task info is read from the checkpoint (no env is
+def load_policy(run_dir, epoch: int | str | None = None) -> LoadedPolicy:
+    """Load ``<run_dir>/policy/epoch_<epoch>.pt`` (default or ``"last"``: the last snapshot)
+    into the actor the run's ``config.yaml`` describes. The task info is read from the checkpoint (no env is
     built) when it holds every field (checkpoints written before ``command_limits`` was saved
     build a one-env env to read it)."""
     from msvf_rl.build import ENV_INFO_KEYS, env_info, load_actor

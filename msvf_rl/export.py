@@ -1,6 +1,6 @@
 """Export a trained run's deterministic policy as a self-contained artifact for a robot.
 
-``python -m msvf_rl.export run=<run_dir> [epoch=N] [format=pt2|onnx|both] [out=<dir>]
+``python -m msvf_rl.export run=<run_dir> [epoch=N|last] [format=pt2|onnx|both] [out=<dir>]
 [check=true]`` writes, for the snapshot ``policy/epoch_<N>.pt`` (default: the last one),
 
 - ``<out>/policy_epoch_<N>.pt2``: a ``torch.export`` program (``torch.export.load(f).module()``);
@@ -312,7 +312,7 @@ def _compare(fn, obs, reference) -> float:
     return float((got - reference).abs().max())
 
 
-def load_run(run_dir: Path, epoch: int | None = None):
+def load_run(run_dir: Path, epoch: int | str | None = None):
     """``(cfg, info, actor, epoch)`` of a run's snapshot (see :func:`msvf_rl.load_policy`)."""
     from msvf_rl.api import load_policy
 
@@ -320,7 +320,7 @@ def load_run(run_dir: Path, epoch: int | None = None):
     return loaded.cfg, loaded.info, loaded.actor, loaded.epoch
 
 
-def export_policy(run_dir, epoch: int | None = None, formats=FORMATS, out_dir=None, check: bool = True,
+def export_policy(run_dir, epoch: int | str | None = None, formats=FORMATS, out_dir=None, check: bool = True,
                   n_random: int = 10_000, n_recorded: int = 1_000) -> dict:
     """Write the artifacts and the sidecar (module docstring); returns the sidecar dict."""
     formats = (formats,) if isinstance(formats, str) else tuple(formats)  # "pt2" is one format, not 3 letters
@@ -382,7 +382,7 @@ def _parse(argv: list[str]) -> dict:
         raise ValueError(f"format={opts['format']} is not valid; valid: {[*FORMATS, 'both']}")
     if opts["check"] not in ("true", "false"):
         raise ValueError(f"check={opts['check']} is not valid; give true or false")
-    for key in ("epoch", "random", "recorded"):
+    for key in ("random", "recorded"):  # epoch: N or last, read by select_epoch
         if opts[key] is not None:
             try:
                 opts[key] = int(opts[key])

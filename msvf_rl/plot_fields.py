@@ -1,6 +1,6 @@
 """Vector fields of a Box2D policy with evaluation trajectories (thesis fig. 4.3).
 
-``python -m msvf_rl.plot_fields run=<run_dir> [epoch=N] [episodes=3] [seed=0] [out=<file>.png]``;
+``python -m msvf_rl.plot_fields run=<run_dir> [epoch=N|last] [episodes=3] [seed=0] [out=<file>.png]``;
 see ``msvf_rl.record`` for the options.
 """
 

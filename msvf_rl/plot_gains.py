@@ -1,6 +1,6 @@
 """Learned gains of a vic=true policy over one episode (thesis fig. 5.8).
 
-``python -m msvf_rl.plot_gains run=<run_dir> [epoch=N] [seed=0] [out=<file>.png]``;
+``python -m msvf_rl.plot_gains run=<run_dir> [epoch=N|last] [seed=0] [out=<file>.png]``;
 see ``msvf_rl.record`` for the options.
 """
 

@@ -1,6 +1,6 @@
 """See what a trained policy does: MCAP recordings for Foxglove, videos, field and gain plots.
 
-``python -m msvf_rl.record run=<run_dir> [episodes=3] [epoch=N] [deterministic=true] [seed=0]
+``python -m msvf_rl.record run=<run_dir> [episodes=3] [epoch=N|last] [deterministic=true] [seed=0]
 [out=<path>] [video=true]`` runs ``episodes`` episodes one after the other and writes
 ``<run_dir>/recordings/epoch_<N>.mcap`` plus a video next to it (``epoch_<N>.mp4``).
 ``out=<file>.mcap`` names the MCAP (the video goes next to it as .mp4); ``out=<file>.gif`` or

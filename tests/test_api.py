@@ -182,6 +182,7 @@ def test_load_policy_matches_evaluate_build():
 
     with pytest.raises(CheckpointError, match=r"epoch=7 has no snapshot .*available: \[300\]"):
         msvf_rl.load_policy(BOX2D, epoch=7)
+    assert msvf_rl.load_policy(BOX2D, epoch="last").epoch == 300  # as evaluate, record and export read it
 
 
 def test_nominal_and_residual_as_tensordict_modules():

@@ -265,9 +265,10 @@ def test_record_command_writes_mcap_and_video(tmp_path):
         frames = [f for f in reader]  # not list(reader): its length hint is inf
     assert len(frames) == 3  # steps 0 and 2 (every 2nd control step) and the final state
     assert frames[0].shape == (240, 320, 3) and frames[0].std() > 0  # not a blank image
-    # Again to the same paths: refused (out= could be an MCAP brought from elsewhere), unless asked.
+    # Again to the same paths (epoch=last: the same snapshot): refused (out= could be an MCAP
+    # brought from elsewhere), unless asked.
     before = {p: p.read_bytes() for p in (mcap, video)}
-    again = cli("msvf_rl.record", f"run={run}", "episodes=1", "seed=5")
+    again = cli("msvf_rl.record", f"run={run}", "episodes=1", "seed=5", "epoch=last")
     _, err = again.communicate(timeout=600)
     assert again.returncode == 2 and f"{mcap} and {video} already exist; give another out= or overwrite=true" in err
     assert {p: p.read_bytes() for p in (mcap, video)} == before

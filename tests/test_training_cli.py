@@ -440,9 +440,8 @@ def test_ctrl_c_ends_with_one_line_and_an_intact_checkpoint(tmp_path):
 
 
 def test_evaluate_epoch_last_and_n(tmp_path):
-    from msvf_rl.training.evaluation import select_epoch
     from msvf_rl.training.config import ConfigError
-    from msvf_rl.training.run_files import CheckpointError
+    from msvf_rl.training.run_files import CheckpointError, select_epoch
 
     snaps = {50: tmp_path / "epoch_50.pt", 100: tmp_path / "epoch_100.pt"}
     assert select_epoch("last", snaps, tmp_path) == 100

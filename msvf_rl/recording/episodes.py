@@ -66,7 +66,7 @@ class RunInEnv:
         self.env.close()
 
 
-def load_run_in_env(run_dir: str | Path, epoch: int | None = None, seed: int = 0, num_envs: int = 1) -> RunInEnv:
+def load_run_in_env(run_dir: str | Path, epoch: int | str | None = None, seed: int = 0, num_envs: int = 1) -> RunInEnv:
     """The env (``num_envs`` copies, seeded) and actor of a run's snapshot (default: the latest)."""
     from msvf_rl.build import build_env, env_info, load_actor
     from msvf_rl.training.run_files import load_run_snapshot

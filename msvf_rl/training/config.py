@@ -219,7 +219,7 @@ class EvaluateConfig:
 class RecordConfig:
     run: Optional[str] = None
     episodes: int = 3
-    epoch: Optional[int] = None
+    epoch: Optional[str] = None  # null or "last": the latest snapshot; N: epoch N (as EvaluateConfig.epoch)
     deterministic: bool = True
     seed: int = 0
     out: Optional[str] = None

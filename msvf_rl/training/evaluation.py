@@ -22,7 +22,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from msvf_rl.training.config import EVAL_ENV_OVERRIDES, ConfigError, TrainConfig, validate_config
 from msvf_rl.training.run_files import (CheckpointError, atomic_write_text, load_checkpoint, load_run_config,
-                                        result_path, snapshots)
+                                        result_path, select_epoch, snapshots)
 
 
 @dataclass
@@ -150,20 +150,6 @@ EVALUATE_PROG = "msvf_rl.evaluate"
 # noise_dims: the dims without noise get their std times this (under 1e-6 m/s: the mean action
 # in effect; a zero std is not a valid Normal).
 MEAN_ACTION_STD_FACTOR = 1e-6
-
-
-def select_epoch(epoch, snaps: dict, run_dir) -> int:
-    """``epoch=N`` or ``epoch=last`` (the latest snapshot, whatever the run's length)."""
-    if str(epoch) == "last":
-        return max(snaps)
-    try:
-        n = int(str(epoch))
-    except ValueError:
-        raise ConfigError(f"epoch={epoch} is not valid; give a snapshot epoch (available: {list(snaps)}) "
-                          "or epoch=last") from None
-    if n not in snaps:
-        raise CheckpointError(f"epoch={n} has no snapshot in {run_dir}; available: {list(snaps)} (or epoch=last)")
-    return n
 
 
 def evaluation_config(run_dir: Path, ecfg):

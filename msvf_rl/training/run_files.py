@@ -240,9 +240,27 @@ def snapshots(run_dir: Path) -> dict[int, Path]:
     return dict(sorted((e, p) for e, p in found.items() if e is not None))
 
 
-def load_run_snapshot(run_dir: Path, epoch: int | None = None):
+def select_epoch(epoch, snaps: dict, run_dir) -> int:
+    """The snapshot a command's ``epoch=`` names: N (an int or its string), ``last`` or None
+    (the latest snapshot, whatever the run's length). ``snaps``: :func:`snapshots`."""
+    from msvf_rl.training.config import ConfigError
+
+    if epoch is None or str(epoch) == "last":
+        return max(snaps)
+    try:
+        n = int(str(epoch))
+    except ValueError:
+        raise ConfigError(f"epoch={epoch} is not valid; give a snapshot epoch (available: {list(snaps)}) "
+                          "or epoch=last") from None
+    if n not in snaps:
+        raise CheckpointError(f"epoch={n} has no snapshot in {run_dir}; available: {list(snaps)} (or epoch=last)")
+    return n
+
+
+def load_run_snapshot(run_dir: Path, epoch: int | str | None = None):
     """``(cfg, epoch, state)``: a run's resolved, validated training config and its policy
-    snapshot ``epoch`` (default: the last). Raises CheckpointError naming what is missing."""
+    snapshot ``epoch`` (N, ``last`` or None: the last; :func:`select_epoch`). Raises
+    CheckpointError naming what is missing."""
     from msvf_rl.training.config import TrainConfig, validate_config
 
     run_dir = Path(run_dir)
@@ -251,8 +269,5 @@ def load_run_snapshot(run_dir: Path, epoch: int | None = None):
     snaps = snapshots(run_dir)
     if not snaps:
         raise CheckpointError(f"{str(run_dir)!r} has no policy snapshots (policy/epoch_N.pt)")
-    if epoch is None:
-        epoch = max(snaps)
-    elif epoch not in snaps:
-        raise CheckpointError(f"epoch={epoch} has no snapshot in {run_dir}; available: {list(snaps)}")
+    epoch = select_epoch(epoch, snaps, run_dir)
     return cfg, epoch, load_checkpoint(snaps[epoch], required=("format", "actor"))
