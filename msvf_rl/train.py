@@ -188,8 +188,8 @@ def precheck(argv: list[str]) -> list[str]:
     if cfg is None:  # other Hydra flags (--cfg, --info, ...): Hydra answers them
         return []
     _note_experiment_without_multirun(argv)
+    _check_task(cfg)  # a refusal first: a note about a run that does not start would only confuse
     _note_no_sac_update(cfg)
-    _check_task(cfg)
     if cfg.resume and "hydra.run.dir" not in _override_keys(argv):
         return [quote_override("hydra.run.dir", cfg.resume), "hydra.output_subdir=null"]
     return []

@@ -61,7 +61,10 @@ def error_line(proc) -> str:
 @pytest.mark.parametrize(
     "override, must_contain",
     [
-        ("vic=maybe", ["vic=maybe", "bool"]),
+        ("vic=maybe", ["vic=maybe is not valid; it must be true or false"]),
+        ("epochs=abc", ["epochs=abc is not valid; it must be an integer"]),
+        ("algo=sac sac.target_entropy=auto", ["sac.target_entropy=auto is not valid; it must be a number or null"]),
+        ("algo=sac sac.q_hidden=256", ["sac.q_hidden=256 is not valid; it must be a list"]),
         ("env=box9", ["env/box9", "box2d", "box3d", "franka_box", "franka_ubongo"]),
         ("policy=foo", ["policy/foo", "mlp", "msvf_residual"]),
         ("vicc=true", ["'vicc'", "did you mean 'vic'", "learn_rotation"]),
@@ -70,7 +73,10 @@ def error_line(proc) -> str:
         ("env.full_osc=true", ["env.full_osc=true", "env='box2d'", "franka_box"]),
         ("algo=td3", ["algo/td3", "ppo", "sac"]),
         ("sac.utd=1", ["'sac.utd'", "did you mean 'sac.utd_ratio'"]),
-        ("sac.batch_size=x", ["sac.batch_size=x", "Integer"]),
+        ("sac.batch_size=x", ["sac.batch_size=x is not valid; it must be an integer"]),
+        # the share of demonstrations in a minibatch, where the run has none, was silently ignored
+        ("algo=sac sac.demo_ratio=0.5", ["sac.demo_ratio=0.5", "this run has none", "sac.demos=<dir>"]),
+        ("algo=sac sac.demos=demos/box2d sac.demo_ratio=1.5", ["sac.demo_ratio=1.5 is not valid; it must be in (0, 1)"]),
         ("ppo.max_importance_ratio=0.5", ["ppo.max_importance_ratio=0.5", "must be > 1", "null for none"]),
         ("ppo.target_kl=-0.1", ["ppo.target_kl=-0.1", "must be > 0", "null for none"]),
         ("ppo.critic_warmup_epochs=-1", ["ppo.critic_warmup_epochs=-1", ">= 0"]),

@@ -3,6 +3,7 @@ for bad overrides and bad configurations."""
 
 from __future__ import annotations
 
+import re
 import sys
 from dataclasses import fields, is_dataclass
 from pathlib import Path
@@ -114,12 +115,45 @@ def check_composition(prog: str, argv: list[str], config_name: str):
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3", job_name=prog):
             return compose(config_name=config_name, overrides=overrides)
     except (HydraException, OmegaConfBaseException, ValueError) as exc:
+        typed = _wrong_type_line(exc.__cause__, overrides)
+        if typed:
+            fail(prog, typed)
         text = str(exc).split("Config search path")[0]
         if exc.__cause__ is not None:
             text += "\n" + str(exc.__cause__)
         skip = ("full_key", "object_type", "reference_type", "Set the environment variable")
         lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(skip)]
         fail(prog, " ".join(lines).replace(": ", ": ", 1))
+
+
+# OmegaConf's type-conversion messages, and what the key takes, in this project's wording
+_WRONG_TYPE = ((re.compile(r"^Value '(.*)' of type '\w+' could not be converted to Integer"), "an integer"),
+               (re.compile(r"^Value '(.*)' of type '\w+' could not be converted to Float"), "a number"),
+               (re.compile(r"^Value '(.*)' is not a valid bool"), "true or false"),
+               (re.compile(r"^Invalid value assigned: (\w+) is not a ListConfig"), "a list in brackets ([...])"))
+
+
+def _wrong_type_line(cause, overrides: list[str]) -> str | None:
+    """``epochs=abc``: "epochs='abc' is not valid; it must be an integer", as the range checks
+    word theirs, instead of OmegaConf's "Error merging override ... could not be converted to
+    Integer"; an optional key adds "or null". None for any other error."""
+    from omegaconf.errors import ValidationError
+
+    if not isinstance(cause, ValidationError) or not cause.full_key:
+        return None
+    first = str(cause.msg).splitlines()[0]
+    for pattern, wanted in _WRONG_TYPE:
+        m = pattern.match(first)
+        if m is None:
+            continue
+        given = [a.split("=", 1)[1] for a in overrides if "=" in a and a.split("=", 1)[0].lstrip("+~") == cause.full_key]
+        value = given[-1] if given else repr(m.group(1))  # a list item (key[0]) is not on the command line
+        try:
+            optional = cause.parent_node._get_node(cause.key)._is_optional()
+        except Exception:  # a list item, or a node OmegaConf did not attach: no "or null"
+            optional = False
+        return f"{cause.full_key}={value} is not valid; it must be {wanted}{' or null' if optional else ''}"
+    return None
 
 
 def quote_override(key: str, value: str) -> str:

@@ -427,9 +427,9 @@ def _validate_sac(cfg) -> None:
         raise ConfigError(f"sac.tau={s.tau!r} is not valid; it must be in (0, 1]")
     if not s.q_hidden or any(h <= 0 for h in s.q_hidden):
         raise ConfigError(f"sac.q_hidden={list(s.q_hidden)!r} is not valid; give layer widths > 0, e.g. [256, 256]")
+    if not 0.0 < s.demo_ratio < 1.0:
+        raise ConfigError(f"sac.demo_ratio={s.demo_ratio!r} is not valid; it must be in (0, 1)")
     if s.demos is not None:
-        if not 0.0 < s.demo_ratio < 1.0:
-            raise ConfigError(f"sac.demo_ratio={s.demo_ratio!r} is not valid; it must be in (0, 1) with sac.demos")
         if cfg.force_obs:
             raise ConfigError("sac.demos with force_obs=true: demonstrations hold no force observation "
                               "(force_normalised); train without force_obs or without sac.demos")
@@ -439,7 +439,8 @@ def _validate_sac(cfg) -> None:
 
 def check_algo_overrides(cfg, keys) -> None:
     """An override of the other algorithm's settings (``ppo.*`` with ``algo=sac``, ``sac.*``
-    with ``algo=ppo``) would be silently ignored: refuse it, naming the node that applies."""
+    with ``algo=ppo``, ``sac.demo_ratio`` without ``sac.demos``) would be silently ignored:
+    refuse it, naming what applies."""
     name = cfg.algo.name
     if name not in ALGOS:
         return  # validate_config names the valid choices
@@ -448,6 +449,9 @@ def check_algo_overrides(cfg, keys) -> None:
     if wrong:
         raise ConfigError(f"{', '.join(wrong)}: {other} settings, but algo={name} trains with the {name}.* "
                           f"settings; drop them, or use algo={other}")
+    if name == "sac" and cfg.sac.demos is None and any(k.lstrip("+~") == "sac.demo_ratio" for k in keys):
+        raise ConfigError(f"sac.demo_ratio={cfg.sac.demo_ratio!r} sets the demonstrations' share of each minibatch, "
+                          "but this run has none: give sac.demos=<dir>, or drop sac.demo_ratio")
 
 
 def top_level_keys(schema=TrainConfig) -> list[str]:
