@@ -38,15 +38,20 @@ def compose_config(overrides: list[str] | tuple[str, ...] = (), config_name: str
     schemas and runs Hydra's compose API itself, so it works in any process (it does not touch
     an already initialised Hydra). ``return_hydra_config``: with the ``hydra`` node too (the
     sweeper's and launcher's settings, as ``python -m msvf_rl.train -m`` sees them).
-    Override keys are checked as on the command line (a misspelt or ``+`` key the config does
-    not read is a ``ConfigError`` naming the valid keys). ``validate=False``: composed and typed
+    Override keys and values are checked as on the command line: a misspelt or ``+`` key the
+    config does not read, a value of the wrong type or a missing group option (``env=box9``)
+    is a ``ConfigError`` with the command line's message. ``validate=False``: composed and typed
     only, for a caller that edits the config first and then runs
     ``msvf_rl.training.config.validate_config`` itself."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from msvf_rl.training.cli import override_problem
-    from msvf_rl.training.config import CONFIG_GROUPS, ConfigError, TrainConfig, register_configs, validate_config
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from msvf_rl.training.cli import composition_problem, override_problem
+    from msvf_rl.training.config import (CONFIG_GROUPS, ConfigError, TrainConfig, check_algo_overrides, register_configs,
+                                         validate_config)
 
     if validate and config_name == "config":
         # the CLI's check: Hydra would take "+ppo.entropy_coeff=0" silently and answer "vicc=true"
@@ -64,11 +69,15 @@ def compose_config(overrides: list[str] | tuple[str, ...] = (), config_name: str
     try:
         with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
             cfg = compose(config_name=config_name, overrides=list(overrides), return_hydra_config=return_hydra_config)
+    except (HydraException, OmegaConfBaseException) as exc:  # epochs=abc, env=box9: the CLI's line
+        raise ConfigError(composition_problem(exc, list(overrides))) from exc
     finally:
         if saved is not None:
             GlobalHydra.instance().initialize(saved)
     if validate and config_name == "config":
         validate_config(cfg)
+        # ppo.* with algo=sac, sac.demo_ratio without sac.demos: read by nothing, as on the command line
+        check_algo_overrides(cfg, [o.split("=", 1)[0] for o in overrides if "=" in o])
     return cfg
 
 

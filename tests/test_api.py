@@ -46,6 +46,16 @@ def test_compose_config_from_python():
     with pytest.raises(ConfigError, match=r"unknown option 'vicc' \(did you mean 'vic'\?\)"):
         msvf_rl.compose_config(["vicc=true"])
     assert msvf_rl.compose_config(["+policy.msvf.steps=4"]).policy.msvf.steps == 4  # an open dict takes new keys
+    # a wrong type or a missing group option: Hydra's exceptions once, now the command line's line
+    with pytest.raises(ConfigError, match=re.escape("epochs=abc is not valid; it must be an integer")):
+        msvf_rl.compose_config(["epochs=abc"])
+    with pytest.raises(ConfigError, match="Could not find 'env/box9'.*box2d box3d franka_box franka_ubongo"):
+        msvf_rl.compose_config(["env=box9"])
+    # settings nothing reads: the other algorithm's, a demonstration share without demonstrations
+    with pytest.raises(ConfigError, match=re.escape("ppo.horizon: ppo settings, but algo=sac")):
+        msvf_rl.compose_config(["algo=sac", "ppo.horizon=5"])
+    with pytest.raises(ConfigError, match=re.escape("sac.demo_ratio=0.5 sets the demonstrations' share")):
+        msvf_rl.compose_config(["algo=sac", "sac.demo_ratio=0.5"])
 
 
 def test_build_env_and_actor_from_config_and_keywords():

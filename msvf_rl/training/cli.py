@@ -115,15 +115,22 @@ def check_composition(prog: str, argv: list[str], config_name: str):
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3", job_name=prog):
             return compose(config_name=config_name, overrides=overrides)
     except (HydraException, OmegaConfBaseException, ValueError) as exc:
-        typed = _wrong_type_line(exc.__cause__, overrides)
-        if typed:
-            fail(prog, typed)
-        text = str(exc).split("Config search path")[0]
-        if exc.__cause__ is not None:
-            text += "\n" + str(exc.__cause__)
-        skip = ("full_key", "object_type", "reference_type", "Set the environment variable")
-        lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(skip)]
-        fail(prog, " ".join(lines).replace(": ", ": ", 1))
+        fail(prog, composition_problem(exc, overrides))
+
+
+def composition_problem(exc: Exception, overrides: list[str]) -> str:
+    """One line for an error of Hydra's compose (``check_composition`` on the command line,
+    ``msvf_rl.compose_config`` in Python): a wrong type in the range checks' wording, anything
+    else as Hydra's message without its config-search-path report."""
+    typed = _wrong_type_line(exc.__cause__, overrides)
+    if typed:
+        return typed
+    text = str(exc).split("Config search path")[0]
+    if exc.__cause__ is not None:
+        text += "\n" + str(exc.__cause__)
+    skip = ("full_key", "object_type", "reference_type", "Set the environment variable")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(skip)]
+    return " ".join(lines)
 
 
 # OmegaConf's type-conversion messages, and what the key takes, in this project's wording

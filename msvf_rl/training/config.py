@@ -25,7 +25,7 @@ DEVICES = ("cpu", "cuda", "auto")
 
 
 class ConfigError(ValueError):
-    """A configuration value that is well-typed but not allowed."""
+    """A configuration value or override that is not allowed (its message names it and what is)."""
 
 
 @dataclass
