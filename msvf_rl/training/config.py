@@ -427,9 +427,11 @@ def _validate_sac(cfg) -> None:
         raise ConfigError(f"sac.tau={s.tau!r} is not valid; it must be in (0, 1]")
     if not s.q_hidden or any(h <= 0 for h in s.q_hidden):
         raise ConfigError(f"sac.q_hidden={list(s.q_hidden)!r} is not valid; give layer widths > 0, e.g. [256, 256]")
-    if not 0.0 < s.demo_ratio < 1.0:
-        raise ConfigError(f"sac.demo_ratio={s.demo_ratio!r} is not valid; it must be in (0, 1)")
     if s.demos is not None:
+        # without demonstrations the share is never read (a new run refuses the override:
+        # check_algo_overrides); a run that was given one still loads
+        if not 0.0 < s.demo_ratio < 1.0:
+            raise ConfigError(f"sac.demo_ratio={s.demo_ratio!r} is not valid; it must be in (0, 1)")
         if cfg.force_obs:
             raise ConfigError("sac.demos with force_obs=true: demonstrations hold no force observation "
                               "(force_normalised); train without force_obs or without sac.demos")
