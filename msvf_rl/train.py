@@ -7,7 +7,9 @@ Resume: ``python -m msvf_rl.train resume=<run_dir>`` (writes into that run direc
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -316,6 +318,10 @@ def main(cfg) -> float | None:
             from msvf_rl.training.sac import train
         else:
             from msvf_rl.training.ppo import train
+        if "RL_LOGGING_LEVEL" not in os.environ:
+            # torchrl's own INFO lines ("Initialized LazyTensorStorage ..."), in colour codes, went
+            # between the run's log lines; its level variable still shows them
+            logging.getLogger("torchrl").setLevel(logging.WARNING)
 
         if cfg.resume:
             resume_state = load_resume_state(run_dir)
