@@ -279,6 +279,8 @@ def test_demos_cli_writes_nothing_on_bad_input(tmp_path):
     assert strict.returncode == 2 and "below min_success" in strict.stderr
     noisy = run("env=box2d", "noise=-0.1", f"out={tmp_path / 'a'}")
     assert noisy.returncode == 2 and "noise=-0.1 is not valid" in noisy.stderr
+    typed = run("env=box2d", "episodes=x", f"out={tmp_path / 'a'}")  # OmegaConf's line named no key
+    assert typed.returncode == 2 and "episodes=x is not valid; it must be an integer" in typed.stderr
     assert not (tmp_path / "a").exists() and sorted(p.name for p in tmp_path.iterdir()) == []
     ok = run("env=box2d", "episodes=2", f"out={tmp_path / 'a'}")
     assert ok.returncode == 0, ok.stderr[-2000:]

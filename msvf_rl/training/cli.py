@@ -254,6 +254,6 @@ def parse_dotlist(prog: str, argv: list[str], schema, doc: str | None = None):
     try:
         cfg = OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.from_dotlist(argv))
     except (OmegaConfBaseException, ValueError) as exc:
-        fail(prog, str(exc).splitlines()[0])
+        fail(prog, _wrong_type_line(exc, argv) or str(exc).splitlines()[0])
     check_numbers(prog, cfg)
     return cfg
