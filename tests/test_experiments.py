@@ -213,6 +213,34 @@ def test_cli_rejects_an_unknown_only_word(main, tmp_path, capsys):
     assert "--only: unknown word(s) ['box9d']; valid: [" in err and "'box3d'" in err
 
 
+@pytest.mark.parametrize("main", [grid_main, ablation_main, offpolicy_main, priors_main])
+def test_cli_rejects_a_count_that_is_not_positive(main, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--dry-run", "--root", str(tmp_path), "--archive", str(tmp_path / "none"), "--epochs", "0"])
+    assert exc.value.code == 2
+    assert "--epochs 0 is not valid; it must be > 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("given, must_contain", [
+    # the declared budget came later on the train command and won, silently
+    ("epochs=50", "--set epochs=50: the sitting sets epochs of every run itself; use --epochs"),
+    ("seed=4", "--set seed=4: the sitting sets seed of every run itself; use --only"),
+    # a misspelt key, a wrong type, a value one of the selected runs refuses: each run failed in turn
+    ("vicc=true", "--set vicc=true: box2d_baseline/mlp/seed_0: unknown option 'vicc' (did you mean 'vic'?)"),
+    ("ppo.horizon=abc", "ppo.horizon=abc is not valid; it must be an integer"),
+    ("env.full_osc=true", "box2d_baseline/mlp/seed_0: env.full_osc=true is a Franka controller option"),
+])
+def test_grid_checks_set_overrides_against_its_runs_before_anything_runs(given, must_contain, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        grid_main(["--dry-run", "--root", str(tmp_path), "--no-archive", "--only", "box2d", "--set", given])
+    assert exc.value.code == 2
+    assert must_contain in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    assert grid_main(["--dry-run", "--root", str(tmp_path), "--no-archive", "--only", "box2d_baseline", "seed_0",
+                      "--set", "ppo.horizon=50"]) == 0
+    assert "ppo.horizon=50 epochs=300" in capsys.readouterr().out  # a valid one reaches the train commands
+
+
 def test_experiments_module_names_its_commands(capsys):
     assert experiments_main(["train"]) == 2
     assert "python -m msvf_rl.experiments {grid,ablation,offpolicy,priors} [options]; got 'train'" in capsys.readouterr().err

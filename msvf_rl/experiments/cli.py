@@ -66,7 +66,8 @@ Selection: ``--only`` takes words matched against a run's entry name, env, metho
 (``--only box2d,box3d msvf_residual``). ``--max-runs N`` trains at most N runs in this
 invocation (finished runs do not count; their missing evaluations are still done).
 ``--epochs``, ``--num-envs`` and ``--set KEY=VALUE ...`` override the declared budget and
-training options (for tiny test grids; use them with their own ``--root``).
+training options (for tiny test grids; use them with their own ``--root``); every ``--set`` is
+checked against each selected run's configuration before anything runs.
 """
 
 ABLATION_USAGE = """What makes the stable prior help: the residual-authority / MSVF-gain ablation (issue #23).
@@ -120,6 +121,47 @@ def grid_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return p
 
 
+def check_counts(p: argparse.ArgumentParser, args) -> None:
+    """``--epochs 0`` (or a negative count) once reached the dry run and the train commands."""
+    for name in ("epochs", "num_envs", "episodes", "max_runs", "robustness_episodes"):
+        value = getattr(args, name, None)
+        if value is not None and value <= 0:
+            p.error(f"--{name.replace('_', '-')} {value} is not valid; it must be > 0")
+
+
+# What a sitting sets in every run's train command itself, and the option that says it instead
+SITTING_KEYS = {"epochs": "--epochs", "num_envs": "--num-envs", "env": "--only", "policy": "--only",
+                "seed": "--only", "resume": None, "hydra.run.dir": "--root", "progress": None}
+
+
+def check_set(p: argparse.ArgumentParser, args, runs) -> None:
+    """``--set`` overrides, checked against every selected run's configuration before any runs:
+    ``--set epochs=50`` lost to the declared budget later on the command line, and a misspelt
+    key failed each run in turn (after the runs before it had trained)."""
+    from msvf_rl.api import compose_config
+    from msvf_rl.training.config import ConfigError
+
+    for o in args.set or []:
+        if "=" not in o:
+            p.error(f"--set {o!r} is not KEY=VALUE (a python -m msvf_rl.train override)")
+        key = o.split("=", 1)[0].lstrip("+~")
+        if key in SITTING_KEYS:
+            instead = f"; use {SITTING_KEYS[key]}" if SITTING_KEYS[key] else ""
+            p.error(f"--set {o}: the sitting sets {key} of every run itself{instead}")
+    if not args.set:
+        return
+    checked = set()
+    for r in runs:
+        key = tuple(o for o in r.overrides if not o.startswith("seed="))  # a cell's seeds share it
+        if key in checked:
+            continue
+        checked.add(key)
+        try:
+            compose_config([*r.overrides, f"epochs={r.epochs}"])
+        except ConfigError as exc:
+            p.error(f"--set {' '.join(args.set)}: {r.id}: {exc}")
+
+
 def grid_main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """``python benchmarks/reproduce.py [options]``; returns the exit status (1 if a run failed)."""
     p = grid_parser(prog)
@@ -128,6 +170,7 @@ def grid_main(argv: list[str] | None = None, prog: str | None = None) -> int:
         args.archive = None
     elif args.archive is None and args.root == ROOT:
         args.archive = ARCHIVE
+    check_counts(p, args)
     args.robustness_episodes = args.robustness_episodes or args.episodes
     declared = expand(GRID, args.root)
     bad = unknown_words(declared, args.only)
@@ -135,6 +178,8 @@ def grid_main(argv: list[str] | None = None, prog: str | None = None) -> int:
         p.error(f"--only: unknown word(s) {bad}; valid: {sorted(selection_words(declared))}")
     grid_runs = expand(GRID, args.root, args.epochs, extra_overrides(args))
     runs = select(grid_runs, args.only)
+    if not args.report_only:
+        check_set(p, args, runs)
     if args.archive is not None and args.archive.is_dir():
         restored = restore_runs(args.root, grid_runs, args.archive)
         if restored:
@@ -182,6 +227,7 @@ def study_main(p: argparse.ArgumentParser, argv: list[str] | None, runs, evaluat
     ``prepare(args)(run)`` where given), then its section (``markdown``) written; returns the
     exit status (1 if a run failed)."""
     args = p.parse_args(argv)
+    check_counts(p, args)
     specs = runs(args.root, args.epochs)
     bad = unknown_words(specs, args.only)
     if bad:
