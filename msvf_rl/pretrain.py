@@ -28,6 +28,7 @@ any MSVFNominal option may be given.
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -147,6 +148,9 @@ def main(argv: list[str]) -> None:
                                                       "command": "python -m msvf_rl.pretrain " + " ".join(argv),
                                                       **fit}, indent=2))
     print(f"{PROG}: wrote {out}")
+    # the setting the prior was fitted in (nominal_limit) is one a train command must repeat
+    print(f"{PROG}: train from it: python -m msvf_rl.train env={task} policy=msvf_residual "
+          f"policy.nominal_limit=true {shlex.quote(f'policy.nominal_init={out}')}")
 
 
 if __name__ == "__main__":

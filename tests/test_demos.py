@@ -340,6 +340,10 @@ def test_a_diverging_fit_stops_with_a_clear_error_and_writes_nothing(tmp_path, m
     assert "\r" not in proc.stderr and "fit MSVF" not in proc.stderr, proc.stderr[-2000:]
     assert f"transitions of 2 demonstrations ({summary['success_rate'] * 2:.0f} inserted)" in proc.stdout
     assert out.read_bytes() != b"a fit that runs start from" and out.with_suffix(".json").is_file()
+    # the next command, with the setting the prior was fitted in (a train without it is refused)
+    hint = proc.stdout.strip().splitlines()[-1]
+    assert hint.startswith("msvf_rl.pretrain: train from it: python -m msvf_rl.train env=box2d policy=msvf_residual")
+    assert hint.endswith(f"policy.nominal_limit=true policy.nominal_init={out}")
     # out=<name>.json was overwritten by the fit's own report (<name>.json beside the checkpoint)
     proc = subprocess.run([*fit[:4], f"out={tmp_path / 'fit.json'}", *fit[5:]], capture_output=True, text=True,
                           env=ENV, cwd=REPO, timeout=900)
