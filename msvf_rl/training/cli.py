@@ -141,7 +141,7 @@ _WRONG_TYPE = ((re.compile(r"^Value '(.*)' of type '\w+' could not be converted 
 
 
 def _wrong_type_line(cause, overrides: list[str]) -> str | None:
-    """``epochs=abc``: "epochs='abc' is not valid; it must be an integer", as the range checks
+    """``epochs=abc``: "epochs=abc is not valid; it must be an integer", as the range checks
     word theirs, instead of OmegaConf's "Error merging override ... could not be converted to
     Integer"; an optional key adds "or null". None for any other error."""
     from omegaconf.errors import ValidationError
