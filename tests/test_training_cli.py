@@ -534,17 +534,20 @@ def test_an_experiment_without_multirun_says_it_trains_one_run(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_a_sac_run_shorter_than_its_warm_up_says_it_will_not_update(tmp_path):
+def test_a_sac_run_shorter_than_its_warm_up_says_it_will_not_update(tmp_path, capsys):
     """SAC takes no update before sac.warmup_frames: ``algo=sac epochs=2`` (2,000 of 5,000
-    frames) evaluated the initial policy and read like training. A note says so first (here a
-    bad start region stops the run after it, so nothing trains); a run past the warm-up has none."""
-    short = run_cli("msvf_rl.train", "algo=sac", "epochs=2", "+env.start_region.q=[0,1]",
-                    f"hydra.run.dir={tmp_path / 'run'}", timeout=300)
-    lines = [ln for ln in short.stderr.splitlines() if ln.strip()]
-    assert short.returncode == 2 and len(lines) == 2, short.stderr
-    assert lines[0].startswith("msvf_rl.train: note: algo=sac takes no update before sac.warmup_frames=5000 "
-                               "frames; this run collects 2000 (epochs=2 x num_envs=50 x sac.horizon=20)")
-    long = run_cli("msvf_rl.train", "algo=sac", "epochs=2", "sac.warmup_frames=2000", "+env.start_region.q=[0,1]",
-                   f"hydra.run.dir={tmp_path / 'run'}", timeout=300)
-    assert long.returncode == 2 and "note:" not in long.stderr, long.stderr
+    frames) evaluated the initial policy and read like training. The precheck says so (after
+    its refusals: a run that does not start gets its error line alone); a run past the warm-up
+    gets no note."""
+    from msvf_rl.train import precheck
+
+    assert precheck(["algo=sac", "epochs=2", f"hydra.run.dir={tmp_path / 'run'}"]) == []
+    assert capsys.readouterr().err.startswith(
+        "msvf_rl.train: note: algo=sac takes no update before sac.warmup_frames=5000 frames; this run collects "
+        "2000 (epochs=2 x num_envs=50 x sac.horizon=20)")
+    assert precheck(["algo=sac", "epochs=2", "sac.warmup_frames=2000", f"hydra.run.dir={tmp_path / 'run'}"]) == []
+    assert "note:" not in capsys.readouterr().err
+    refused = run_cli("msvf_rl.train", "algo=sac", "epochs=2", "+env.start_region.q=[0,1]",
+                      f"hydra.run.dir={tmp_path / 'run'}", timeout=300)
+    assert error_line(refused).startswith("msvf_rl.train: error: env=box2d: unknown start_region key 'q'")
     assert not (tmp_path / "run").exists()

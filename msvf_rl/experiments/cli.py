@@ -122,11 +122,14 @@ def grid_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 
 def check_counts(p: argparse.ArgumentParser, args) -> None:
-    """``--epochs 0`` (or a negative count) once reached the dry run and the train commands."""
-    for name in ("epochs", "num_envs", "episodes", "max_runs", "robustness_episodes"):
+    """``--epochs 0`` (or a negative count) once reached the dry run and the train commands.
+    ``--max-runs 0`` is valid: it trains nothing and does the missing evaluations."""
+    for name in ("epochs", "num_envs", "episodes", "robustness_episodes"):
         value = getattr(args, name, None)
         if value is not None and value <= 0:
             p.error(f"--{name.replace('_', '-')} {value} is not valid; it must be > 0")
+    if getattr(args, "max_runs", None) is not None and args.max_runs < 0:
+        p.error(f"--max-runs {args.max_runs} is not valid; it must be >= 0 (0: evaluate, train nothing)")
 
 
 # What a sitting sets in every run's train command itself, and the option that says it instead
