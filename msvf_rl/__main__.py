@@ -52,4 +52,7 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
+    from msvf_rl.training.cli import default_sigpipe
+
+    default_sigpipe()
     raise SystemExit(main(sys.argv[1:]))

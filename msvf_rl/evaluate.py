@@ -21,7 +21,8 @@ from pathlib import Path
 import hydra
 import torch
 
-from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, fail
+from msvf_rl.training.cli import (CONF_DIR, check_composition, check_overrides, check_run_target,
+                                 default_sigpipe, fail)
 from msvf_rl.training.config import EVAL_ENV_OVERRIDES, ConfigError, EvaluateConfig, register_configs
 from msvf_rl.training.run_files import CheckpointError, DiskFullError
 
@@ -45,6 +46,7 @@ def main(ecfg) -> None:
 
 
 if __name__ == "__main__":
+    default_sigpipe()
     check_overrides(PROG, sys.argv[1:], EvaluateConfig, open_keys={"env": EVAL_ENV_OVERRIDES})
     check_run_target(PROG, check_composition(PROG, sys.argv[1:], "evaluate"))
     main()

@@ -49,7 +49,7 @@ from torch import nn
 from msvf_rl.geometry import POSITION_DIM, TANGENT_DIM
 from msvf_rl.modules.nominal import MSVFNominal
 from msvf_rl.modules.policy import ResidualPolicyMean
-from msvf_rl.training.cli import print_help_if_asked
+from msvf_rl.training.cli import default_sigpipe, print_help_if_asked
 
 PROG = "msvf_rl.export"
 FORMATS = ("pt2", "onnx")
@@ -413,4 +413,5 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
+    default_sigpipe()
     main()

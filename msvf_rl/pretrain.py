@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any, Dict, Optional
 
 from msvf_rl.registry import FIT_LOSSES
-from msvf_rl.training.cli import fail, parse_dotlist
+from msvf_rl.training.cli import default_sigpipe, fail, parse_dotlist
 
 PROG = "msvf_rl.pretrain"
 
@@ -154,4 +154,5 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    default_sigpipe()
     main(sys.argv[1:])

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from msvf_rl.experiments.curves import plot_learning_curves
+from msvf_rl.training.cli import default_sigpipe
 from msvf_rl.training.report import cost_markdown, duplicates_markdown, find_runs, ordering_markdown, tables_markdown
 
 
@@ -69,4 +70,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    default_sigpipe()
     raise SystemExit(main())

@@ -19,7 +19,8 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_task_group, fail, quote_override
+from msvf_rl.training.cli import (CONF_DIR, check_composition, check_overrides, check_task_group, default_sigpipe,
+                                 fail, quote_override)
 from msvf_rl.training.config import (CONFIG_GROUPS, ConfigError, TrainConfig, check_algo_overrides, check_minibatch,
                                      register_configs, validate_config)
 from msvf_rl.training.divergence import TrainingDiverged
@@ -344,5 +345,6 @@ def main(cfg) -> float | None:
 
 
 if __name__ == "__main__":
+    default_sigpipe()
     sys.argv += precheck(sys.argv[1:])
     main()

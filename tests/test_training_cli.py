@@ -240,6 +240,24 @@ def test_key_value_commands_answer_help_with_their_keys(module, flag, default, t
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("command", [["msvf_rl.train", "--help"], ["msvf_rl.evaluate", "--help"],
+                                     ["msvf_rl.export", "--help"], ["msvf_rl"]])
+def test_help_into_a_closed_pipe_ends_quietly(command, tmp_path):
+    # `python -m msvf_rl.train --help | head -3` printed a BrokenPipeError traceback: Python ignores
+    # SIGPIPE. The pipe's read end is closed before the command starts, so its first write fails.
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        proc = subprocess.run([sys.executable, "-m", *command], stdout=write_end, stderr=subprocess.PIPE,
+                              text=True, cwd=tmp_path, env=cli_env(), timeout=120)
+    finally:
+        os.close(write_end)
+    assert "Traceback" not in proc.stderr and "BrokenPipeError" not in proc.stderr, proc.stderr
+    assert proc.returncode == -signal.SIGPIPE, (proc.returncode, proc.stderr)  # as `cat` ends
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_resume_from_missing_or_corrupt_checkpoint_fails_and_keeps_files(tmp_path):
     run = tmp_path / "run"
     run.mkdir()

@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
-from msvf_rl.training.cli import check_counts, fail, parse_dotlist
+from msvf_rl.training.cli import check_counts, default_sigpipe, fail, parse_dotlist
 
 PROG = "msvf_rl.demos"
 
@@ -98,4 +98,5 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    default_sigpipe()
     main(sys.argv[1:])

@@ -110,4 +110,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from msvf_rl.training.cli import default_sigpipe
+
+    default_sigpipe()
     sys.exit(main())

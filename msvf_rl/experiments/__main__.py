@@ -8,6 +8,7 @@ from __future__ import annotations
 import sys
 
 from msvf_rl.experiments.cli import ablation_main, grid_main, offpolicy_main, priors_main
+from msvf_rl.training.cli import default_sigpipe
 
 COMMANDS = {"grid": grid_main, "ablation": ablation_main, "offpolicy": offpolicy_main, "priors": priors_main}
 
@@ -26,4 +27,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    default_sigpipe()
     raise SystemExit(main())

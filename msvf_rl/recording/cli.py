@@ -10,7 +10,7 @@ import hydra
 import torch  # before mujoco and dm_control: STACK_NOTES
 
 from msvf_rl.recording.video import configure_headless_gl
-from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, fail
+from msvf_rl.training.cli import CONF_DIR, check_composition, check_overrides, check_run_target, default_sigpipe, fail
 from msvf_rl.training.config import ConfigError, RecordConfig, register_configs
 from msvf_rl.training.run_files import CheckpointError
 
@@ -34,6 +34,7 @@ def entry_point(prog: str, action):
     def main(rcfg) -> None:
         run_command(prog, action, rcfg)
 
+    default_sigpipe()
     # First: the GL backend is fixed when mujoco is imported (torchrl.envs imports it too).
     configure_headless_gl()
     check_overrides(prog, sys.argv[1:], RecordConfig)

@@ -4,6 +4,7 @@ for bad overrides and bad configurations."""
 from __future__ import annotations
 
 import re
+import signal
 import sys
 from dataclasses import fields, is_dataclass
 from pathlib import Path
@@ -16,6 +17,14 @@ from msvf_rl.registry import did_you_mean
 _PACKAGED_CONF = Path(__file__).resolve().parents[1] / "conf"
 CONF_DIR = str(_PACKAGED_CONF if (_PACKAGED_CONF / "config.yaml").is_file()
                else Path(__file__).resolve().parents[2] / "conf")
+
+
+def default_sigpipe() -> None:
+    """Let a closed pipe (``python -m msvf_rl.train --help | head``) end the command quietly, as
+    it ends ``cat``: Python ignores SIGPIPE, so the next write raises BrokenPipeError and prints a
+    traceback instead. Called first by every ``python -m msvf_rl...`` entry point, never on import."""
+    if hasattr(signal, "SIGPIPE"):  # not on Windows
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)
 
 
 def fail(prog: str, message: str, code: int = 2):
