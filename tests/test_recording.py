@@ -183,6 +183,53 @@ def test_record_episodes_box2d(tmp_path):
     assert load_demos(path, task="box2d")[1]["episodes"] == 2
 
 
+
+def _layout_leaves(node):
+    return [node] if isinstance(node, str) else _layout_leaves(node["first"]) + _layout_leaves(node["second"])
+
+
+def test_foxglove_layout_reads_only_what_a_recording_holds(tmp_path):
+    # assets/foxglove/insertion_layout.json (Foxglove: Layouts -> Import from file) names topics and
+    # message fields; a renamed topic or field would leave its panel silently empty.
+    import json
+    import re
+
+    from msvf_rl.build import build_env, build_models, env_info
+    from msvf_rl.recording import record_episodes
+
+    layout = json.loads((ROOT / "assets" / "foxglove" / "insertion_layout.json").read_text())
+    assert sorted(_layout_leaves(layout["layout"])) == sorted(layout["configById"])
+
+    cfg = make_cfg(vic=True)  # gains are recorded with vic; box2d's command and x_hat have 3 dims
+    env = build_env(cfg, num_envs=1, seed=3)
+    actor, _, _ = build_models(cfg, env_info(env))
+    try:
+        record_episodes(env, actor, 1, mcap_path=tmp_path / "rec.mcap")
+    finally:
+        env.close()
+    _, msgs = read_mcap(tmp_path / "rec.mcap")
+
+    paths = []
+    for panel_id, panel in layout["configById"].items():
+        kind = panel_id.split("!")[0]
+        if kind == "3D":
+            assert set(panel["topics"]) <= set(msgs), panel["topics"]
+            frames = {tf.parent_frame_id for _, m in msgs[TOPIC_TF] for tf in m.transforms}
+            assert panel["followTf"] in frames
+        elif kind == "Plot":
+            paths += [p["value"] for p in panel["paths"]]
+        elif kind == "RawMessages":
+            assert panel["topicPath"] in msgs
+        else:
+            raise AssertionError(f"unexpected panel {panel_id}")
+    assert len(paths) >= 10
+    for path in paths:
+        topic, field, index = re.fullmatch(r"(/[\w/]+)\.(\w+)\[(\d+)\]", path).groups()
+        assert topic in msgs, f"{path}: the recording has no topic {topic}"
+        message = msgs[topic][0][1]
+        assert field in message and len(message[field]) > int(index), f"{path}: {topic} holds {message}"
+
+
 # ----------------------------------------------------------------------------- plots
 @pytest.mark.slow
 def test_plots_from_callables_and_actor(tmp_path):
