@@ -285,6 +285,27 @@ def test_archive_keeps_what_was_added_beside_the_same_run_and_drops_it_for_a_rep
     assert "dropped ['recordings']" in capsys.readouterr().out
 
 
+def test_a_restored_run_keeps_the_command_that_started_it_when_resumed_here(tmp_path):
+    # A run restored from the archive and resumed in a fresh working copy logs only its resume
+    # command; the archive then lost the command that had started the run (session 41).
+    from msvf_rl.experiments.state import train_commands
+
+    (run,) = select(expand(GRID, tmp_path), ["box2d_baseline", "mlp", "seed_0"])
+    run.dir.mkdir(parents=True)
+    log = run.dir.parent / f"{run.dir.name}.log"
+    start = "python -m msvf_rl.train env=box2d policy=mlp seed=0 epochs=300"
+    resume = f"python -m msvf_rl.train resume={run.dir} epochs=300"
+    assert train_commands(run) == []
+    log.write_text(f"\n$ {sys.executable} -m msvf_rl.train env=box2d policy=mlp seed=0 epochs=300\nepoch 1\n")
+    assert train_commands(run) == [start]  # a run trained here: its log
+    (run.dir / "train_commands.json").write_text(json.dumps({"overrides": [], "commands": [start]}))
+    log.write_text(f"\n$ {sys.executable} -m msvf_rl.train resume={run.dir} epochs=300\n")
+    assert train_commands(run) == [start, resume]  # restored, then resumed here
+    log.write_text(f"\n$ {sys.executable} -m msvf_rl.train env=box2d policy=mlp seed=0 epochs=300\n"
+                   f"\n$ {sys.executable} -m msvf_rl.train resume={run.dir} epochs=300\n")
+    assert train_commands(run) == [start, resume]  # both in the log too: each once
+
+
 def test_ablation_first_snapshot_over_threshold_reads_the_untagged_results(tmp_path):
     import json
     from types import SimpleNamespace

@@ -48,11 +48,15 @@ def logged_commands(log: Path) -> list[str]:
 
 
 def train_commands(r: RunSpec) -> list[str]:
-    """The run's training commands: those of its log here, else those archived with it."""
-    cmds = logged_commands(r.dir.parent / f"{r.dir.name}.log")
-    if not cmds and (r.dir / TRAIN_COMMANDS).is_file():
-        cmds = json.loads((r.dir / TRAIN_COMMANDS).read_text())["commands"]
-    return cmds
+    """The run's training commands: those archived with it (a run restored from the archive
+    holds them), then those of its log here that they lack. A restored run resumed in a fresh
+    working copy logs only its resume commands; taking the log alone lost the command that
+    started the run."""
+    archived = []
+    if (r.dir / TRAIN_COMMANDS).is_file():
+        archived = json.loads((r.dir / TRAIN_COMMANDS).read_text())["commands"]
+    logged = logged_commands(r.dir.parent / f"{r.dir.name}.log")
+    return archived + [c for c in logged if c not in archived]
 
 
 def eval_results(r: RunSpec) -> dict[str, dict]:
