@@ -306,6 +306,40 @@ def test_a_restored_run_keeps_the_command_that_started_it_when_resumed_here(tmp_
     assert train_commands(run) == [start, resume]  # both in the log too: each once
 
 
+@pytest.mark.parametrize("algo, restored, chunks, expect", [
+    ("sac", True, 0, "anew"),     # restored from the archive, which keeps no replay chunks
+    ("sac", True, 3, "resume"),   # its chunks are here (restored onto the working copy that trained it)
+    ("sac", False, 0, "resume"),  # trained here: not removed, its resume names the missing chunks
+    ("ppo", True, 0, "resume"),   # PPO needs no replay buffer
+])
+def test_a_sac_run_restored_without_its_replay_buffer_trains_anew(algo, restored, chunks, expect, tmp_path,
+                                                                  monkeypatch, capsys):
+    # A fresh clone's off-policy sitting resumed such a run and failed: "replay lacks the transitions".
+    import torch
+
+    from msvf_rl.experiments import sweep
+    from msvf_rl.training.checkpoint import CHECKPOINT_FORMAT
+
+    run = tmp_path / "runs" / "box2d_sac" / "linear_residual" / "seed_0"
+    (run / "replay").mkdir(parents=True)
+    (run / "config.yaml").write_text(f"seed: 0\nalgo:\n  name: {algo}\n")
+    torch.save({"format": CHECKPOINT_FORMAT, "epoch": 3}, run / "checkpoint.pt")
+    if restored:
+        (run / "train_commands.json").write_text(json.dumps({"overrides": [], "commands": ["python -m ..."]}))
+    for n in range(1, chunks + 1):
+        (run / "replay" / f"epoch_{n}.pt").write_bytes(b"chunk")
+    calls = []
+    monkeypatch.setattr(sweep, "run_logged", lambda cmd, log: calls.append(cmd))
+    status = sweep.ensure_trained(run, ["env=box2d", "algo=sac"], 5)
+    (cmd,) = calls
+    if expect == "anew":
+        assert status == "started" and not run.exists()  # the archive keeps the restored files
+        assert "env=box2d" in cmd and "epochs=5" in cmd and not any(a.startswith("resume=") for a in cmd)
+        assert "without its replay buffer (epochs 1-3): training it again from epoch 0" in capsys.readouterr().out
+    else:
+        assert status == "resumed" and f"resume={run}" in cmd and (run / "checkpoint.pt").is_file()
+
+
 def test_ablation_first_snapshot_over_threshold_reads_the_untagged_results(tmp_path):
     import json
     from types import SimpleNamespace

@@ -15,11 +15,9 @@ import sys
 from pathlib import Path
 
 from msvf_rl.experiments.grid import RunSpec
-from msvf_rl.experiments.sweep import finished_epochs
+from msvf_rl.experiments.sweep import TRAIN_COMMANDS, finished_epochs
 from msvf_rl.training import run_files
 from msvf_rl.training.run_files import atomic_write_text
-
-TRAIN_COMMANDS = "train_commands.json"  # a run's training commands, kept with it in the archive
 
 
 def snapshots(run_dir: Path) -> list[int]:

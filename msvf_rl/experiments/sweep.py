@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,8 +21,11 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 
-from msvf_rl.training.run_files import checkpoint_epoch, result_path
+from msvf_rl.training.run_files import checkpoint_epoch, missing_replay, result_path
+
+TRAIN_COMMANDS = "train_commands.json"  # a run's training commands, kept with it in the archive
 
 
 def finished_epochs(run_dir: Path) -> int:
@@ -75,6 +79,16 @@ def train_command(run_dir: Path, overrides: list[str]) -> list[str]:
     return [sys.executable, "-m", "msvf_rl.train", *overrides, f"hydra.run.dir={run_dir}", "progress=false"]
 
 
+def unresumable_restored(run_dir: Path, epoch: int) -> list[int]:
+    """The replay epochs an off-policy run restored from an archive (it holds the archive's
+    ``train_commands.json``) lacks to resume at ``epoch``; [] for any other run (a run trained
+    here with missing chunks is not removed: its resume fails and names them)."""
+    if not (run_dir / TRAIN_COMMANDS).is_file() or not (run_dir / "config.yaml").is_file():
+        return []
+    algo = (OmegaConf.load(run_dir / "config.yaml").get("algo") or {}).get("name", "ppo")
+    return missing_replay(run_dir, epoch) if algo == "sac" else []
+
+
 def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:
     """Train ``run_dir`` to ``epochs`` epochs; returns 'done', 'resumed' or 'started'."""
     run_dir = Path(run_dir)
@@ -82,6 +96,13 @@ def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:
     if have >= epochs:
         return "done"
     log = run_dir.parent / f"{run_dir.name}.log"
+    if have > 0 and (missing := unresumable_restored(run_dir, have)):
+        # The archive keeps a SAC run's checkpoint but not its replay chunks (tens of MB), so a
+        # working copy restored from it cannot resume; the archive keeps this copy's files.
+        print(f"[{run_dir}] restored from the archive at epoch {have} without its replay buffer (epochs "
+              f"{missing[0]}-{missing[-1]}): training it again from epoch 0", flush=True)
+        shutil.rmtree(run_dir)
+        have = 0
     if have > 0:
         run_logged([sys.executable, "-m", "msvf_rl.train", f"resume={run_dir}", f"epochs={epochs}",
               f"hydra.run.dir={run_dir}/.resume/{int(time.time())}", "progress=false"], log)

@@ -130,6 +130,27 @@ def load_checkpoint(path: Path, required=("format",)) -> dict:
     return state
 
 
+# SAC's transitions, one file per epoch (msvf_rl.training.sac): a resume refills its buffer from them.
+REPLAY_DIR = "replay"
+
+
+def replay_chunks(run_dir: Path) -> dict[int, Path]:
+    """Epoch -> ``replay/epoch_N.pt`` of a run directory."""
+    chunks = {}
+    for path in (Path(run_dir) / REPLAY_DIR).glob("epoch_*.pt"):
+        n = epoch_of(path)
+        if n is not None:
+            chunks[n] = path
+    return chunks
+
+
+def missing_replay(run_dir: Path, epoch: int) -> list[int]:
+    """The epochs up to ``epoch`` whose transitions are not in ``run_dir``: a resume to
+    ``epoch`` needs none missing (the archive of a study does not keep them)."""
+    chunks = replay_chunks(run_dir)
+    return [n for n in range(1, epoch + 1) if n not in chunks]
+
+
 def checkpoint_epoch(run_dir: Path) -> int | None:
     """The epoch ``run_dir/checkpoint.pt`` holds; None where there is none or it does not load."""
     try:

@@ -45,11 +45,11 @@ from msvf_rl.training.interrupts import deferred_interrupt
 from msvf_rl.training.logs import SAC_LOSS_COLUMNS, RunLogs
 from msvf_rl.training.ppo import (Progress, _mean_log_std, close_collection, configure_torch, episode_metrics,
                                   make_env, make_models, prior_metrics, snapshot_and_evaluate)
-from msvf_rl.training.run_files import CheckpointError, atomic_torch_save, epoch_of
+from msvf_rl.training.run_files import (REPLAY_DIR, CheckpointError, atomic_torch_save, missing_replay,
+                                       replay_chunks)
 
 __all__ = ["InsertionSACLoss", "make_qvalue", "replay_keys", "target_entropy", "train"]
 
-REPLAY_DIR = "replay"
 
 
 # ----------------------------------------------------------------------------- loss
@@ -221,12 +221,8 @@ def restore_buffer(run_dir: Path, epoch: int, buffer) -> None:
     """Refill the buffer with the transitions of epochs 1..epoch, in order (exactly the state
     it had when checkpoint.pt was written); chunks of later epochs (a kill between chunk and
     checkpoint) are deleted."""
-    chunks = {}
-    for path in (Path(run_dir) / REPLAY_DIR).glob("epoch_*.pt"):
-        n = epoch_of(path)
-        if n is not None:
-            chunks[n] = path
-    missing = [n for n in range(1, epoch + 1) if n not in chunks]
+    chunks = replay_chunks(run_dir)
+    missing = missing_replay(run_dir, epoch)
     if missing:
         raise CheckpointError(f"{Path(run_dir) / REPLAY_DIR} lacks the transitions of epoch(s) {missing[:5]}"
                               f"{' ...' if len(missing) > 5 else ''}: the replay buffer cannot be restored")
