@@ -15,7 +15,8 @@ snapshot at 100k / 300k env steps, so PPO has no figure at those budgets.
 
 Runs are grid runs (``msvf_rl.experiments.grid``: block "offpolicy", same layout, resume and
 archive). The archive keeps results and snapshots, not the replay chunks (tens of MB): a SAC run
-resumes from its run directory under ``--root``, not from the archive.
+resumes from its run directory under ``--root``; one restored from the archive (a fresh clone)
+trains again from epoch 0 (``msvf_rl.experiments.sweep.ensure_trained``).
 """
 
 from __future__ import annotations
