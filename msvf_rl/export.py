@@ -210,7 +210,8 @@ def export_onnx(policy: DeterministicPolicy, example: list[torch.Tensor], path: 
     with _quiet_onnx_exporter():
         torch.onnx.export(policy, tuple(example), str(path), dynamo=True, input_names=list(policy.input_keys),
                           output_names=["action"], dynamic_shapes=_dynamic_shapes(policy.input_keys),
-                          optimize=True, verbose=False)
+                          optimize=True, verbose=False,
+                          external_data=False)  # one file to deploy: the weights are kilobytes, not the 2 GB limit
 
 
 @contextlib.contextmanager

@@ -204,6 +204,10 @@ def test_exported_run_runs_without_msvf_rl(tmp_path, capfd):
     assert [a["kind"] for a in meta["action_layout"]] == ["command"] * 6 + ["gain"] * 6
     assert meta["limits"]["command"]["linear_indices"] == [0, 1, 2]
     assert json.loads((out / "policy_epoch_300.json").read_text())["config"]["env"]["name"] == "box3d"
+    # one file per format: the .onnx holds its weights (a policy.onnx.data beside it, torch's default,
+    # was a second file to carry to the robot)
+    assert sorted(p.name for p in out.iterdir()) == ["policy_epoch_300.json", "policy_epoch_300.onnx",
+                                                    "policy_epoch_300.pt2"]
 
     from msvf_rl.api import load_policy
 
