@@ -306,6 +306,36 @@ def test_a_restored_run_keeps_the_command_that_started_it_when_resumed_here(tmp_
     assert train_commands(run) == [start, resume]  # both in the log too: each once
 
 
+def test_archiving_the_same_run_again_keeps_the_commands_archived_before(tmp_path):
+    # A working copy whose log and restored train_commands.json hold only a resume command wrote
+    # that alone over the archive's [start, resume] (docs/results.md lost the start command).
+    from msvf_rl.experiments.archive import archive_runs
+    from msvf_rl.experiments.grid import Entry
+
+    entry = Entry("box2d_baseline", "box2d", ("mlp",), (0,), 2)
+    (run,) = expand([entry], tmp_path / "work")
+    dest = tmp_path / "arch"
+    arch = dest / "box2d_baseline" / "mlp" / "seed_0"
+    for d in (run.dir, arch):
+        (d / "eval").mkdir(parents=True)
+        (d / "policy").mkdir()
+        (d / "config.yaml").write_text("seed: 0\n")
+        (d / "git.json").write_text('{"commit": "abc"}')
+        (d / "policy" / "epoch_2.pt").write_bytes(b"snapshot")
+        (d / "eval" / "epoch_2.json").write_text('{"success_rate": 1.0}')
+    start, resume = "python -m msvf_rl.train env=box2d seed=0", "python -m msvf_rl.train resume=run"
+    (arch / "train_commands.json").write_text(json.dumps({"overrides": [], "commands": [start, resume]}))
+    (run.dir / "train_commands.json").write_text(json.dumps({"overrides": [], "commands": [resume]}))
+    later = "python -m msvf_rl.train resume=run epochs=3"
+    (run.dir.parent / "seed_0.log").write_text(f"\n$ {later}\n")
+    assert archive_runs(tmp_path / "work", [run], dest) == 1
+    assert json.loads((arch / "train_commands.json").read_text())["commands"] == [start, resume, later]
+    # another run (another commit) in the same place gets its own commands only
+    (run.dir / "git.json").write_text('{"commit": "def"}')
+    assert archive_runs(tmp_path / "work", [run], dest) == 1
+    assert json.loads((arch / "train_commands.json").read_text())["commands"] == [resume, later]
+
+
 @pytest.mark.parametrize("algo, restored, chunks, expect", [
     ("sac", True, 0, "anew"),     # restored from the archive, which keeps no replay chunks
     ("sac", True, 3, "resume"),   # its chunks are here (restored onto the working copy that trained it)

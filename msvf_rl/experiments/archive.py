@@ -81,8 +81,12 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
         for name in ARCHIVED + (("checkpoint.pt",) if short else ()):
             if (g.dir / name).is_file():
                 shutil.copy2(g.dir / name, tmp / name)
-        atomic_write_text(tmp / TRAIN_COMMANDS, json.dumps({"overrides": g.overrides, "commands": train_commands(g)},
-                                                           indent=2))
+        cmds = train_commands(g)
+        if (out / TRAIN_COMMANDS).is_file() and _same_run(out, tmp):
+            # the same run archived before keeps its commands, whatever the working copy's log still holds
+            kept = json.loads((out / TRAIN_COMMANDS).read_text())["commands"]
+            cmds = kept + [c for c in cmds if c not in kept]
+        atomic_write_text(tmp / TRAIN_COMMANDS, json.dumps({"overrides": g.overrides, "commands": cmds}, indent=2))
         for res in (g.dir / "eval").glob("epoch_*.json"):
             shutil.copy2(res, tmp / "eval" / res.name)
         for e in sorted(set(due) | set(snaps[-1:])) if short else snaps[-1:]:
