@@ -634,7 +634,7 @@ def test_ablation_conclusion_answers_the_issue_from_the_tables(tmp_path):
     write({"msvf_limited": (120.0, 121.0, 122.0), "linear_today": (250.0, 251.0, 252.0)})
     tail = ablation.markdown(specs, tmp_path / "no_grid").split("### Conclusion so far")[1]
     assert "An MSVF arm separates from the best linear arm (intervals apart): box3d @50: msvf_limited 121.0" in tail
-    assert "By the issue's rule it becomes the default." in tail
+    assert "By the issue's rule a separating arm becomes the default. conf/policy" in tail  # one arm: no "which"
     # and the report says whether the shipped policy config already carries it out
     assert ("conf/policy/msvf_residual.yaml does not set `msvf_limited`'s options yet (policy.nominal_limit, "
             "policy.msvf.speed, policy.msvf.center, policy.msvf.lipschitz)." in tail)

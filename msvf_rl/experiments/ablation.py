@@ -298,7 +298,9 @@ def conclusion(by_task: dict[str, dict[str, list[RunSpec]]], done: int, total: i
     head = "### Conclusion" if done == total else f"### Conclusion so far ({done} of {total} runs trained)"
     if found:
         verdict = ("An MSVF arm separates from the best linear arm (intervals apart): " + "; ".join(found)
-                   + ". By the issue's rule it becomes the default. " + default_status(arms))
+                   + ". By the issue's rule a separating arm becomes the default"
+                   + (" (one of these; where several separate, the issue does not say which)" if len(set(arms)) > 1
+                      else "") + ". " + default_status(arms))
     else:
         verdict = ("No MSVF arm separates from the best linear arm at @50 or @100 on either task: no MSVF arm's "
                    "95 % interval of steps to insert lies apart from the best linear arm's, so by the issue's "
