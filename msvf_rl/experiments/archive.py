@@ -8,8 +8,8 @@ import shutil
 from pathlib import Path
 
 from msvf_rl.experiments.grid import RunSpec
-from msvf_rl.experiments.state import (TRAIN_COMMANDS, eval_results, evaluated_snapshots, snapshots,
-                                       state_of, train_commands)
+from msvf_rl.experiments.state import (TRAIN_COMMANDS, archived_commands, eval_results, evaluated_snapshots,
+                                       merged_commands, snapshots, state_of, train_commands)
 from msvf_rl.training.run_files import atomic_write_text, epoch_of
 
 ARCHIVED = ("config.yaml", "git.json", "versions.json", "metrics.csv")
@@ -82,10 +82,9 @@ def archive_runs(root: Path, grid_runs: list[RunSpec], dest: Path) -> int:
             if (g.dir / name).is_file():
                 shutil.copy2(g.dir / name, tmp / name)
         cmds = train_commands(g)
-        if (out / TRAIN_COMMANDS).is_file() and _same_run(out, tmp):
+        if _same_run(out, tmp):
             # the same run archived before keeps its commands, whatever the working copy's log still holds
-            kept = json.loads((out / TRAIN_COMMANDS).read_text())["commands"]
-            cmds = kept + [c for c in cmds if c not in kept]
+            cmds = merged_commands(archived_commands(out), cmds)
         atomic_write_text(tmp / TRAIN_COMMANDS, json.dumps({"overrides": g.overrides, "commands": cmds}, indent=2))
         for res in (g.dir / "eval").glob("epoch_*.json"):
             shutil.copy2(res, tmp / "eval" / res.name)

@@ -45,16 +45,24 @@ def logged_commands(log: Path) -> list[str]:
             if ln.startswith("$ ")]
 
 
+def archived_commands(run_dir: Path) -> list[str]:
+    """The commands of ``run_dir``'s ``train_commands.json`` (an archived run, or one restored
+    from the archive); [] without one."""
+    path = run_dir / TRAIN_COMMANDS
+    return json.loads(path.read_text())["commands"] if path.is_file() else []
+
+
+def merged_commands(kept: list[str], new: list[str]) -> list[str]:
+    """``kept``, then the commands of ``new`` it lacks, in order."""
+    return kept + [c for c in new if c not in kept]
+
+
 def train_commands(r: RunSpec) -> list[str]:
     """The run's training commands: those archived with it (a run restored from the archive
     holds them), then those of its log here that they lack. A restored run resumed in a fresh
     working copy logs only its resume commands; taking the log alone lost the command that
     started the run."""
-    archived = []
-    if (r.dir / TRAIN_COMMANDS).is_file():
-        archived = json.loads((r.dir / TRAIN_COMMANDS).read_text())["commands"]
-    logged = logged_commands(r.dir.parent / f"{r.dir.name}.log")
-    return archived + [c for c in logged if c not in archived]
+    return merged_commands(archived_commands(r.dir), logged_commands(r.dir.parent / f"{r.dir.name}.log"))
 
 
 def eval_results(r: RunSpec) -> dict[str, dict]:

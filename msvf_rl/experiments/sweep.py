@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from msvf_rl.training.run_files import checkpoint_epoch, missing_replay, result_path
+from msvf_rl.training.run_files import checkpoint_epoch, missing_replay, replay_chunks, result_path
 
 TRAIN_COMMANDS = "train_commands.json"  # a run's training commands, kept with it in the archive
 
@@ -86,7 +86,7 @@ def unresumable_restored(run_dir: Path, epoch: int) -> list[int]:
     if not (run_dir / TRAIN_COMMANDS).is_file() or not (run_dir / "config.yaml").is_file():
         return []
     algo = (OmegaConf.load(run_dir / "config.yaml").get("algo") or {}).get("name", "ppo")
-    return missing_replay(run_dir, epoch) if algo == "sac" else []
+    return missing_replay(replay_chunks(run_dir), epoch) if algo == "sac" else []
 
 
 def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:

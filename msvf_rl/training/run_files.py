@@ -144,10 +144,9 @@ def replay_chunks(run_dir: Path) -> dict[int, Path]:
     return chunks
 
 
-def missing_replay(run_dir: Path, epoch: int) -> list[int]:
-    """The epochs up to ``epoch`` whose transitions are not in ``run_dir``: a resume to
+def missing_replay(chunks: dict[int, Path], epoch: int) -> list[int]:
+    """The epochs up to ``epoch`` that ``chunks`` (``replay_chunks``) lacks: a resume to
     ``epoch`` needs none missing (the archive of a study does not keep them)."""
-    chunks = replay_chunks(run_dir)
     return [n for n in range(1, epoch + 1) if n not in chunks]
 
 

@@ -51,7 +51,6 @@ from msvf_rl.training.run_files import (REPLAY_DIR, CheckpointError, atomic_torc
 __all__ = ["InsertionSACLoss", "make_qvalue", "replay_keys", "target_entropy", "train"]
 
 
-
 # ----------------------------------------------------------------------------- loss
 class InsertionSACLoss(SACLoss):
     """TorchRL's ``SACLoss`` with (1) a per-sample discount read from the batch's ``gamma``
@@ -222,7 +221,7 @@ def restore_buffer(run_dir: Path, epoch: int, buffer) -> None:
     it had when checkpoint.pt was written); chunks of later epochs (a kill between chunk and
     checkpoint) are deleted."""
     chunks = replay_chunks(run_dir)
-    missing = missing_replay(run_dir, epoch)
+    missing = missing_replay(chunks, epoch)
     if missing:
         raise CheckpointError(f"{Path(run_dir) / REPLAY_DIR} lacks the transitions of epoch(s) {missing[:5]}"
                               f"{' ...' if len(missing) > 5 else ''}: the replay buffer cannot be restored")
