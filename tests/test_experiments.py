@@ -358,6 +358,14 @@ def test_a_sac_run_restored_without_its_replay_buffer_trains_anew(algo, restored
         (run / "train_commands.json").write_text(json.dumps({"overrides": [], "commands": ["python -m ..."]}))
     for n in range(1, chunks + 1):
         (run / "replay" / f"epoch_{n}.pt").write_bytes(b"chunk")
+    # --dry-run (the study's listing) says what the sitting below does, and touches nothing
+    from msvf_rl.experiments.cli import offpolicy_main
+    assert offpolicy_main(["--dry-run", "--root", str(tmp_path), "--archive", str(tmp_path / "none"),
+                           "--only", "box2d", "linear_residual", "seed_0"]) == 0
+    (listed,) = capsys.readouterr().out.splitlines()
+    assert listed.startswith("box2d_sac/linear_residual/seed_0: partial (3/")
+    assert ("restored without its replay buffer: trains anew" in listed) == (expect == "anew")
+    assert (run / "checkpoint.pt").is_file()
     calls = []
     monkeypatch.setattr(sweep, "run_logged", lambda cmd, log: calls.append(cmd))
     status = sweep.ensure_trained(run, ["env=box2d", "algo=sac"], 5)

@@ -15,7 +15,7 @@ from msvf_rl.experiments.grid import GRID, expand, select, selection_words, unkn
 from msvf_rl.experiments.results import write_results
 from msvf_rl.experiments.runner import dry_run, extra_overrides, study_sitting, train_and_evaluate
 from msvf_rl.experiments.state import state_of, updating_manifest
-from msvf_rl.experiments.sweep import unresumable_restored
+from msvf_rl.experiments.sweep import next_training
 from msvf_rl.training.run_files import atomic_write_text
 
 ROOT = Path("outputs/reproduce")
@@ -241,7 +241,7 @@ def study_main(p: argparse.ArgumentParser, argv: list[str] | None, runs, evaluat
     if args.dry_run:
         for r in chosen:
             state, have = state_of(r)
-            anew = state == "partial" and unresumable_restored(r.dir, have)
+            anew = state != "done" and next_training(r.dir, r.overrides, r.epochs, "<time>").action == "anew"
             note = "; restored without its replay buffer: trains anew" if anew else ""
             print(f"{r.id}: {state} ({have}/{r.epochs}{note})  python -m msvf_rl.train {' '.join(r.overrides)}")
         return 0

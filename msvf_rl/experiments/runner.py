@@ -17,8 +17,7 @@ from msvf_rl.experiments.grid import GRID, ROBUSTNESS, RunSpec, expand
 from msvf_rl.experiments.results import write_results
 from msvf_rl.experiments.state import (eval_results, load_manifest, record, snapshots, state_of, stranded_at,
                                        updating_manifest)
-from msvf_rl.experiments.sweep import (ensure_evaluated, ensure_trained, evaluate_args, train_command,
-                                      unresumable_restored)
+from msvf_rl.experiments.sweep import ensure_evaluated, ensure_trained, evaluate_args, next_training
 
 
 def study_sitting(chosen: list[RunSpec], specs: list[RunSpec], root: Path, archive: Path, out: Path,
@@ -131,8 +130,8 @@ def dry_run(runs: list[RunSpec], args) -> None:
         label = {"done": "done", "missing": "missing", "partial": f"partial {have} epochs"}[state]
         if (at := stranded_at(r)) is not None:
             label += f" (evaluated @{at}, no checkpoint: trains anew)"
-        anew = state == "partial" and bool(unresumable_restored(r.dir, have))
-        if anew:
+        step = next_training(r.dir, r.overrides, r.epochs, "<time>") if state != "done" else None
+        if step and step.action == "anew":
             label += " (restored without its replay buffer: trains anew)"
         line = f"{r.id:<46} {label:<22}"
         if state == "done":
@@ -141,11 +140,8 @@ def dry_run(runs: list[RunSpec], args) -> None:
             if conds and snaps:
                 line += f", robustness {sum(c.result_key(snaps[-1]) in res for c in conds)}/{len(conds)}"
         print(line)
-        if state == "missing" or anew:
-            print("    train: " + _display(train_command(r.dir, [*r.overrides, f"epochs={r.epochs}"])))
-        elif state == "partial":
-            print(f"    train: python -m msvf_rl.train resume={r.dir} epochs={r.epochs} "
-                  f"hydra.run.dir={r.dir}/.resume/<time> progress=false")
+        if step:
+            print("    train: " + _display(step.command))
         print("    eval:  " + " ".join(["python", *evaluate_args(r.dir, "<each snapshot>", args.episodes)]))
         if args.robustness:
             for c in ROBUSTNESS.get(r.entry.env, []):

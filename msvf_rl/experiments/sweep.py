@@ -19,6 +19,7 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from omegaconf import OmegaConf
@@ -89,26 +90,45 @@ def unresumable_restored(run_dir: Path, epoch: int) -> list[int]:
     return missing_replay(replay_chunks(run_dir), epoch) if algo == "sac" else []
 
 
+class TrainingStep(NamedTuple):
+    """What a sitting does to bring a run to its epochs: ``action`` is 'done', 'resume',
+    'start' or 'anew' (restored without its replay buffer: removed and trained from epoch 0);
+    ``command`` the training command ([] when done); ``missing`` the replay epochs an 'anew'
+    run lacks."""
+    action: str
+    command: list[str]
+    missing: list[int]
+
+
+def next_training(run_dir: Path, overrides: list[str], epochs: int, stamp: str) -> TrainingStep:
+    """The training step ``ensure_trained`` takes for ``run_dir`` (and ``--dry-run`` lists),
+    touching nothing; ``stamp`` names a resume's hydra dir."""
+    have = finished_epochs(run_dir)
+    if have >= epochs:
+        return TrainingStep("done", [], [])
+    missing = unresumable_restored(run_dir, have) if have > 0 else []
+    if have > 0 and not missing:
+        return TrainingStep("resume", [sys.executable, "-m", "msvf_rl.train", f"resume={run_dir}",
+                                       f"epochs={epochs}", f"hydra.run.dir={run_dir}/.resume/{stamp}",
+                                       "progress=false"], [])
+    return TrainingStep("anew" if missing else "start", train_command(run_dir, [*overrides, f"epochs={epochs}"]),
+                        missing)
+
+
 def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:
     """Train ``run_dir`` to ``epochs`` epochs; returns 'done', 'resumed' or 'started'."""
     run_dir = Path(run_dir)
-    have = finished_epochs(run_dir)
-    if have >= epochs:
+    step = next_training(run_dir, overrides, epochs, str(int(time.time())))
+    if step.action == "done":
         return "done"
-    log = run_dir.parent / f"{run_dir.name}.log"
-    if have > 0 and (missing := unresumable_restored(run_dir, have)):
+    if step.action == "anew":
         # The archive keeps a SAC run's checkpoint but not its replay chunks (tens of MB), so a
         # working copy restored from it cannot resume; the archive keeps this copy's files.
-        print(f"[{run_dir}] restored from the archive at epoch {have} without its replay buffer (epochs "
-              f"{missing[0]}-{missing[-1]}): training it again from epoch 0", flush=True)
+        print(f"[{run_dir}] restored from the archive at epoch {finished_epochs(run_dir)} without its replay "
+              f"buffer (epochs {step.missing[0]}-{step.missing[-1]}): training it again from epoch 0", flush=True)
         shutil.rmtree(run_dir)
-        have = 0
-    if have > 0:
-        run_logged([sys.executable, "-m", "msvf_rl.train", f"resume={run_dir}", f"epochs={epochs}",
-              f"hydra.run.dir={run_dir}/.resume/{int(time.time())}", "progress=false"], log)
-        return "resumed"
-    run_logged(train_command(run_dir, [*overrides, f"epochs={epochs}"]), log)
-    return "started"
+    run_logged(step.command, run_dir.parent / f"{run_dir.name}.log")
+    return "resumed" if step.action == "resume" else "started"
 
 
 def evaluate_args(run_dir: Path, epoch: int | str, episodes: int, deterministic: bool = False,
