@@ -624,6 +624,24 @@ def test_report_does_not_average_mixed_episode_counts(tmp_path):
     assert "msvf_residual: mixed episode counts 5/100, not ranked" in order
 
 
+def test_report_keeps_a_run_combining_thesis_blocks_apart_from_each(tmp_path):
+    """vic=true force_obs=true was block "vic": a seed of it hid the vic run of that seed."""
+    from msvf_rl import compose_config
+    from msvf_rl.training.report import find_runs
+
+    for name, extra in (("vic", ["vic=true"]), ("vic_force", ["vic=true", "force_obs=true"]),
+                        ("force", ["force_obs=true"]), ("force_fixed", ["force_obs=true", "learn_rotation=false"]),
+                        ("gains_fixed", ["+experiment=gains_only", "learn_rotation=false"]),
+                        ("sac_vic_force", ["vic=true", "force_obs=true", "algo=sac"])):
+        (tmp_path / name).mkdir()
+        OmegaConf.save(compose_config(["env=box3d", "seed=0", *extra]), tmp_path / name / "config.yaml")
+    runs = find_runs([tmp_path])
+    assert {r.path.name: r.block for r in runs} == {
+        "vic": "vic", "vic_force": "vic_force_obs", "force": "force_obs", "force_fixed": "force_obs_fixed_rotation",
+        "gains_fixed": "gains_only_fixed_rotation", "sac_vic_force": "vic_force_obs_sac"}
+    assert all(not r.duplicates for r in runs)
+
+
 def test_report_keeps_runs_of_different_settings_apart(tmp_path):
     """Two runs of one method and seed trained with different options (the ablation's
     nominal_limit arm beside the default) were one key: the report kept one and hid the other."""
