@@ -49,6 +49,8 @@ def test_compose_config_from_python():
     # a wrong type or a missing group option: Hydra's exceptions once, now the command line's line
     with pytest.raises(ConfigError, match=re.escape("epochs=abc is not valid; it must be an integer")):
         msvf_rl.compose_config(["epochs=abc"])
+    with pytest.raises(ConfigError, match=re.escape("epochs=abc is not valid; it must be an integer")):
+        msvf_rl.compose_config(["epochs=abc", "epochs=5"])  # it named the valid epochs=5
     with pytest.raises(ConfigError, match="Could not find 'env/box9'.*box2d box3d franka_box franka_ubongo"):
         msvf_rl.compose_config(["env=box9"])
     # settings nothing reads: the other algorithm's, a demonstration share without demonstrations
