@@ -409,7 +409,7 @@ def test_archive_of_a_finished_run_drops_its_checkpoint_and_restores_as_done(tin
 
 
 @pytest.mark.slow
-def test_restoring_brings_a_stale_working_copy_up_to_the_archive(tiny_grid, tmp_path):
+def test_restoring_brings_a_stale_working_copy_up_to_the_archive(tiny_grid, tmp_path, capsys):
     """A working copy that already holds the run is not simply kept: the same run trained less
     far here is replaced by the archived one, the same run as far gains the archive's evaluation
     results it lacks, and a different run (another resolved config) is left alone."""
@@ -444,8 +444,12 @@ def test_restoring_brings_a_stale_working_copy_up_to_the_archive(tiny_grid, tmp_
     # Another run (its resolved config differs): the working copy's own, untouched.
     (work.dir / "config.yaml").write_text((work.dir / "config.yaml").read_text() + "# another run\n")
     gone.unlink()
+    capsys.readouterr()
     assert experiments.restore_runs(tmp_path / "work", [work], tmp_path / "arch") == 0
     assert not gone.exists()
+    # and says so: a report of this root reads the working copy, not the committed run
+    assert (f"[{work.id}] kept the working copy, another run than the archive's (config or commit differ; "
+            f"epoch 2 here, 2 in {tmp_path / 'arch'}") in capsys.readouterr().out
 
 
 @pytest.mark.slow

@@ -125,7 +125,7 @@ def restore_runs(root: Path, grid_runs: list[RunSpec], src: Path) -> int:
     resolved config and commit) trained less far here, a stale copy, is replaced by the archived
     one (what was added beside it, e.g. ``recordings/``, is kept); the same run as far or further
     here gains the archive's evaluation results it lacks. A different run here (another config or
-    commit) is the working copy's own and is left as it is. Returns the number of runs changed."""
+    commit) is the working copy's own and is left as it is (and said). Returns the number of runs changed."""
     n = 0
     for g in grid_runs:
         arch = src / g.dir.relative_to(root / "runs")
@@ -135,6 +135,10 @@ def restore_runs(root: Path, grid_runs: list[RunSpec], src: Path) -> int:
             shutil.copytree(arch, g.dir, dirs_exist_ok=True)
             n += 1
         elif not _same_run(arch, g.dir):
+            # kept, but said: a report of this root reads it, not the committed run
+            print(f"[{g.id}] kept the working copy, another run than the archive's (config or commit differ; "
+                  f"epoch {max(snapshots(g.dir), default=0)} here, {max(snapshots(arch), default=0)} in {arch}); "
+                  f"remove {g.dir} to use the archive's", flush=True)
             continue
         elif max(snapshots(arch), default=0) > max(snapshots(g.dir), default=0):
             tmp = g.dir.with_name(g.dir.name + ".tmp")
