@@ -10,6 +10,8 @@ policy:
   lam: 1.0
   residual_zero_init: true
   log_std_init: -2.0
+  noise: constant
+  noise_floor: 0.05
   nominal_limit: true
   nominal_init: null
   freeze_nominal: false
@@ -32,6 +34,9 @@ ppo:
   quaternion_duplication: true
   fix_center_coef: 1.0
   max_grad_norm: 1.0
+  max_importance_ratio: null
+  target_kl: null
+  critic_warmup_epochs: 0
 algo:
   name: sac
 sac:
@@ -43,6 +48,7 @@ sac:
   buffer_size: 1000000
   storage: memory
   warmup_frames: 5000
+  critic_warmup_frames: 0
   lr_actor: 0.0003
   lr_critic: 0.0003
   lr_alpha: 0.0003
@@ -63,7 +69,7 @@ force_obs: false
 learn_rotation: true
 clearance: null
 num_envs: 50
-epochs: 100
+epochs: 300
 eval_every: 25
 eval_episodes: 100
 resume: null
