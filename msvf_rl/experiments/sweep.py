@@ -93,10 +93,11 @@ def unresumable_restored(run_dir: Path, epoch: int) -> list[int]:
 class TrainingStep(NamedTuple):
     """What a sitting does to bring a run to its epochs: ``action`` is 'done', 'resume',
     'start' or 'anew' (restored without its replay buffer: removed and trained from epoch 0);
-    ``command`` the training command ([] when done); ``missing`` the replay epochs an 'anew'
-    run lacks."""
+    ``command`` the training command ([] when done); ``have`` the epochs its checkpoint holds;
+    ``missing`` the replay epochs an 'anew' run lacks."""
     action: str
     command: list[str]
+    have: int
     missing: list[int]
 
 
@@ -105,14 +106,14 @@ def next_training(run_dir: Path, overrides: list[str], epochs: int, stamp: str) 
     touching nothing; ``stamp`` names a resume's hydra dir."""
     have = finished_epochs(run_dir)
     if have >= epochs:
-        return TrainingStep("done", [], [])
+        return TrainingStep("done", [], have, [])
     missing = unresumable_restored(run_dir, have) if have > 0 else []
     if have > 0 and not missing:
         return TrainingStep("resume", [sys.executable, "-m", "msvf_rl.train", f"resume={run_dir}",
                                        f"epochs={epochs}", f"hydra.run.dir={run_dir}/.resume/{stamp}",
-                                       "progress=false"], [])
+                                       "progress=false"], have, [])
     return TrainingStep("anew" if missing else "start", train_command(run_dir, [*overrides, f"epochs={epochs}"]),
-                        missing)
+                        have, missing)
 
 
 def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:
@@ -124,7 +125,7 @@ def ensure_trained(run_dir: Path, overrides: list[str], epochs: int) -> str:
     if step.action == "anew":
         # The archive keeps a SAC run's checkpoint but not its replay chunks (tens of MB), so a
         # working copy restored from it cannot resume; the archive keeps this copy's files.
-        print(f"[{run_dir}] restored from the archive at epoch {finished_epochs(run_dir)} without its replay "
+        print(f"[{run_dir}] restored from the archive at epoch {step.have} without its replay "
               f"buffer (epochs {step.missing[0]}-{step.missing[-1]}): training it again from epoch 0", flush=True)
         shutil.rmtree(run_dir)
     run_logged(step.command, run_dir.parent / f"{run_dir.name}.log")

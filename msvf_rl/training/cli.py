@@ -165,7 +165,8 @@ def _wrong_type_line(cause, overrides: list[str]) -> str | None:
         given = [a.split("=", 1)[1] for a in overrides if "=" in a and a.split("=", 1)[0].lstrip("+~") == cause.full_key]
         # the key given twice (epochs=abc epochs=5): Hydra stops at the bad one, not the last
         bad = [g for g in given if g.strip("'\"") == m.group(1)]
-        value = (bad or given)[0] if given else repr(m.group(1))  # a list item (key[0]) is not on the command line
+        # a list item (key[0]) is not on the command line
+        value = bad[0] if bad else given[-1] if given else repr(m.group(1))
         try:
             optional = cause.parent_node._get_node(cause.key)._is_optional()
         except Exception:  # a list item, or a node OmegaConf did not attach: no "or null"

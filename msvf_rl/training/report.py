@@ -3,7 +3,8 @@ curves drawn from the same runs are msvf_rl.experiments.curves.
 
 A run is grouped by (block, env, method); ``block`` is the thesis table block the run belongs
 to: baseline, fixed_rotation (learn_rotation=false), vic, force_obs, gains_only (a run that
-combines them is its own block: ``vic_force_obs``), with the clearance appended when it is not the default (e.g. ``vic_c0.002``). A cell's n counts seeds:
+combines them is its own block: ``vic_force_obs``), with the clearance appended when it is not
+the default (e.g. ``vic_c0.002``). A cell's n counts seeds:
 of several runs of one (env, method, block, seed) only the latest with a finished epoch counts (``find_runs``), and
 evaluations of different episode counts are never averaged into one cell.
 """
@@ -120,8 +121,15 @@ def effective_msvf(options: dict) -> dict:
 def block_of(cfg) -> str:
     # Each thesis block changes one thing; a run that combines them (vic with force_obs, say) is
     # its own block, never counted as a seed of one of them.
-    parts = ["gains_only"] if cfg.policy.get("residual_output", "both") == "gains" else ["vic"] if cfg.vic else []
-    parts += ["force_obs"] * bool(cfg.force_obs) + ["fixed_rotation"] * (not cfg.learn_rotation)
+    parts = []
+    if cfg.policy.get("residual_output", "both") == "gains":
+        parts.append("gains_only")  # the residual outputs the stiffness only: vic implied
+    elif cfg.vic:
+        parts.append("vic")
+    if cfg.force_obs:
+        parts.append("force_obs")
+    if not cfg.learn_rotation:
+        parts.append("fixed_rotation")
     name = "_".join(parts) or "baseline"
     if cfg.get("clearance") not in (None, 0.005):
         name += f"_c{cfg.clearance}"
